@@ -1,0 +1,55 @@
+//! Compositional visual planning core: the model bundle, the diffusion schedule and the sampler
+//! math of "Compositional Visual Planning via Inference-Time Diffusion Scaling" (Algorithm 1),
+//! plus its DiffCollage/GSC and unguided baselines. Synchronous code only: no tokio, no gRPC.
+//! The exact computation is specified in `docs/sampler.md`.
+
+pub mod bundle;
+pub mod error;
+pub mod guidance;
+pub mod noise;
+pub mod observation;
+pub mod sampler;
+pub mod schedule;
+
+pub use bundle::{Bundle, Manifest, Precision};
+pub use error::{PlannerError, Result};
+pub use sampler::{
+    FinishedPlan, MessagePassing, Method, PlanSpec, PlanState, Sampler, StepReport, StepTimings,
+};
+pub use tch::Device;
+
+/// Parses `cpu`, `cuda` or `cuda:N`; fails with a clear message when CUDA is asked for and absent.
+pub fn parse_device(name: &str) -> Result<Device> {
+    let device = match name {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::Cuda(0),
+        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
+            Some(Ok(i)) => Device::Cuda(i),
+            _ => {
+                return Err(PlannerError::Device(format!(
+                    "unknown device '{name}': expected 'cpu', 'cuda' or 'cuda:N'"
+                )))
+            }
+        },
+    };
+    if let Device::Cuda(i) = device {
+        let count = tch::Cuda::device_count();
+        if !tch::Cuda::is_available() || i as i64 >= count {
+            return Err(PlannerError::Device(format!(
+                "device '{name}' requested but CUDA reports {count} usable device(s) \
+                 (is libtorch_cuda linked and a GPU visible?)"
+            )));
+        }
+    }
+    Ok(device)
+}
+
+/// Human-readable device name, as reported in metrics and GetModelInfo.
+pub fn device_name(device: Device) -> String {
+    match device {
+        Device::Cpu => "cpu".into(),
+        Device::Cuda(i) => format!("cuda:{i}"),
+        Device::Mps => "mps".into(),
+        Device::Vulkan => "vulkan".into(),
+    }
+}

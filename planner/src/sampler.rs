@@ -1,0 +1,444 @@
+//! Algorithm 1 (compositional generation) and its baselines, batched across requests: every
+//! step runs the factors of all active requests through the EMA model (with autograd) and the
+//! online model in one call each, one backward for the summed per-request losses, then a
+//! per-request DSG update. See docs/sampler.md for the exact computation.
+
+use std::time::{Duration, Instant};
+
+use tch::{Device, Kind, Tensor};
+
+use crate::bundle::Bundle;
+use crate::error::{PlannerError, Result};
+use crate::guidance::{
+    anchor_residuals, async_loss, boundary_residual, dsg_step, merge_factors, split_factors, sync_loss,
+};
+use crate::noise;
+use crate::observation::Observation;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessagePassing {
+    SyncAsync,
+    Sync,
+    Async,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// Message passing on Tweedie estimates applied through DSG (the paper).
+    Compositional(MessagePassing),
+    /// DiffCollage/GSC: joint denoising in noisy space with averaged overlaps and inpainting.
+    DiffCollage,
+    /// Independent DDIM per factor, no guidance.
+    Unguided,
+}
+
+impl Method {
+    /// Stable label for metrics and logs.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Compositional(MessagePassing::SyncAsync) => "compositional_sync_async",
+            Method::Compositional(MessagePassing::Sync) => "compositional_sync",
+            Method::Compositional(MessagePassing::Async) => "compositional_async",
+            Method::DiffCollage => "diffcollage",
+            Method::Unguided => "unguided",
+        }
+    }
+}
+
+/// A validated plan request (ranges are checked at the service edge).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanSpec {
+    pub method: Method,
+    pub factors: usize,
+    pub sampling_steps: usize,
+    /// `g_r` in [0, 1].
+    pub guidance_weight: f64,
+    /// `gamma` in (0, 1].
+    pub discount: f64,
+    pub seed: u64,
+}
+
+impl PlanSpec {
+    pub fn merged_frames(&self, clip_frames: usize) -> usize {
+        self.factors * (clip_frames - 1) + 1
+    }
+}
+
+/// One request's sampling state between steps.
+pub struct PlanState {
+    pub spec: PlanSpec,
+    start: Tensor,
+    goal: Tensor,
+    /// Factors `[n,T,C,h,w]`, or the merged chain `[L,C,h,w]` for DiffCollage.
+    x: Tensor,
+    timesteps: Vec<i64>,
+    step: usize,
+    /// Merged Tweedie estimate of the last step (previews).
+    tweedie: Option<Tensor>,
+    /// Per-factor Tweedie estimate of the last step (DiffCollage residuals).
+    factor_tweedie: Option<Tensor>,
+}
+
+impl PlanState {
+    pub fn is_done(&self) -> bool {
+        self.step >= self.timesteps.len()
+    }
+    pub fn steps_done(&self) -> usize {
+        self.step
+    }
+    pub fn total_steps(&self) -> usize {
+        self.timesteps.len()
+    }
+    pub fn factors(&self) -> usize {
+        self.spec.factors
+    }
+    /// The merged Tweedie estimate `[L,C,h,w]` after the last step.
+    pub fn merged_tweedie(&self) -> Option<&Tensor> {
+        self.tweedie.as_ref()
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepReport {
+    /// 1-based step just completed.
+    pub step: usize,
+    pub total_steps: usize,
+    pub timestep: i64,
+    pub boundary_residual: f64,
+    pub loss: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct StepTimings {
+    pub ema_forward: Duration,
+    pub online_forward: Duration,
+    pub backward: Duration,
+    pub factors: usize,
+    pub requests: usize,
+}
+
+pub struct FinishedPlan {
+    /// Merged latent plan `[L,C,h,w]` on the CPU.
+    pub latent_plan: Tensor,
+    /// `L-1` denormalised actions of `action_dim` values.
+    pub actions: Vec<Vec<f32>>,
+    pub frames_png: Vec<Vec<u8>>,
+    pub boundary_residual: f64,
+    pub start_residual: f64,
+    pub goal_residual: f64,
+    pub decode_seconds: f64,
+    pub inverse_dynamics_seconds: f64,
+}
+
+pub struct Sampler {
+    pub bundle: Bundle,
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
+    let t0 = Instant::now();
+    let out = f();
+    sync(device);
+    (out, t0.elapsed())
+}
+
+fn finite(t: &Tensor) -> bool {
+    bool::try_from(t.isfinite().all()).unwrap_or(false)
+}
+
+impl Sampler {
+    pub fn new(bundle: Bundle) -> Self {
+        Self { bundle }
+    }
+
+    fn device(&self) -> Device {
+        self.bundle.device
+    }
+
+    fn frame_shape(&self) -> Vec<i64> {
+        self.bundle.latent_shape().to_vec()
+    }
+
+    /// Observations -> diffusion latents `[C,h,w]`, images through one batched encoder call.
+    pub fn encode(&self, observations: &[&Observation]) -> Result<Vec<Tensor>> {
+        let device = self.device();
+        let shape = self.frame_shape();
+        let pixels: Vec<Tensor> = observations
+            .iter()
+            .filter_map(|o| match o {
+                Observation::Pixels { height, width, chw } => {
+                    Some(Tensor::from_slice(chw).view([3, *height as i64, *width as i64]))
+                }
+                Observation::Latent(_) => None,
+            })
+            .collect();
+        let mut encoded = if pixels.is_empty() {
+            Vec::new().into_iter()
+        } else {
+            let tok = self.bundle.tokenizer.as_ref().ok_or_else(|| {
+                PlannerError::invalid("start", "this bundle has no tokenizer: give latent observations")
+            })?;
+            let batch = Tensor::stack(&pixels, 0).to_device(device);
+            let z = tch::no_grad(|| tok.encoder.run(&[&batch]))? * tok.latent_scale;
+            z.unbind(0).into_iter()
+        };
+        observations
+            .iter()
+            .map(|o| match o {
+                Observation::Pixels { .. } => Ok(encoded.next().expect("one latent per image")),
+                Observation::Latent(v) => Ok(Tensor::from_slice(v).view(shape.as_slice()).to_device(device)),
+            })
+            .collect()
+    }
+
+    /// Initial state: `z_T ~ N(0, I)` over the merged chain, split into overlapping factors.
+    pub fn start(&self, spec: PlanSpec, start: Tensor, goal: Tensor) -> PlanState {
+        let t = self.bundle.clip_frames() as i64;
+        let n = spec.factors as i64;
+        let mut shape = vec![spec.merged_frames(t as usize) as i64];
+        shape.extend(self.frame_shape());
+        let z = noise::draw(spec.seed, noise::INITIAL_STREAM, &shape, self.device());
+        let x = if spec.method == Method::DiffCollage { z } else { split_factors(&z, n, t) };
+        let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
+        PlanState { spec, start, goal, x, timesteps, step: 0, tweedie: None, factor_tweedie: None }
+    }
+
+    fn factor_view(&self, state: &PlanState) -> Tensor {
+        if state.spec.method == Method::DiffCollage {
+            split_factors(&state.x, state.spec.factors as i64, self.bundle.clip_frames() as i64)
+        } else {
+            state.x.shallow_clone()
+        }
+    }
+
+    fn timestep_rows(&self, states: &[&mut PlanState]) -> Tensor {
+        let rows: Vec<i64> = states
+            .iter()
+            .flat_map(|s| std::iter::repeat(s.timesteps[s.step]).take(s.spec.factors))
+            .collect();
+        Tensor::from_slice(&rows).to_device(self.device())
+    }
+
+    /// One diffusion step for every state (none may be done). The outer error is a failure of
+    /// the whole batch (a model call failed); the inner ones fail single requests (NaN/Inf).
+    pub fn step(&self, states: &mut [&mut PlanState]) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
+        assert!(states.iter().all(|s| !s.is_done()), "step() on a finished plan");
+        let mut timings = StepTimings {
+            factors: states.iter().map(|s| s.spec.factors).sum(),
+            requests: states.len(),
+            ..Default::default()
+        };
+        let mut reports: Vec<Option<Result<StepReport>>> = (0..states.len()).map(|_| None).collect();
+        let (mut guided, mut plain): (Vec<(usize, &mut PlanState)>, Vec<(usize, &mut PlanState)>) = states
+            .iter_mut()
+            .map(|s| &mut **s)
+            .enumerate()
+            .partition(|(_, s)| matches!(s.spec.method, Method::Compositional(_)));
+        if !guided.is_empty() {
+            let mut group: Vec<&mut PlanState> = guided.iter_mut().map(|(_, s)| &mut **s).collect();
+            let out = self.guided_step(&mut group, &mut timings)?;
+            for ((i, _), r) in guided.iter().zip(out) {
+                reports[*i] = Some(r);
+            }
+        }
+        if !plain.is_empty() {
+            let mut group: Vec<&mut PlanState> = plain.iter_mut().map(|(_, s)| &mut **s).collect();
+            let out = self.plain_step(&mut group, &mut timings)?;
+            for ((i, _), r) in plain.iter().zip(out) {
+                reports[*i] = Some(r);
+            }
+        }
+        Ok((reports.into_iter().map(|r| r.expect("every state stepped")).collect(), timings))
+    }
+
+    fn advance(&self, state: &mut PlanState, x_new: Tensor, x0: &Tensor, loss: f64) -> Result<StepReport> {
+        let report = StepReport {
+            step: state.step + 1,
+            total_steps: state.timesteps.len(),
+            timestep: state.timesteps[state.step],
+            boundary_residual: boundary_residual(x0),
+            loss,
+        };
+        if !finite(&x_new) || !loss.is_finite() {
+            return Err(PlannerError::NonFinite(format!(
+                "non-finite values at step {} (t = {}); the request's inputs or the model diverged",
+                report.step, report.timestep
+            )));
+        }
+        state.x = x_new;
+        state.step += 1;
+        Ok(report)
+    }
+
+    fn coefficients(&self, state: &PlanState) -> crate::schedule::DdimCoefficients {
+        let t = state.timesteps[state.step];
+        let t_prev = state.timesteps.get(state.step + 1).copied().unwrap_or(-1);
+        self.bundle.schedule.ddim(t, t_prev)
+    }
+
+    /// Compositional requests: EMA forward with autograd, online forward without, one backward.
+    fn guided_step(&self, states: &mut [&mut PlanState], timings: &mut StepTimings) -> Result<Vec<Result<StepReport>>> {
+        let device = self.device();
+        let x_in = Tensor::cat(&states.iter().map(|s| s.x.shallow_clone()).collect::<Vec<_>>(), 0)
+            .detach()
+            .set_requires_grad(true);
+        let t_in = self.timestep_rows(states);
+        let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
+        let x0 = x0?;
+        timings.ema_forward += d;
+        let x0_target = match &self.bundle.online {
+            Some(online) => {
+                let (out, d) = timed(device, || tch::no_grad(|| online.run(&[&x_in, &t_in])));
+                timings.online_forward += d;
+                out?
+            }
+            None => x0.detach(),
+        };
+        let mut losses = Vec::with_capacity(states.len());
+        let mut offset = 0;
+        for s in states.iter() {
+            let n = s.spec.factors as i64;
+            let (xi, ti) = (x0.narrow(0, offset, n), x0_target.narrow(0, offset, n));
+            let Method::Compositional(mp) = s.spec.method else { unreachable!() };
+            let loss = match mp {
+                MessagePassing::Sync => sync_loss(&xi, &s.start, &s.goal),
+                MessagePassing::Async => async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount),
+                MessagePassing::SyncAsync => {
+                    sync_loss(&xi, &s.start, &s.goal) + async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount)
+                }
+            };
+            losses.push(loss);
+            offset += n;
+        }
+        let total = Tensor::stack(&losses, 0).sum(Kind::Float);
+        let (grad, d) = timed(device, || Tensor::f_run_backward(&[&total], &[&x_in], false, false));
+        timings.backward += d;
+        let grad = grad?.pop().expect("one input");
+        let x0 = x0.detach();
+        let loss_values = Vec::<f64>::try_from(Tensor::stack(&losses, 0).detach().to_kind(Kind::Double))?;
+
+        let mut offset = 0;
+        let mut out = Vec::with_capacity(states.len());
+        for (s, loss) in states.iter_mut().zip(loss_values) {
+            let n = s.spec.factors as i64;
+            let x0_i = x0.narrow(0, offset, n);
+            let c = self.coefficients(s);
+            let mu = c.mean(&s.x, &x0_i);
+            let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
+            let x_new = dsg_step(&mu, &grad.narrow(0, offset, n), &eps, c.sigma, s.spec.guidance_weight);
+            s.tweedie = Some(merge_factors(&x0_i));
+            out.push(self.advance(s, x_new, &x0_i, loss));
+            offset += n;
+        }
+        Ok(out)
+    }
+
+    /// Unguided and DiffCollage requests: one EMA forward without autograd.
+    fn plain_step(&self, states: &mut [&mut PlanState], timings: &mut StepTimings) -> Result<Vec<Result<StepReport>>> {
+        let device = self.device();
+        let _guard = tch::no_grad_guard();
+        let x_in = Tensor::cat(&states.iter().map(|s| self.factor_view(s)).collect::<Vec<_>>(), 0);
+        let t_in = self.timestep_rows(states);
+        let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
+        let x0 = x0?;
+        timings.ema_forward += d;
+        let mut offset = 0;
+        let mut out = Vec::with_capacity(states.len());
+        for s in states.iter_mut() {
+            let n = s.spec.factors as i64;
+            let x0_i = x0.narrow(0, offset, n);
+            let c = self.coefficients(s);
+            let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
+            let x_new = if s.spec.method == Method::DiffCollage {
+                // Averaged overlaps (score averaging on shared frames), then start/goal inpainting.
+                let merged = merge_factors(&x0_i);
+                let l = merged.size()[0];
+                let inpainted = Tensor::cat(
+                    &[s.start.unsqueeze(0), merged.narrow(0, 1, l - 2), s.goal.unsqueeze(0)],
+                    0,
+                );
+                let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
+                s.tweedie = Some(inpainted);
+                s.factor_tweedie = Some(x0_i.shallow_clone());
+                x_new
+            } else {
+                s.tweedie = Some(merge_factors(&x0_i));
+                c.mean(&s.x, &x0_i) + &eps * c.sigma
+            };
+            out.push(self.advance(s, x_new, &x0_i, 0.0));
+            offset += n;
+        }
+        Ok(out)
+    }
+
+    /// Merged plan, actions (one batched inverse-dynamics call) and optional decoded frames.
+    pub fn finish(&self, states: &[&PlanState], decode: &[bool]) -> Result<Vec<FinishedPlan>> {
+        let _guard = tch::no_grad_guard();
+        let device = self.device();
+        let plans: Vec<Tensor> = states
+            .iter()
+            .map(|s| if s.spec.method == Method::DiffCollage { s.x.shallow_clone() } else { merge_factors(&s.x) })
+            .collect();
+        let idm = &self.bundle.inverse_dynamics;
+        let (actions, idm_time) = timed(device, || -> Result<Tensor> {
+            let cur: Vec<Tensor> = plans.iter().map(|p| p.narrow(0, 0, p.size()[0] - 1)).collect();
+            let next: Vec<Tensor> = plans.iter().map(|p| p.narrow(0, 1, p.size()[0] - 1)).collect();
+            let a = idm.model.run(&[&Tensor::cat(&cur, 0), &Tensor::cat(&next, 0)])?;
+            Ok((a + 1.0) * 0.5 * &idm.action_range + &idm.action_min)
+        });
+        let actions = actions?.to_device(Device::Cpu);
+        let idm_seconds = idm_time.as_secs_f64() / states.len().max(1) as f64;
+
+        let mut out = Vec::with_capacity(states.len());
+        let mut offset = 0;
+        for ((s, plan), want_frames) in states.iter().zip(&plans).zip(decode) {
+            let pairs = plan.size()[0] - 1;
+            let a = actions.narrow(0, offset, pairs);
+            offset += pairs;
+            let rows = Vec::<Vec<f32>>::try_from(a)?;
+            let (frames_png, decode_seconds) = match (&self.bundle.tokenizer, want_frames) {
+                (Some(tok), true) => {
+                    let t0 = Instant::now();
+                    let images = tok.decoder.run(&[&(plan / tok.latent_scale)])?.to_device(Device::Cpu);
+                    let pngs = images.unbind(0).iter().map(crate::observation::frame_to_png).collect::<Result<Vec<_>>>()?;
+                    (pngs, t0.elapsed().as_secs_f64())
+                }
+                _ => (Vec::new(), 0.0),
+            };
+            let factors = if s.spec.method == Method::DiffCollage {
+                s.factor_tweedie.as_ref().map(|t| t.shallow_clone()).unwrap_or_else(|| self.factor_view(s))
+            } else {
+                s.x.shallow_clone()
+            };
+            let (start_residual, goal_residual) = anchor_residuals(&self.factor_view(s), &s.start, &s.goal);
+            out.push(FinishedPlan {
+                latent_plan: plan.to_device(Device::Cpu),
+                actions: rows,
+                frames_png,
+                boundary_residual: boundary_residual(&factors),
+                start_residual,
+                goal_residual,
+                decode_seconds,
+                inverse_dynamics_seconds: idm_seconds,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Runs one request start to finish in-process (the reference point for serving overhead).
+    pub fn plan(&self, spec: PlanSpec, start: &Observation, goal: &Observation, decode: bool) -> Result<FinishedPlan> {
+        let mut latents = self.encode(&[start, goal])?.into_iter();
+        let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
+        let mut state = self.start(spec, s, g);
+        while !state.is_done() {
+            let (mut reports, _) = self.step(&mut [&mut state])?;
+            reports.pop().expect("one report")?;
+        }
+        Ok(self.finish(&[&state], &[decode])?.pop().expect("one plan"))
+    }
+}

@@ -1,0 +1,93 @@
+# GENERATED from deploy/prometheus/rules/*.yml by scripts/check-deploy.sh --update-prometheusrule; do not edit.
+apiVersion: monitoring.coreos.com/v1
+kind: PrometheusRule
+metadata:
+  name: cvp-server
+  labels:
+    app.kubernetes.io/name: cvp-server
+spec:
+  groups:
+  - name: cvp.alerts
+    rules:
+    - alert: CvpReplicaDown
+      expr: up{job="cvp-server"} == 0
+      for: 2m
+      labels:
+        severity: warning
+      annotations:
+        summary: cvp-server replica {{ $labels.instance }} is not being scraped
+        description: Prometheus has failed to scrape {{ $labels.namespace }}/{{ $labels.pod }} ({{ $labels.instance }}) for
+          2 minutes; the replica is down or its metrics port is unreachable.
+    - alert: CvpFleetDown
+      expr: absent(up{job="cvp-server"} == 1)
+      for: 5m
+      labels:
+        severity: critical
+      annotations:
+        summary: No cvp-server replica is up
+        description: 'No target of job cvp-server has been scraped successfully for 5 minutes: planning is unavailable.'
+    - alert: CvpLatencyP95High
+      expr: job_method:cvp_request_duration_seconds:p95_5m > 60
+      for: 10m
+      labels:
+        severity: warning
+      annotations:
+        summary: cvp p95 plan latency {{ $value | humanizeDuration }} (method {{ $labels.method }})
+        description: The 95th percentile of cvp_request_duration_seconds has been above the 60 s target for 10 minutes. Check
+          queue depth and batch fill; scale out if the queue is long.
+    - alert: CvpErrorRatioHigh
+      expr: job:cvp_request_errors:ratio_rate5m > 0.05 and on (job) job:cvp_requests:rate5m > 0
+      for: 10m
+      labels:
+        severity: warning
+      annotations:
+        summary: '{{ $value | humanizePercentage }} of cvp plans fail on the server side'
+        description: More than 5% of finished plans ended internal, unavailable, deadline_exceeded or resource_exhausted over
+          the last 10 minutes.
+    - alert: CvpQueueSaturated
+      expr: instance:cvp_queue_fill:ratio > 0.8
+      for: 5m
+      labels:
+        severity: warning
+      annotations:
+        summary: cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full
+        description: 'cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with
+          RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool.'
+  - name: cvp.recording
+    rules:
+    - record: instance:cvp_requests:rate5m
+      expr: sum by (job, namespace, pod, instance) (rate(cvp_requests_total[5m]))
+    - record: job_method_outcome:cvp_requests:rate5m
+      expr: sum by (job, method, outcome) (rate(cvp_requests_total[5m]))
+    - record: job:cvp_requests:rate5m
+      expr: sum by (job) (rate(cvp_requests_total[5m]))
+    - record: job:cvp_request_errors:rate5m
+      expr: sum by (job) (rate(cvp_requests_total{outcome=~"internal|unavailable|deadline_exceeded|resource_exhausted"}[5m]))
+        or job:cvp_requests:rate5m * 0
+    - record: job:cvp_request_errors:ratio_rate5m
+      expr: job:cvp_request_errors:rate5m / job:cvp_requests:rate5m
+    - record: job_method:cvp_request_duration_seconds:p50_5m
+      expr: histogram_quantile(0.50, sum by (job, method, le) (rate(cvp_request_duration_seconds_bucket[5m])))
+    - record: job_method:cvp_request_duration_seconds:p95_5m
+      expr: histogram_quantile(0.95, sum by (job, method, le) (rate(cvp_request_duration_seconds_bucket[5m])))
+    - record: job_method:cvp_request_duration_seconds:p99_5m
+      expr: histogram_quantile(0.99, sum by (job, method, le) (rate(cvp_request_duration_seconds_bucket[5m])))
+    - record: instance:cvp_request_duration_seconds:p95_5m
+      expr: histogram_quantile(0.95, sum by (job, namespace, pod, instance, le) (rate(cvp_request_duration_seconds_bucket[5m])))
+    - record: job:cvp_queue_duration_seconds:p95_5m
+      expr: histogram_quantile(0.95, sum by (job, le) (rate(cvp_queue_duration_seconds_bucket[5m])))
+    - record: job:cvp_step_duration_seconds:p95_5m
+      expr: histogram_quantile(0.95, sum by (job, le) (rate(cvp_step_duration_seconds_bucket[5m])))
+    - record: job:cvp_queue_depth:sum
+      expr: sum by (job) (cvp_queue_depth)
+    - record: job:cvp_queue_depth:max
+      expr: max by (job) (cvp_queue_depth)
+    - record: instance:cvp_queue_fill:ratio
+      expr: cvp_queue_depth / 64
+    - record: instance:cvp_batch_factors:avg_rate5m
+      expr: sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_sum[5m])) / sum by (job, namespace, pod, instance)
+        (rate(cvp_batch_factors_count[5m]))
+    - record: instance:cvp_batch_fill:ratio_rate5m
+      expr: instance:cvp_batch_factors:avg_rate5m / 32
+    - record: job:cvp_batch_fill:ratio_rate5m
+      expr: sum by (job) (rate(cvp_batch_factors_sum[5m])) / sum by (job) (rate(cvp_batch_factors_count[5m])) / 32

@@ -1,0 +1,45 @@
+# Alerts for the cvp-server fleet. Runbook: deploy/README.md, section "Alerts".
+groups:
+  - name: cvp.alerts
+    rules:
+      - alert: CvpReplicaDown
+        expr: up{job="cvp-server"} == 0
+        for: 2m
+        labels:
+          severity: warning
+        annotations:
+          summary: "cvp-server replica {{ $labels.instance }} is not being scraped"
+          description: "Prometheus has failed to scrape {{ $labels.namespace }}/{{ $labels.pod }} ({{ $labels.instance }}) for 2 minutes; the replica is down or its metrics port is unreachable."
+      - alert: CvpFleetDown
+        expr: absent(up{job="cvp-server"} == 1)
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "No cvp-server replica is up"
+          description: "No target of job cvp-server has been scraped successfully for 5 minutes: planning is unavailable."
+      - alert: CvpLatencyP95High
+        # Target: p95 of a whole plan below 60 s (5 factors x 300 steps is about 30 s on an L40S).
+        expr: job_method:cvp_request_duration_seconds:p95_5m > 60
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "cvp p95 plan latency {{ $value | humanizeDuration }} (method {{ $labels.method }})"
+          description: "The 95th percentile of cvp_request_duration_seconds has been above the 60 s target for 10 minutes. Check queue depth and batch fill; scale out if the queue is long."
+      - alert: CvpErrorRatioHigh
+        expr: job:cvp_request_errors:ratio_rate5m > 0.05 and on (job) job:cvp_requests:rate5m > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of cvp plans fail on the server side"
+          description: "More than 5% of finished plans ended internal, unavailable, deadline_exceeded or resource_exhausted over the last 10 minutes."
+      - alert: CvpQueueSaturated
+        expr: instance:cvp_queue_fill:ratio > 0.8
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full"
+          description: "cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool."

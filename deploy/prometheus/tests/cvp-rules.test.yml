@@ -1,0 +1,148 @@
+# promtool test rules deploy/prometheus/tests/cvp-rules.test.yml  (run from this directory)
+rule_files:
+  - ../rules/cvp-recording.yml
+  - ../rules/cvp-alerts.yml
+evaluation_interval: 1m
+
+tests:
+  # Two replicas: a healthy one and one that fails 1 plan in 6 on the server side and is slow.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '1x30'
+      - series: 'up{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+        values: '1 1 1 1 1 0x25'
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", outcome="ok"}'
+        values: '0+60x30'
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", outcome="internal"}'
+        values: '0+12x30'
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", outcome="invalid_argument"}'
+        values: '0+600x30'
+      # All 60 plans/min take between 60 s and 120 s: p95 inside that bucket.
+      - series: 'cvp_request_duration_seconds_bucket{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", le="30"}'
+        values: '0x30'
+      - series: 'cvp_request_duration_seconds_bucket{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", le="60"}'
+        values: '0x30'
+      - series: 'cvp_request_duration_seconds_bucket{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", le="120"}'
+        values: '0+60x30'
+      - series: 'cvp_request_duration_seconds_bucket{job="cvp-server", instance="a:9400", pod="cvp-a", method="plan", le="+Inf"}'
+        values: '0+60x30'
+      - series: 'cvp_queue_depth{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '60x30'
+      - series: 'cvp_queue_depth{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+        values: '4x30'
+      # 10 steps/min with 16 factors each: half of max_batch_factors (32).
+      - series: 'cvp_batch_factors_sum{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '0+160x30'
+      - series: 'cvp_batch_factors_count{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '0+10x30'
+    promql_expr_test:
+      - expr: job:cvp_requests:rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job:cvp_requests:rate5m{job="cvp-server"}'
+            value: 11.2
+      # invalid_argument is the caller's fault: 12 internal / 672 finished per minute.
+      - expr: round(job:cvp_request_errors:ratio_rate5m, 0.0001)
+        eval_time: 10m
+        exp_samples:
+          - labels: '{job="cvp-server"}'
+            value: 0.0179
+      - expr: job:cvp_batch_fill:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job:cvp_batch_fill:ratio_rate5m{job="cvp-server"}'
+            value: 0.5
+      - expr: instance:cvp_queue_fill:ratio
+        eval_time: 10m
+        exp_samples:
+          - labels: 'instance:cvp_queue_fill:ratio{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+            value: 0.9375
+          - labels: 'instance:cvp_queue_fill:ratio{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+            value: 0.0625
+      - expr: job:cvp_queue_depth:sum
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job:cvp_queue_depth:sum{job="cvp-server"}'
+            value: 64
+    alert_rule_test:
+      - alertname: CvpReplicaDown
+        eval_time: 6m
+        exp_alerts: []
+      - alertname: CvpReplicaDown
+        eval_time: 8m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server, instance: "b:9400", pod: cvp-b}
+            exp_annotations:
+              summary: "cvp-server replica b:9400 is not being scraped"
+              description: "Prometheus has failed to scrape /cvp-b (b:9400) for 2 minutes; the replica is down or its metrics port is unreachable."
+      - alertname: CvpFleetDown
+        eval_time: 20m
+        exp_alerts: []
+      - alertname: CvpQueueSaturated
+        eval_time: 10m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server, instance: "a:9400", pod: cvp-a}
+            exp_annotations:
+              summary: "cvp-server a:9400 queue 93.75% full"
+              description: "cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool."
+      - alertname: CvpLatencyP95High
+        eval_time: 5m
+        exp_alerts: []
+      - alertname: CvpLatencyP95High
+        eval_time: 20m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server, method: plan}
+            exp_annotations:
+              summary: "cvp p95 plan latency 1m 57s (method plan)"
+              description: "The 95th percentile of cvp_request_duration_seconds has been above the 60 s target for 10 minutes. Check queue depth and batch fill; scale out if the queue is long."
+      # 1.8% server-side errors: below the 5% threshold.
+      - alertname: CvpErrorRatioHigh
+        eval_time: 20m
+        exp_alerts: []
+
+  # A replica failing a third of its plans; then the whole fleet gone.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="cvp-server", instance="a:9400"}'
+        values: '1x10 0x20'
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", method="plan", outcome="ok"}'
+        values: '0+20x30'
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", method="plan", outcome="resource_exhausted"}'
+        values: '0+10x30'
+    promql_expr_test:
+      - expr: round(job:cvp_request_errors:ratio_rate5m, 0.0001)
+        eval_time: 10m
+        exp_samples:
+          - labels: '{job="cvp-server"}'
+            value: 0.3333
+    alert_rule_test:
+      - alertname: CvpErrorRatioHigh
+        eval_time: 20m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server}
+            exp_annotations:
+              summary: "33.33% of cvp plans fail on the server side"
+              description: "More than 5% of finished plans ended internal, unavailable, deadline_exceeded or resource_exhausted over the last 10 minutes."
+      - alertname: CvpFleetDown
+        eval_time: 12m
+        exp_alerts: []
+      - alertname: CvpFleetDown
+        eval_time: 17m
+        exp_alerts:
+          - exp_labels: {severity: critical}
+            exp_annotations:
+              summary: "No cvp-server replica is up"
+              description: "No target of job cvp-server has been scraped successfully for 5 minutes: planning is unavailable."
+
+  # No errors at all: the ratio is 0, not missing.
+  - interval: 1m
+    input_series:
+      - series: 'cvp_requests_total{job="cvp-server", instance="a:9400", method="plan", outcome="ok"}'
+        values: '0+5x10'
+    promql_expr_test:
+      - expr: job:cvp_request_errors:ratio_rate5m
+        eval_time: 8m
+        exp_samples:
+          - labels: 'job:cvp_request_errors:ratio_rate5m{job="cvp-server"}'
+            value: 0

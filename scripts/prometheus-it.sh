@@ -37,6 +37,7 @@ py="$(command -v python3)"
 
 tmp="$(mktemp -d -t cvp-prom-it.XXXXXX)"
 prom_pid="" fake_pid=""
+# shellcheck disable=SC2317  # called through the trap
 cleanup() {
   local pid
   for pid in $prom_pid $fake_pid; do

@@ -1,0 +1,448 @@
+"""Python reference sampler: a plain PyTorch (eager) implementation of docs/sampler.md.
+
+It loads the same TorchScript files as the Rust server and follows the same noise derivation, so
+for one request (same bundle, start/goal latents, options and seed) it gives the same merged
+latent plan (relative difference <= 1e-4 on the CPU).
+
+CLI (writes the merged plan [L,C,h,w] as .npy and/or JSON):
+
+    python -m cvp_train.reference --bundle bundles/demo \
+        --start examples/start.png --goal examples/goal.png \
+        --method compositional --message-passing sync_async --factors 3 --steps 100 \
+        --guidance-weight 0.6 --discount 0.6 --seed 7 --out plan.npy --json plan.json
+
+``--start`` / ``--goal`` accept a latent frame [C,h,w] as ``.npy`` or JSON (``{"shape": [...],
+"data": [...]}`` or a nested list), or an image (``.png`` / ``.jpg``) that is encoded with the
+bundle's tokenizer (resized to the input size first, bilinear, if needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+
+import numpy as np
+import torch
+
+MASK64 = (1 << 64) - 1
+
+METHODS = ("compositional", "diffcollage", "unguided")
+MESSAGE_PASSING = ("sync_async", "sync", "async")
+
+
+# ----------------------------------------------------------------------------------------------
+# Noise derivation
+# ----------------------------------------------------------------------------------------------
+
+
+def splitmix64(z: int) -> int:
+    z = (z + 0x9E3779B97F4A7C15) & MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return z ^ (z >> 31)
+
+
+def noise_seed(seed: int, stream: int) -> int:
+    return splitmix64((seed & MASK64) ^ splitmix64(stream & MASK64)) & ((1 << 63) - 1)
+
+
+def draw_noise(seed: int, stream: int, shape) -> torch.Tensor:
+    torch.manual_seed(noise_seed(seed, stream))
+    return torch.randn(list(shape), dtype=torch.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Schedule and timesteps
+# ----------------------------------------------------------------------------------------------
+
+
+def alphas_cumprod(n: int) -> list[float]:
+    def abar(u: float) -> float:
+        return math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    out, prod = [], 1.0
+    for i in range(n):
+        beta = min(1.0 - abar((i + 1) / n) / abar(i / n), 0.999)
+        prod *= 1.0 - beta
+        out.append(prod)
+    return out
+
+
+def timesteps(n_train: int, k_steps: int) -> list[int]:
+    if not 1 <= k_steps <= n_train:
+        raise ValueError(f"sampling steps must be in [1, {n_train}]")
+    if k_steps == 1:
+        return [n_train - 1]
+    km1 = k_steps - 1
+    return [(2 * (n_train - 1) * (km1 - k) + km1) // (2 * km1) for k in range(k_steps)]
+
+
+@dataclasses.dataclass
+class StepCoefs:
+    t: int
+    abar_t: float
+    abar_prev: float
+    sigma: float
+
+    @property
+    def sqrt_abar_t(self) -> float:
+        return math.sqrt(self.abar_t)
+
+    @property
+    def sqrt_1m_abar_t(self) -> float:
+        return math.sqrt(1.0 - self.abar_t)
+
+    @property
+    def sqrt_abar_prev(self) -> float:
+        return math.sqrt(self.abar_prev)
+
+    @property
+    def dir_coef(self) -> float:
+        return math.sqrt(max(1.0 - self.abar_prev - self.sigma**2, 0.0))
+
+
+def step_coefs(ac: list[float], ts: list[int]) -> list[StepCoefs]:
+    out = []
+    for k, t in enumerate(ts):
+        a_t = ac[t]
+        a_prev = ac[ts[k + 1]] if k + 1 < len(ts) else 1.0
+        sigma = math.sqrt((1.0 - a_prev) / (1.0 - a_t)) * math.sqrt(1.0 - a_t / a_prev)
+        out.append(StepCoefs(t, a_t, a_prev, sigma))
+    return out
+
+
+def ddim_mean(x_t: torch.Tensor, x0: torch.Tensor, c: StepCoefs) -> torch.Tensor:
+    eps_hat = (x_t - x0 * c.sqrt_abar_t) / c.sqrt_1m_abar_t
+    return x0 * c.sqrt_abar_prev + eps_hat * c.dir_coef
+
+
+# ----------------------------------------------------------------------------------------------
+# Bundle
+# ----------------------------------------------------------------------------------------------
+
+
+class Bundle:
+    def __init__(self, bundle_dir: str):
+        self.dir = bundle_dir
+        with open(os.path.join(bundle_dir, "bundle.toml"), "rb") as f:
+            self.manifest = tomllib.load(f)
+        m = self.manifest
+        tok = m.get("tokenizer", {"kind": "none"})
+        self.has_tokenizer = tok.get("kind", "none") != "none"
+        if self.has_tokenizer:
+            self.encoder = torch.jit.load(os.path.join(bundle_dir, tok["encoder"])).eval()
+            self.decoder = torch.jit.load(os.path.join(bundle_dir, tok["decoder"])).eval()
+            self.input_hw = (int(tok["input_height"]), int(tok["input_width"]))
+            self.latent_scale = float(tok.get("latent_scale", 1.0))
+        d = m["denoiser"]
+        self.ema = torch.jit.load(os.path.join(bundle_dir, d["ema"])).eval()
+        self.online = torch.jit.load(os.path.join(bundle_dir, d["online"])).eval() if "online" in d else self.ema
+        self.clip_frames = int(d["clip_frames"])
+        self.latent_shape = tuple(int(x) for x in d["latent_shape"])
+        self.default_steps = int(d.get("default_sampling_steps", 50))
+        self.train_steps = int(d.get("schedule", {}).get("train_steps", 500))
+        idm = m["inverse_dynamics"]
+        self.idm = torch.jit.load(os.path.join(bundle_dir, idm["model"])).eval()
+        self.action_min = np.asarray(idm["action_min"], np.float64)
+        self.action_max = np.asarray(idm["action_max"], np.float64)
+        self.action_layout = list(idm.get("action_layout", ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper"]))
+        self.control_rate_hz = float(idm.get("control_rate_hz", 10.0))
+        self.alphas_cumprod = alphas_cumprod(self.train_steps)
+
+    # -- tokenizer helpers -------------------------------------------------------------------
+
+    @torch.no_grad()
+    def encode_images(self, images_u8: np.ndarray) -> torch.Tensor:
+        """uint8 [B,H,W,3] -> diffusion latents [B,C,h,w]."""
+        x = torch.from_numpy(np.ascontiguousarray(images_u8.transpose(0, 3, 1, 2))).float() * (2.0 / 255.0) - 1.0
+        out = self.encoder(x)
+        z = out[0] if isinstance(out, (tuple, list)) else out
+        return z * self.latent_scale
+
+    @torch.no_grad()
+    def decode_latents(self, z: torch.Tensor) -> np.ndarray:
+        """diffusion latents [B,C,h,w] -> uint8 [B,H,W,3]."""
+        y = self.decoder(z / self.latent_scale)
+        y = ((y.clamp(-1, 1) + 1.0) * 127.5).round().to(torch.uint8)
+        return y.permute(0, 2, 3, 1).numpy()
+
+    def load_image(self, path_or_bytes) -> np.ndarray:
+        from PIL import Image
+        import io
+
+        if isinstance(path_or_bytes, (bytes, bytearray)):
+            im = Image.open(io.BytesIO(path_or_bytes))
+        else:
+            im = Image.open(path_or_bytes)
+        im = im.convert("RGB")
+        h, w = self.input_hw
+        if im.size != (w, h):
+            im = im.resize((w, h), Image.BILINEAR)
+        return np.asarray(im, np.uint8)
+
+    @torch.no_grad()
+    def actions(self, plan: torch.Tensor) -> np.ndarray:
+        """Inverse dynamics on consecutive merged frames -> denormalised actions [L-1, A]."""
+        a = self.idm(plan[:-1].contiguous(), plan[1:].contiguous()).double().numpy()
+        return (a + 1.0) / 2.0 * (self.action_max - self.action_min) + self.action_min
+
+
+# ----------------------------------------------------------------------------------------------
+# Sampler
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Options:
+    method: str = "compositional"
+    message_passing: str = "sync_async"
+    factors: int = 3
+    sampling_steps: int = 100
+    guidance_weight: float = 0.6
+    discount: float = 0.6
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class PlanOut:
+    plan: torch.Tensor  # merged [L,C,h,w]
+    factors: torch.Tensor  # final factors [n,T,C,h,w] (DiffCollage: split of the merged plan)
+    boundary_residual: float
+    start_residual: float
+    goal_residual: float
+    progress: list  # per step dicts: step, timestep, boundary_residual, loss
+    sampling_seconds: float
+
+
+def split(z: torch.Tensor, n: int, T: int) -> torch.Tensor:
+    return torch.stack([z[i * (T - 1) : i * (T - 1) + T] for i in range(n)])
+
+
+def merge(x: torch.Tensor) -> torch.Tensor:
+    n, T = x.shape[0], x.shape[1]
+    frames = [x[0, k] for k in range(T)]
+    for i in range(1, n):
+        frames[-1] = (frames[-1] + x[i, 0]) / 2.0
+        frames.extend(x[i, k] for k in range(1, T))
+    return torch.stack(frames)
+
+
+def rms(x: torch.Tensor) -> float:
+    return float(torch.sqrt(torch.mean(x.double() ** 2))) if x.numel() else 0.0
+
+
+def boundary_rms(x: torch.Tensor) -> float:
+    if x.shape[0] < 2:
+        return 0.0
+    return rms(x[:-1, -1] - x[1:, 0])
+
+
+def sync_loss(x0: torch.Tensor, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """sqrt(sum_i ||first(x_i) - prev_i||^2 + ||last(x_i) - next_i||^2) (Sigma^-1 x - eta, c_i = 1)."""
+    first, last = x0[:, 0], x0[:, -1]
+    prev = torch.cat([s.unsqueeze(0), last[:-1]], 0)
+    nxt = torch.cat([first[1:], g.unsqueeze(0)], 0)
+    return torch.sqrt(((first - prev) ** 2).sum() + ((last - nxt) ** 2).sum())
+
+
+def async_loss(x0: torch.Tensor, x0_hat: torch.Tensor, s: torch.Tensor, g: torch.Tensor, gamma: float) -> torch.Tensor:
+    n = x0.shape[0]
+    loss = torch.linalg.vector_norm(s - x0[0, 0]) + torch.linalg.vector_norm(x0[n - 1, -1] - g)
+    for i in range(1, n):  # 1-based boundary index i between factor i and i+1
+        fw = gamma**i
+        bw = gamma ** (n - i)
+        loss = loss + fw * torch.linalg.vector_norm(x0_hat[i - 1, -1].detach() - x0[i, 0])
+        loss = loss + bw * torch.linalg.vector_norm(x0[i - 1, -1] - x0_hat[i, 0].detach())
+    return loss
+
+
+def guidance_loss(x0, x0_hat, s, g, mp: str, gamma: float) -> torch.Tensor:
+    if mp == "sync_async":
+        return sync_loss(x0, s, g) + async_loss(x0, x0_hat, s, g, gamma)
+    if mp == "sync":
+        return sync_loss(x0, s, g)
+    if mp == "async":
+        return async_loss(x0, x0_hat, s, g, gamma)
+    raise ValueError(f"unknown message passing {mp!r}")
+
+
+def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progress_cb=None) -> PlanOut:
+    """Run one request; s, g are diffusion latent frames [C,h,w]."""
+    if opt.method not in METHODS:
+        raise ValueError(f"unknown method {opt.method!r}")
+    n, T = int(opt.factors), bundle.clip_frames
+    if n < 1:
+        raise ValueError("factors must be >= 1")
+    shape = bundle.latent_shape
+    L = n * (T - 1) + 1
+    s = s.to(torch.float32).reshape(shape)
+    g = g.to(torch.float32).reshape(shape)
+    coefs = step_coefs(bundle.alphas_cumprod, timesteps(bundle.train_steps, int(opt.sampling_steps)))
+    seed = int(opt.seed) & MASK64
+    t0 = time.perf_counter()
+    z = draw_noise(seed, 0, (L,) + shape)
+    progress = []
+    S = n * T * int(np.prod(shape))
+
+    if opt.method == "diffcollage":
+        zt = z
+        for k, c in enumerate(coefs):
+            tt = torch.full((n,), c.t, dtype=torch.int64)
+            with torch.no_grad():
+                x0f = bundle.ema(split(zt, n, T), tt)
+            br = boundary_rms(x0f)
+            x0 = merge(x0f)
+            x0[0] = s
+            x0[L - 1] = g
+            mu = ddim_mean(zt, x0, c)
+            eps = draw_noise(seed, k + 1, (L,) + shape)
+            zt = mu + eps * c.sigma if c.sigma > 0 else mu
+            rec = {"step": k + 1, "timestep": c.t, "boundary_residual": br, "loss": 0.0}
+            progress.append(rec)
+            if progress_cb:
+                progress_cb(rec, x0)
+        plan = zt
+        xf = split(plan, n, T)
+    else:
+        x = split(z, n, T).contiguous()
+        for k, c in enumerate(coefs):
+            tt = torch.full((n,), c.t, dtype=torch.int64)
+            eps = draw_noise(seed, k + 1, (n, T) + shape)
+            if opt.method == "unguided":
+                with torch.no_grad():
+                    x0 = bundle.ema(x, tt)
+                mu = ddim_mean(x, x0, c)
+                x = mu + eps * c.sigma if c.sigma > 0 else mu
+                lval = 0.0
+            else:
+                xg = x.detach().requires_grad_(True)
+                x0 = bundle.ema(xg, tt)
+                with torch.no_grad():
+                    x0_hat = bundle.online(x.detach(), tt)
+                mu = ddim_mean(x, x0.detach(), c)
+                loss = guidance_loss(x0, x0_hat, s, g, opt.message_passing, float(opt.discount))
+                (grad,) = torch.autograd.grad(loss, xg)
+                lval = float(loss.detach())
+                x0 = x0.detach()
+                if c.sigma > 0:
+                    r = math.sqrt(S) * c.sigma
+                    gn = max(float(torch.linalg.vector_norm(grad)), 1e-12)
+                    d_star = grad * (-r / gn)
+                    d_sample = eps * c.sigma
+                    d_m = d_sample + (d_star - d_sample) * float(opt.guidance_weight)
+                    dn = max(float(torch.linalg.vector_norm(d_m)), 1e-12)
+                    x = (mu + d_m * (r / dn)).detach()
+                else:
+                    x = mu.detach()
+            rec = {"step": k + 1, "timestep": c.t, "boundary_residual": boundary_rms(x0), "loss": lval}
+            progress.append(rec)
+            if progress_cb:
+                progress_cb(rec, merge(x0))
+        xf = x
+        plan = merge(x)
+    dt = time.perf_counter() - t0
+    return PlanOut(
+        plan=plan.detach(),
+        factors=xf.detach(),
+        boundary_residual=boundary_rms(xf),
+        start_residual=rms(xf[0, 0] - s),
+        goal_residual=rms(xf[-1, -1] - g),
+        progress=progress,
+        sampling_seconds=dt,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# IO helpers and CLI
+# ----------------------------------------------------------------------------------------------
+
+
+def tensor_to_json(t) -> dict:
+    a = np.asarray(t, np.float32)
+    return {"shape": list(a.shape), "data": [float(v) for v in a.reshape(-1)]}
+
+
+def load_latent_or_image(bundle: Bundle, path: str) -> torch.Tensor:
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".npy":
+        return torch.from_numpy(np.load(path).astype(np.float32)).reshape(bundle.latent_shape)
+    if ext == ".json":
+        with open(path) as f:
+            obj = json.load(f)
+        if isinstance(obj, dict):
+            arr = np.asarray(obj["data"], np.float32).reshape(obj.get("shape", bundle.latent_shape))
+        else:
+            arr = np.asarray(obj, np.float32)
+        return torch.from_numpy(arr).reshape(bundle.latent_shape)
+    if not bundle.has_tokenizer:
+        raise SystemExit(f"{path}: images need a bundle with a tokenizer")
+    return bundle.encode_images(bundle.load_image(path)[None])[0]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bundle", default="bundles/demo")
+    ap.add_argument("--start", required=True)
+    ap.add_argument("--goal", required=True)
+    ap.add_argument("--method", choices=METHODS, default="compositional")
+    ap.add_argument("--message-passing", choices=MESSAGE_PASSING, default="sync_async")
+    ap.add_argument("--factors", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=None, help="sampling steps (bundle default if omitted)")
+    ap.add_argument("--guidance-weight", type=float, default=0.6)
+    ap.add_argument("--discount", type=float, default=0.6)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="merged latent plan [L,C,h,w] as .npy")
+    ap.add_argument("--json", help="plan, actions and stats as JSON")
+    ap.add_argument("--frames", help="directory for decoded PNG frames")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    b = Bundle(a.bundle)
+    s = load_latent_or_image(b, a.start)
+    g = load_latent_or_image(b, a.goal)
+    opt = Options(a.method, a.message_passing, a.factors, a.steps or b.default_steps, a.guidance_weight, a.discount, a.seed)
+    out = sample(b, s, g, opt)
+    acts = b.actions(out.plan)
+    stats = {
+        "sampling_seconds": out.sampling_seconds,
+        "boundary_residual": out.boundary_residual,
+        "start_residual": out.start_residual,
+        "goal_residual": out.goal_residual,
+        "seed": opt.seed,
+        "method": opt.method,
+        "message_passing": opt.message_passing,
+        "sampling_steps": opt.sampling_steps,
+        "factors": opt.factors,
+    }
+    if a.out:
+        np.save(a.out, out.plan.numpy())
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(
+                {
+                    "latent_plan": tensor_to_json(out.plan),
+                    "actions": [{"time_s": k / b.control_rate_hz, "values": [float(v) for v in row]} for k, row in enumerate(acts)],
+                    "action_layout": b.action_layout,
+                    "stats": stats,
+                    "progress": out.progress,
+                },
+                f,
+            )
+    if a.frames and b.has_tokenizer:
+        from PIL import Image
+
+        os.makedirs(a.frames, exist_ok=True)
+        for k, fr in enumerate(b.decode_latents(out.plan)):
+            Image.fromarray(fr).save(os.path.join(a.frames, f"frame_{k:03d}.png"))
+    print(json.dumps(stats), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

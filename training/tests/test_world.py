@@ -1,0 +1,41 @@
+import numpy as np
+
+from cvp_train import world
+
+
+def test_expert_demos_succeed_and_pass_the_hub():
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        for j in range(3):
+            s, g = world.sample_task(rng, i, j)
+            fr, ac, st = world.expert_demo(rng, s, g)
+            assert fr.shape[1:] == (64, 64, 3) and fr.dtype == np.uint8
+            assert len(ac) == len(fr) - 1 and ac.shape[1] == 8
+            ee = np.stack([x.ee for x in st])
+            assert np.min(np.hypot(ee[:, 0], ee[:, 1])) < world.HUB_RADIUS
+            fin, _ = world.execute(s, ac)
+            assert world.success(fin, g)
+
+
+def test_straight_line_collides_for_most_pairs():
+    # the direct start->goal line hits a wall except for the middle row: demos must go via the hub
+    for i in range(3):
+        for j in range(3):
+            s, g = world.START_NOMINAL[i], world.GOAL_NOMINAL[j]
+            acts = [world.pose_action(s + (g - s) * k / 20, 0.0) for k in range(1, 21)]
+            fin, _ = world.execute(s, acts)
+            straight_ok = not fin.collided
+            assert straight_ok == (i == 1 and j == 1), (i, j)
+
+
+def test_simulator_semantics():
+    s = world.initial_state(np.array([-0.38, 0.25]))
+    s1 = world.step(s, world.pose_action(np.array([-0.38, 0.25]), 0.0))
+    assert s1.held and not s1.collided
+    s2 = world.step(s1, world.pose_action(np.array([0.0, 0.25]), 0.0))  # moves at most MAX_STEP
+    assert abs(s2.ee[0] - (-0.38 + world.MAX_STEP)) < 1e-9 and np.allclose(s2.cube, s2.ee)
+    s3 = world.step(s2, world.pose_action(s2.ee + np.array([0.1, 0.0]), 1.0))
+    assert not s3.held and s3.collided  # x = -0.18 +- radius touches the left wall
+    img = world.render(s1)
+    assert img.shape == (64, 64, 3)
+    assert not np.array_equal(world.render(s), img)  # gripper state is visible

@@ -1,1 +1,203 @@
+//! cvp-server: proto -> planner core (cvp-planner) -> engine (one thread owns the models) ->
+//! gRPC service -> binary. `serve` wires them together; the binary and the integration tests
+//! both call it.
 
+pub mod config;
+pub mod engine;
+pub mod error;
+pub mod metrics;
+pub mod service;
+pub mod validation;
+
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use cvp_planner::bundle::{bundle_hash, TokenizerManifest};
+use cvp_planner::observation::ImageLimits;
+use cvp_planner::Bundle;
+use cvp_proto::v1::{self as pb, planner_server::PlannerServer};
+use tokio::net::TcpListener;
+use tokio::sync::Semaphore;
+use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::{Request, Status};
+
+pub use config::{ServerArgs, ServerConfig};
+use service::{PlannerService, Shared};
+use validation::Limits;
+
+const PLANNER_SERVICE: &str = "cvp.planner.v1.Planner";
+
+fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limits, pb::ModelInfo)> {
+    let manifest = Bundle::read_manifest(&config.bundle)?;
+    let hash = bundle_hash(&config.bundle, &manifest)?;
+    let d = &manifest.denoiser;
+    let image_size = match &manifest.tokenizer {
+        TokenizerManifest::Cosmos { input_height, input_width, .. } => Some((*input_height, *input_width)),
+        TokenizerManifest::None => None,
+    };
+    let limits = Limits {
+        max_factors: config.max_factors,
+        train_steps: d.schedule.train_steps as u32,
+        default_steps: d.default_sampling_steps as u32,
+        default_factors: 3.min(config.max_factors),
+        default_guidance_weight: 0.6,
+        default_discount: 0.6,
+        latent_shape: d.latent_shape,
+        image_size,
+        image: ImageLimits { max_pixels: config.max_image_pixels, max_bytes: config.max_image_bytes },
+    };
+    let idm = &manifest.inverse_dynamics;
+    let info = pb::ModelInfo {
+        bundle_name: manifest.name.clone(),
+        bundle_version: manifest.version.clone(),
+        bundle_hash: hash,
+        device: device.to_string(),
+        has_tokenizer: image_size.is_some(),
+        input_height: image_size.map(|s| s.0).unwrap_or(0),
+        input_width: image_size.map(|s| s.1).unwrap_or(0),
+        latent_shape: d.latent_shape.to_vec(),
+        clip_frames: d.clip_frames as u32,
+        train_steps: d.schedule.train_steps as u32,
+        action_dim: idm.action_layout.len() as u32,
+        action_layout: idm.action_layout.clone(),
+        control_rate_hz: idm.control_rate_hz,
+        option_ranges: limits.option_ranges(),
+        max_image_pixels: config.max_image_pixels,
+        max_image_bytes: config.max_image_bytes,
+    };
+    Ok((limits, info))
+}
+
+fn bearer_check(token: Option<String>) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
+    move |req: Request<()>| {
+        let Some(want) = &token else { return Ok(req) };
+        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if constant_time_eq(t.as_bytes(), want.as_bytes()) => Ok(req),
+            _ => {
+                let e = error::ServiceError::Unauthenticated("missing or wrong bearer token".into());
+                service::count_rejected("unknown", &e);
+                Err(e.into())
+            }
+        }
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+fn tls_config(files: &config::TlsFiles) -> anyhow::Result<ServerTlsConfig> {
+    let read = |p: &std::path::Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(&files.cert)?, read(&files.key)?));
+    if let Some(ca) = &files.client_ca {
+        tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
+    }
+    Ok(tls)
+}
+
+/// Runs the server on `listener` until `shutdown` resolves, then drains: health goes
+/// NOT_SERVING, new plans get UNAVAILABLE, in-flight plans run up to the grace period.
+pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+    let device = cvp_planner::parse_device(&config.device)?;
+    let device_name = cvp_planner::device_name(device);
+    metrics::install(config.metrics_listen)?;
+    let (limits, info) = limits_and_info(&config, &device_name)?;
+
+    let (engine, ready, _engine_thread) = engine::start(engine::EngineConfig {
+        bundle: config.bundle.clone(),
+        device,
+        max_batch_factors: config.max_batch_factors,
+        threads: config.threads,
+    });
+    let shared = Arc::new(Shared {
+        engine,
+        limits,
+        info: info.clone(),
+        admission: Arc::new(Semaphore::new(config.max_queue)),
+        max_in_flight: config.max_queue,
+        ready: AtomicBool::new(false),
+        draining: AtomicBool::new(false),
+        in_flight: Arc::new(AtomicUsize::new(0)),
+    });
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+    health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing).await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(cvp_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let planner = PlannerServer::new(PlannerService { shared: shared.clone() })
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+    let planner = tonic::service::interceptor::InterceptedService::new(planner, bearer_check(config.auth_token.clone()));
+
+    let mut builder = Server::builder();
+    if let Some(files) = &config.tls {
+        builder = builder.tls_config(tls_config(files)?)?;
+    }
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let server = builder
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(planner)
+        .serve_with_incoming_shutdown(incoming, async {
+            let _ = stop_rx.await;
+        });
+    tokio::pin!(server);
+    tokio::pin!(shutdown);
+
+    // Phase 1: load + warm-up (health NOT_SERVING).
+    tokio::select! {
+        r = &mut server => return r.context("gRPC server failed during start-up"),
+        r = ready => {
+            r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
+            shared.ready.store(true, Ordering::SeqCst);
+            health.set_service_status("", tonic_health::ServingStatus::Serving).await;
+            health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::Serving).await;
+            ::metrics::gauge!(metrics::BUNDLE_INFO, "name" => info.bundle_name.clone(), "hash" => info.bundle_hash.clone(), "device" => device_name.clone()).set(1.0);
+            tracing::info!(bundle = %config.bundle.display(), hash = %info.bundle_hash, device = %device_name, "ready");
+        }
+        _ = &mut shutdown => {
+            tracing::info!("shutdown requested during start-up");
+            let _ = stop_tx.send(());
+            return Ok(());
+        }
+    }
+    // Phase 2: serving.
+    tokio::select! {
+        r = &mut server => return r.context("gRPC server failed"),
+        _ = &mut shutdown => {}
+    }
+    // Phase 3: drain.
+    shared.draining.store(true, Ordering::SeqCst);
+    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+    health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing).await;
+    let in_flight = shared.in_flight.load(Ordering::SeqCst);
+    tracing::info!(in_flight, grace_s = config.drain_grace.as_secs_f64(), "draining");
+    let drained = tokio::time::timeout(config.drain_grace, async {
+        while shared.in_flight.load(Ordering::SeqCst) > 0 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    if drained.is_err() {
+        tracing::warn!(left = shared.in_flight.load(Ordering::SeqCst), "grace period over; exiting with plans in flight");
+    }
+    let _ = stop_tx.send(());
+    let _ = tokio::time::timeout(Duration::from_secs(2), &mut server).await;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Logging: plain or JSON lines, filtered by RUST_LOG (default info).
+pub fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if json { builder.json().try_init() } else { builder.try_init() };
+}

@@ -1,0 +1,347 @@
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use cvp_client::{actions_csv, contact_sheet, image_observation, proto as pb, Client, ClientOptions, PlanUpdate, TlsOptions};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Parser)]
+#[command(name = "cvp-client", version, about = "Client for the cvp planning service")]
+struct Cli {
+    #[command(flatten)]
+    conn: Conn,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args)]
+struct Conn {
+    /// Server URL; repeat for several replicas (balanced, UNAVAILABLE retried on the next).
+    #[arg(long = "server", global = true, default_value = "http://127.0.0.1:50051", env = "CVP_SERVER")]
+    servers: Vec<String>,
+    /// Bearer token sent as `authorization: Bearer …`.
+    #[arg(long, global = true, env = "CVP_AUTH_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// CA certificate (PEM) to verify an https:// server.
+    #[arg(long, global = true)]
+    tls_ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS.
+    #[arg(long, global = true, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// Client key (PEM) for mutual TLS.
+    #[arg(long, global = true)]
+    tls_key: Option<PathBuf>,
+    /// Server name to verify in its certificate (default: the URL's host).
+    #[arg(long, global = true)]
+    tls_domain: Option<String>,
+    /// Per-plan deadline in seconds, retries included.
+    #[arg(long, global = true, default_value_t = 600.0)]
+    deadline_s: f64,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Compositional,
+    Diffcollage,
+    Unguided,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum PassingArg {
+    SyncAsync,
+    Sync,
+    Async,
+}
+
+#[derive(Args, Clone)]
+struct PlanOpts {
+    #[arg(long, value_enum, default_value = "compositional")]
+    method: MethodArg,
+    #[arg(long, value_enum, default_value = "sync-async")]
+    message_passing: PassingArg,
+    /// Number of chained clips n (server default when unset).
+    #[arg(long)]
+    factors: Option<u32>,
+    /// DDIM sampling steps (bundle default when unset).
+    #[arg(long)]
+    steps: Option<u32>,
+    /// Guidance weight g_r in [0, 1].
+    #[arg(long)]
+    guidance_weight: Option<f32>,
+    /// Discount gamma in (0, 1].
+    #[arg(long)]
+    discount: Option<f32>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Ask for a preview of the merged Tweedie estimate every K steps.
+    #[arg(long, default_value_t = 0)]
+    preview_every: u32,
+}
+
+impl PlanOpts {
+    fn to_proto(&self, return_frames: bool) -> pb::PlanOptions {
+        pb::PlanOptions {
+            method: match self.method {
+                MethodArg::Compositional => pb::Method::Compositional,
+                MethodArg::Diffcollage => pb::Method::Diffcollage,
+                MethodArg::Unguided => pb::Method::Unguided,
+            } as i32,
+            message_passing: match self.message_passing {
+                PassingArg::SyncAsync => pb::MessagePassing::SyncAsync,
+                PassingArg::Sync => pb::MessagePassing::Sync,
+                PassingArg::Async => pb::MessagePassing::Async,
+            } as i32,
+            factors: self.factors,
+            sampling_steps: self.steps,
+            guidance_weight: self.guidance_weight,
+            discount: self.discount,
+            seed: self.seed,
+            preview_every: self.preview_every,
+            return_frames,
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Plan from a start and a goal image; writes actions (JSON, optional CSV) and frames.
+    Plan {
+        #[arg(long)]
+        start: PathBuf,
+        #[arg(long)]
+        goal: PathBuf,
+        #[command(flatten)]
+        opts: PlanOpts,
+        /// Output JSON with actions, stats and the request's resolved options.
+        #[arg(long, default_value = "plan.json")]
+        out: PathBuf,
+        /// Also write the actions as CSV here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+        /// Directory for decoded frames (frame_000.png …) and contact_sheet.png; none: no frames.
+        #[arg(long)]
+        frames_dir: Option<PathBuf>,
+        /// Frames per contact-sheet row.
+        #[arg(long, default_value_t = 8)]
+        sheet_columns: u32,
+    },
+    /// Show the loaded bundle, shapes, limits and option defaults.
+    Info,
+    /// gRPC health of every --server; exit 0 only when all are SERVING.
+    Health,
+    /// Load test: concurrent plans from one start/goal, latency percentiles and throughput.
+    Bench {
+        #[arg(long)]
+        start: PathBuf,
+        #[arg(long)]
+        goal: PathBuf,
+        #[command(flatten)]
+        opts: PlanOpts,
+        #[arg(long, default_value_t = 4)]
+        concurrency: usize,
+        #[arg(long, default_value_t = 16)]
+        requests: usize,
+        /// Cycle the methods compositional, diffcollage, unguided across requests.
+        #[arg(long)]
+        mix_methods: bool,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+fn client(conn: &Conn) -> anyhow::Result<Client> {
+    let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let tls = if conn.tls_ca.is_some() || conn.tls_cert.is_some() || conn.servers.iter().any(|s| s.starts_with("https")) {
+        Some(TlsOptions {
+            ca_pem: conn.tls_ca.as_ref().map(read).transpose()?,
+            identity_pem: match (&conn.tls_cert, &conn.tls_key) {
+                (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+                _ => None,
+            },
+            domain: conn.tls_domain.clone(),
+        })
+    } else {
+        None
+    };
+    Client::new(
+        &conn.servers,
+        ClientOptions { tls, bearer_token: conn.token.clone(), deadline: Duration::from_secs_f64(conn.deadline_s), ..Default::default() },
+    )
+}
+
+fn plan_request(start: &PathBuf, goal: &PathBuf, opts: pb::PlanOptions) -> anyhow::Result<pb::PlanRequest> {
+    let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    Ok(pb::PlanRequest {
+        start: Some(image_observation(read(start)?)),
+        goal: Some(image_observation(read(goal)?)),
+        options: Some(opts),
+        request_id: String::new(),
+    })
+}
+
+fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serde_json::Value {
+    let stats = result.stats.clone().unwrap_or_default();
+    serde_json::json!({
+        "request_id": result.request_id,
+        "bundle_hash": result.bundle_hash,
+        "action_layout": result.action_layout,
+        "actions": result.actions.iter().map(|a| serde_json::json!({"time_s": a.time_s, "values": a.values})).collect::<Vec<_>>(),
+        "merged_frames": result.latent_plan.as_ref().map(|t| t.shape.first().copied().unwrap_or(0)).unwrap_or(0),
+        "options": accepted.and_then(|a| a.options.as_ref()).map(|o| serde_json::json!({
+            "method": pb::Method::try_from(o.method).map(|m| m.as_str_name()).unwrap_or("?"),
+            "message_passing": pb::MessagePassing::try_from(o.message_passing).map(|m| m.as_str_name()).unwrap_or("?"),
+            "factors": o.factors, "sampling_steps": o.sampling_steps,
+            "guidance_weight": o.guidance_weight, "discount": o.discount, "seed": o.seed,
+        })),
+        "stats": {
+            "queue_seconds": stats.queue_seconds, "encode_seconds": stats.encode_seconds,
+            "sampling_seconds": stats.sampling_seconds, "decode_seconds": stats.decode_seconds,
+            "inverse_dynamics_seconds": stats.inverse_dynamics_seconds, "total_seconds": stats.total_seconds,
+            "boundary_residual": stats.boundary_residual, "start_residual": stats.start_residual,
+            "goal_residual": stats.goal_residual, "seed": stats.seed,
+        },
+    })
+}
+
+async fn run_plan(
+    client: &Client, start: PathBuf, goal: PathBuf, opts: PlanOpts, out: PathBuf, csv: Option<PathBuf>,
+    frames_dir: Option<PathBuf>, sheet_columns: u32,
+) -> anyhow::Result<()> {
+    let request = plan_request(&start, &goal, opts.to_proto(frames_dir.is_some()))?;
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}")?);
+    let mut accepted = None;
+    let result = client
+        .plan(request, |u| match u {
+            PlanUpdate::Accepted(a) => {
+                bar.set_length(a.options.as_ref().map(|o| o.sampling_steps as u64).unwrap_or(0));
+                bar.set_message(format!("request {}", a.request_id));
+                accepted = Some(a.clone());
+            }
+            PlanUpdate::Progress(p) => {
+                bar.set_position(p.step as u64);
+                bar.set_message(format!("t={} residual={:.4} loss={:.3}", p.timestep, p.boundary_residual, p.loss));
+            }
+            PlanUpdate::Preview(p) => bar.println(format!("preview at step {}", p.step)),
+            PlanUpdate::Retrying { endpoint, status } => {
+                bar.println(format!("{endpoint}: {} — retrying on another replica", status.message()))
+            }
+        })
+        .await;
+    bar.finish_and_clear();
+    let result = result.map_err(|s| anyhow::anyhow!("plan failed: {:?}: {}", s.code(), s.message()))?;
+    std::fs::write(&out, serde_json::to_vec_pretty(&result_json(&result, accepted.as_ref()))?)?;
+    if let Some(csv) = csv {
+        std::fs::write(&csv, actions_csv(&result))?;
+    }
+    if let Some(dir) = frames_dir {
+        std::fs::create_dir_all(&dir)?;
+        for (i, png) in result.frames_png.iter().enumerate() {
+            std::fs::write(dir.join(format!("frame_{i:03}.png")), png)?;
+        }
+        if !result.frames_png.is_empty() {
+            contact_sheet(&result.frames_png, sheet_columns)?.save(dir.join("contact_sheet.png"))?;
+        }
+    }
+    let s = result.stats.unwrap_or_default();
+    println!(
+        "plan {}: {} actions, {} frames, boundary residual {:.4}, {:.2}s total ({:.2}s sampling) -> {}",
+        result.request_id, result.actions.len(), result.frames_png.len(), s.boundary_residual, s.total_seconds, s.sampling_seconds, out.display()
+    );
+    Ok(())
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let idx = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
+    sorted[idx.min(sorted.len() - 1)]
+}
+
+async fn run_bench(
+    client: Client, start: PathBuf, goal: PathBuf, opts: PlanOpts, concurrency: usize, requests: usize, mix: bool,
+    json: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    let base = plan_request(&start, &goal, opts.to_proto(false))?;
+    let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..concurrency.max(1) {
+        let (client, base, next) = (client.clone(), base.clone(), next.clone());
+        tasks.push(tokio::spawn(async move {
+            let mut out = Vec::new();
+            loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                if i >= requests {
+                    break;
+                }
+                let mut req = base.clone();
+                if mix {
+                    let methods = [pb::Method::Compositional, pb::Method::Diffcollage, pb::Method::Unguided];
+                    req.options.as_mut().unwrap().method = methods[i % 3] as i32;
+                }
+                let started = Instant::now();
+                let r = client.plan(req, |_| {}).await;
+                out.push((started.elapsed().as_secs_f64(), r.err().map(|s| format!("{:?}", s.code()))));
+            }
+            out
+        }));
+    }
+    let mut latencies = Vec::new();
+    let mut errors: std::collections::BTreeMap<String, usize> = Default::default();
+    for t in tasks {
+        for (lat, err) in t.await? {
+            match err {
+                None => latencies.push(lat),
+                Some(code) => *errors.entry(code).or_default() += 1,
+            }
+        }
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    latencies.sort_by(|a, b| a.total_cmp(b));
+    let report = serde_json::json!({
+        "concurrency": concurrency, "requests": requests, "ok": latencies.len(), "errors": errors,
+        "wall_seconds": wall, "throughput_plans_per_s": latencies.len() as f64 / wall,
+        "latency_seconds": {"p50": percentile(&latencies, 50.0), "p90": percentile(&latencies, 90.0),
+                            "p99": percentile(&latencies, 99.0), "mean": latencies.iter().sum::<f64>() / latencies.len().max(1) as f64},
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    if let Some(p) = json {
+        std::fs::write(p, serde_json::to_vec_pretty(&report)?)?;
+    }
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let client = client(&cli.conn)?;
+    match cli.command {
+        Command::Plan { start, goal, opts, out, csv, frames_dir, sheet_columns } => {
+            run_plan(&client, start, goal, opts, out, csv, frames_dir, sheet_columns).await
+        }
+        Command::Info => {
+            let info = client.model_info().await.map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?;
+            println!("{info:#?}");
+            Ok(())
+        }
+        Command::Health => {
+            let mut all = true;
+            for (url, r) in client.health().await {
+                match r {
+                    Ok(true) => println!("{url}: SERVING"),
+                    Ok(false) => { all = false; println!("{url}: NOT_SERVING") }
+                    Err(s) => { all = false; println!("{url}: {:?} {}", s.code(), s.message()) }
+                }
+            }
+            if all { Ok(()) } else { std::process::exit(1) }
+        }
+        Command::Bench { start, goal, opts, concurrency, requests, mix_methods, json } => {
+            run_bench(client, start, goal, opts, concurrency, requests, mix_methods, json).await
+        }
+    }
+}

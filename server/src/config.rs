@@ -1,0 +1,182 @@
+//! Configuration: flags, then `CVP_*` environment variables, then the TOML file (`--config`),
+//! then defaults. Every option is documented in `--help`.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use clap::Parser;
+use serde::Deserialize;
+
+#[derive(Debug, Clone, Default, Parser, Deserialize)]
+#[command(name = "cvp-server", version, about = "Compositional visual planning gRPC server")]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerArgs {
+    /// TOML file with any of the options below (snake_case keys); flags and env override it.
+    #[arg(long, env = "CVP_CONFIG")]
+    #[serde(skip)]
+    pub config: Option<PathBuf>,
+    /// Model bundle directory [default: bundles/demo, looked up from the working directory and
+    /// next to the executable].
+    #[arg(long, env = "CVP_BUNDLE")]
+    pub bundle: Option<PathBuf>,
+    /// Device for every model: cpu, cuda or cuda:N [default: cpu].
+    #[arg(long, env = "CVP_DEVICE")]
+    pub device: Option<String>,
+    /// gRPC listen address [default: 0.0.0.0:50051].
+    #[arg(long, env = "CVP_LISTEN")]
+    pub listen: Option<SocketAddr>,
+    /// Prometheus /metrics listen address [default: 0.0.0.0:9400]; "off" disables it.
+    #[arg(long, env = "CVP_METRICS_LISTEN")]
+    pub metrics_listen: Option<String>,
+    /// Plan requests queued or running at once; past it RESOURCE_EXHAUSTED [default: 64].
+    #[arg(long, env = "CVP_MAX_QUEUE")]
+    pub max_queue: Option<usize>,
+    /// Most factors stepped together in one batched model call [default: 32].
+    #[arg(long, env = "CVP_MAX_BATCH_FACTORS")]
+    pub max_batch_factors: Option<usize>,
+    /// Most factors one request may ask for [default: 16].
+    #[arg(long, env = "CVP_MAX_FACTORS")]
+    pub max_factors: Option<u32>,
+    /// Largest accepted image, in pixels (decompression-bomb guard) [default: 16777216].
+    #[arg(long, env = "CVP_MAX_IMAGE_PIXELS")]
+    pub max_image_pixels: Option<u64>,
+    /// Largest accepted encoded image, in bytes [default: 16777216].
+    #[arg(long, env = "CVP_MAX_IMAGE_BYTES")]
+    pub max_image_bytes: Option<u64>,
+    /// Largest gRPC message, in bytes, both directions [default: 67108864].
+    #[arg(long, env = "CVP_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: Option<usize>,
+    /// On SIGTERM/SIGINT, how long in-flight plans may run before exit [default: 30].
+    #[arg(long, env = "CVP_DRAIN_GRACE_SECONDS")]
+    pub drain_grace_seconds: Option<f64>,
+    /// libtorch intra-op threads [default: libtorch's choice].
+    #[arg(long, env = "CVP_THREADS")]
+    pub threads: Option<i32>,
+    /// Log format: plain or json [default: plain].
+    #[arg(long, env = "CVP_LOG_FORMAT")]
+    pub log_format: Option<String>,
+    /// PEM certificate chain: enables TLS on the gRPC port.
+    #[arg(long, env = "CVP_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for --tls-cert.
+    #[arg(long, env = "CVP_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA bundle: require client certificates signed by it (mutual TLS).
+    #[arg(long, env = "CVP_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Require `authorization: Bearer <token>` on Planner calls (health and reflection stay open).
+    #[arg(long, env = "CVP_AUTH_TOKEN", hide_env_values = true)]
+    pub auth_token: Option<String>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub bundle: PathBuf,
+    pub device: String,
+    pub listen: SocketAddr,
+    pub metrics_listen: Option<SocketAddr>,
+    pub max_queue: usize,
+    pub max_batch_factors: usize,
+    pub max_factors: u32,
+    pub max_image_pixels: u64,
+    pub max_image_bytes: u64,
+    pub max_message_bytes: usize,
+    pub drain_grace: std::time::Duration,
+    pub threads: Option<i32>,
+    pub json_logs: bool,
+    pub tls: Option<TlsFiles>,
+    pub auth_token: Option<String>,
+}
+
+#[derive(Debug, Clone)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub client_ca: Option<PathBuf>,
+}
+
+/// The demo bundle shipped with the project, found from the working directory or the binary.
+pub fn default_bundle() -> PathBuf {
+    let rel = Path::new("bundles/demo");
+    let mut candidates = vec![rel.to_path_buf()];
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(dir) = exe.parent() {
+            candidates.push(dir.join("../../bundles/demo")); // target/{debug,release}/
+            candidates.push(dir.join("../share/cvp/bundles/demo")); // installed layout
+        }
+    }
+    candidates.iter().find(|p| p.join("bundle.toml").is_file()).cloned().unwrap_or_else(|| rel.to_path_buf())
+}
+
+impl ServerArgs {
+    /// Flags/env first, then the TOML file, then defaults.
+    pub fn resolve(self) -> anyhow::Result<ServerConfig> {
+        let file: ServerArgs = match &self.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+                toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
+            }
+            None => ServerArgs::default(),
+        };
+        macro_rules! pick {
+            ($f:ident) => {
+                self.$f.or(file.$f)
+            };
+        }
+        let metrics_listen = match pick!(metrics_listen).as_deref() {
+            Some("off") => None,
+            Some(a) => Some(a.parse().map_err(|e| anyhow::anyhow!("--metrics-listen '{a}': {e}"))?),
+            None => Some("0.0.0.0:9400".parse().unwrap()),
+        };
+        let tls = match (pick!(tls_cert), pick!(tls_key)) {
+            (Some(cert), Some(key)) => Some(TlsFiles { cert, key, client_ca: pick!(tls_client_ca) }),
+            (None, None) if pick!(tls_client_ca).is_none() => None,
+            _ => anyhow::bail!("TLS needs both --tls-cert and --tls-key (and they are required for --tls-client-ca)"),
+        };
+        let log_format = pick!(log_format).unwrap_or_else(|| "plain".into());
+        anyhow::ensure!(matches!(log_format.as_str(), "plain" | "json"), "--log-format must be plain or json, got '{log_format}'");
+        let drain = pick!(drain_grace_seconds).unwrap_or(30.0);
+        anyhow::ensure!(drain >= 0.0 && drain.is_finite(), "--drain-grace-seconds must be >= 0");
+        let max_queue = pick!(max_queue).unwrap_or(64);
+        let max_batch_factors = pick!(max_batch_factors).unwrap_or(32);
+        anyhow::ensure!(max_queue >= 1 && max_batch_factors >= 1, "--max-queue and --max-batch-factors must be >= 1");
+        Ok(ServerConfig {
+            bundle: pick!(bundle).unwrap_or_else(default_bundle),
+            device: pick!(device).unwrap_or_else(|| "cpu".into()),
+            listen: pick!(listen).unwrap_or_else(|| "0.0.0.0:50051".parse().unwrap()),
+            metrics_listen,
+            max_queue,
+            max_batch_factors,
+            max_factors: pick!(max_factors).unwrap_or(16),
+            max_image_pixels: pick!(max_image_pixels).unwrap_or(4096 * 4096),
+            max_image_bytes: pick!(max_image_bytes).unwrap_or(16 << 20),
+            max_message_bytes: pick!(max_message_bytes).unwrap_or(64 << 20),
+            drain_grace: std::time::Duration::from_secs_f64(drain),
+            threads: pick!(threads),
+            json_logs: log_format == "json",
+            tls,
+            auth_token: pick!(auth_token),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_override_file_which_overrides_defaults() {
+        let dir = std::env::temp_dir().join(format!("cvp-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("server.toml");
+        std::fs::write(&path, "max_queue = 5\nmax_factors = 4\ndevice = \"cpu\"\n").unwrap();
+        let args = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap(), "--max-factors", "8"]);
+        let c = args.resolve().unwrap();
+        assert_eq!(c.max_queue, 5);
+        assert_eq!(c.max_factors, 8);
+        assert_eq!(c.max_batch_factors, 32);
+        std::fs::write(&path, "no_such_key = 1\n").unwrap();
+        let err = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap()]).resolve().unwrap_err();
+        assert!(err.to_string().contains("no_such_key"), "{err}");
+    }
+}

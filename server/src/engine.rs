@@ -1,0 +1,420 @@
+//! The engine: one OS thread owns the models (tch types never leave it) and runs an
+//! iteration-level batching loop; requests join and leave between diffusion steps. The async
+//! side talks to it through channels (`EngineHandle`).
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cvp_planner::observation::Observation;
+use cvp_planner::{Bundle, Device, FinishedPlan, Method, PlanSpec, PlanState, Sampler, StepReport};
+use cvp_proto::v1 as pb;
+use tokio::sync::{mpsc, oneshot};
+
+use crate::error::ServiceError;
+use crate::metrics as m;
+use crate::validation::ValidPlanRequest;
+
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub bundle: PathBuf,
+    pub device: Device,
+    /// Most factors stepped together; a request larger than this still runs, alone.
+    pub max_batch_factors: usize,
+    /// Intra-op threads for libtorch (None: libtorch's default).
+    pub threads: Option<i32>,
+}
+
+/// What the engine sends back for one request: progress..., then exactly one `Done` or `Failed`.
+#[derive(Debug)]
+pub enum EngineEvent {
+    Started,
+    Progress(pb::Progress),
+    Preview(pb::Preview),
+    Done(Box<pb::PlanResult>),
+    Failed(ServiceError),
+}
+
+pub struct Job {
+    pub request: ValidPlanRequest,
+    pub accepted_at: Instant,
+    pub deadline: Option<Instant>,
+    pub events: mpsc::UnboundedSender<EngineEvent>,
+    pub span: tracing::Span,
+}
+
+impl Job {
+    fn fail(&self, e: ServiceError) {
+        let _ = self.events.send(EngineEvent::Failed(e));
+    }
+    fn expired(&self, now: Instant) -> Option<ServiceError> {
+        let d = self.deadline?;
+        (now >= d).then(|| ServiceError::DeadlineExceeded {
+            elapsed_ms: now.duration_since(self.accepted_at).as_millis(),
+            deadline_ms: d.duration_since(self.accepted_at).as_millis(),
+        })
+    }
+}
+
+/// Async-side handle; cheap to clone.
+#[derive(Clone)]
+pub struct EngineHandle {
+    tx: mpsc::UnboundedSender<Job>,
+    queued: Arc<AtomicUsize>,
+}
+
+impl EngineHandle {
+    pub fn submit(&self, job: Job) -> Result<(), ServiceError> {
+        self.queued.fetch_add(1, Ordering::SeqCst);
+        metrics::gauge!(m::QUEUE_DEPTH).set(self.queued.load(Ordering::SeqCst) as f64);
+        self.tx.send(job).map_err(|_| {
+            self.queued.fetch_sub(1, Ordering::SeqCst);
+            ServiceError::Unavailable
+        })
+    }
+}
+
+/// Starts the engine thread: it loads the bundle, warms every module up at the batch sizes it
+/// will use, then reports ready (or the load error) through the returned receiver.
+pub fn start(config: EngineConfig) -> (EngineHandle, oneshot::Receiver<anyhow::Result<()>>, std::thread::JoinHandle<()>) {
+    let (tx, rx) = mpsc::unbounded_channel();
+    let (ready_tx, ready_rx) = oneshot::channel();
+    let queued = Arc::new(AtomicUsize::new(0));
+    let q = queued.clone();
+    let thread = std::thread::Builder::new()
+        .name("cvp-engine".into())
+        .spawn(move || {
+            if let Some(n) = config.threads {
+                tch::set_num_threads(n);
+            }
+            let loaded = Bundle::load(&config.bundle, config.device).map(Sampler::new).and_then(|s| {
+                warm_up(&s, config.max_batch_factors)?;
+                Ok(s)
+            });
+            match loaded {
+                Ok(sampler) => {
+                    let _ = ready_tx.send(Ok(()));
+                    Engine { sampler, rx, queued: q, config, pending: VecDeque::new(), active: Vec::new() }.run();
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(anyhow::anyhow!("{e}")));
+                }
+            }
+        })
+        .expect("spawn engine thread");
+    (EngineHandle { tx, queued }, ready_rx, thread)
+}
+
+/// One forward/backward of every module at batch sizes 1 and `max_batch_factors`, so the first
+/// real request is not slow (allocator and kernel caches warm).
+fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<()> {
+    let numel: i64 = sampler.bundle.latent_shape().iter().product();
+    let zero = Observation::Latent(vec![0.0; numel as usize]);
+    let mut obs = vec![&zero, &zero];
+    let image;
+    if let Some(tok) = &sampler.bundle.tokenizer {
+        let (h, w) = (tok.input_height, tok.input_width);
+        image = Observation::Pixels { height: h, width: w, chw: vec![0.0; (3 * h * w) as usize] };
+        obs.push(&image);
+    }
+    let latents = sampler.encode(&obs)?;
+    let spec = |method, factors| PlanSpec { method, factors, sampling_steps: 2, guidance_weight: 0.6, discount: 0.6, seed: 0 };
+    let guided = Method::Compositional(cvp_planner::MessagePassing::SyncAsync);
+    for factors in [1, max_batch_factors.max(1)] {
+        let mut a = sampler.start(spec(guided, factors), latents[0].shallow_clone(), latents[1].shallow_clone());
+        let mut b = sampler.start(spec(Method::Unguided, factors), latents[0].shallow_clone(), latents[1].shallow_clone());
+        sampler.step(&mut [&mut a])?;
+        sampler.step(&mut [&mut b])?;
+        sampler.finish(&[&a], &[sampler.bundle.tokenizer.is_some()])?;
+    }
+    Ok(())
+}
+
+struct Active {
+    job: Job,
+    state: PlanState,
+    admitted_at: Instant,
+    encode_seconds: f64,
+    sent_progress: bool,
+}
+
+struct Engine {
+    sampler: Sampler,
+    rx: mpsc::UnboundedReceiver<Job>,
+    queued: Arc<AtomicUsize>,
+    config: EngineConfig,
+    pending: VecDeque<Job>,
+    active: Vec<Active>,
+}
+
+impl Engine {
+    fn run(mut self) {
+        loop {
+            if self.active.is_empty() && self.pending.is_empty() {
+                match self.rx.blocking_recv() {
+                    Some(job) => self.pending.push_back(job),
+                    None => return, // every handle dropped: shut down
+                }
+            }
+            while let Ok(job) = self.rx.try_recv() {
+                self.pending.push_back(job);
+            }
+            self.drop_gone(Instant::now());
+            self.admit();
+            if !self.active.is_empty() {
+                self.step();
+            }
+            metrics::gauge!(m::ACTIVE_REQUESTS).set(self.active.len() as f64);
+        }
+    }
+
+    fn dequeued(&self, n: usize) {
+        let left = self.queued.fetch_sub(n, Ordering::SeqCst) - n;
+        metrics::gauge!(m::QUEUE_DEPTH).set(left as f64);
+    }
+
+    /// Skips requests whose client went away (receiver closed) and fails expired ones.
+    fn drop_gone(&mut self, now: Instant) {
+        let before = self.pending.len();
+        self.pending.retain(|job| {
+            if job.events.is_closed() {
+                return false;
+            }
+            if let Some(e) = job.expired(now) {
+                job.fail(e);
+                return false;
+            }
+            true
+        });
+        self.dequeued(before - self.pending.len());
+        self.active.retain(|a| {
+            if a.job.events.is_closed() {
+                tracing::debug!(parent: &a.job.span, "client gone; leaving the batch");
+                return false;
+            }
+            if let Some(e) = a.job.expired(now) {
+                a.job.fail(e);
+                return false;
+            }
+            true
+        });
+    }
+
+    /// Moves queued requests into the batch while the factor budget allows (FIFO), encoding
+    /// their start/goal observations in one tokenizer call.
+    fn admit(&mut self) {
+        let mut budget = self.config.max_batch_factors.saturating_sub(self.active.iter().map(|a| a.state.factors()).sum());
+        let mut jobs = Vec::new();
+        while let Some(job) = self.pending.front() {
+            let f = job.request.spec.factors;
+            if f <= budget || (self.active.is_empty() && jobs.is_empty()) {
+                budget = budget.saturating_sub(f);
+                jobs.push(self.pending.pop_front().unwrap());
+            } else {
+                break;
+            }
+        }
+        if jobs.is_empty() {
+            return;
+        }
+        self.dequeued(jobs.len());
+        let now = Instant::now();
+        let obs: Vec<&Observation> = jobs.iter().flat_map(|j| [&j.request.start, &j.request.goal]).collect();
+        let t0 = Instant::now();
+        let latents = self.sampler.encode(&obs);
+        let encode_seconds = t0.elapsed().as_secs_f64() / jobs.len() as f64;
+        match latents {
+            Err(e) => {
+                let e = ServiceError::from(e);
+                for job in &jobs {
+                    job.fail(ServiceError::Internal(e.to_string()));
+                }
+            }
+            Ok(latents) => {
+                let mut latents = latents.into_iter();
+                for job in jobs {
+                    let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
+                    metrics::histogram!(m::QUEUE_DURATION).record(now.duration_since(job.accepted_at).as_secs_f64());
+                    let _ = job.events.send(EngineEvent::Started);
+                    let state = self.sampler.start(job.request.spec.clone(), s, g);
+                    self.active.push(Active { job, state, admitted_at: now, encode_seconds, sent_progress: false });
+                }
+            }
+        }
+    }
+
+    fn step(&mut self) {
+        let step_span = tracing::debug_span!("batch_step", requests = self.active.len());
+        for a in &self.active {
+            step_span.follows_from(a.job.span.id());
+        }
+        let _enter = step_span.enter();
+        let t0 = Instant::now();
+        let mut states: Vec<&mut PlanState> = self.active.iter_mut().map(|a| &mut a.state).collect();
+        let result = self.sampler.step(&mut states);
+        let (reports, timings) = match result {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(error = %e, "batched step failed; failing every request in the batch");
+                for a in self.active.drain(..) {
+                    a.job.fail(ServiceError::Internal(format!("batched model call failed: {e}")));
+                }
+                return;
+            }
+        };
+        metrics::histogram!(m::STEP_DURATION).record(t0.elapsed().as_secs_f64());
+        metrics::histogram!(m::FORWARD, "model" => "ema").record(timings.ema_forward.as_secs_f64());
+        if !timings.online_forward.is_zero() {
+            metrics::histogram!(m::FORWARD, "model" => "online").record(timings.online_forward.as_secs_f64());
+        }
+        if !timings.backward.is_zero() {
+            metrics::histogram!(m::BACKWARD).record(timings.backward.as_secs_f64());
+        }
+        metrics::histogram!(m::BATCH_FACTORS).record(timings.factors as f64);
+        metrics::histogram!(m::BATCH_REQUESTS).record(timings.requests as f64);
+
+        let mut keep = Vec::with_capacity(self.active.len());
+        let mut finished = Vec::new();
+        for (mut a, report) in self.active.drain(..).zip(reports) {
+            match report {
+                Err(e) => {
+                    tracing::warn!(parent: &a.job.span, error = %e, "request failed");
+                    a.job.fail(e.into());
+                }
+                Ok(r) => {
+                    if !a.sent_progress {
+                        a.sent_progress = true;
+                        metrics::histogram!(m::FIRST_PROGRESS).record(a.job.accepted_at.elapsed().as_secs_f64());
+                    }
+                    let k = a.job.request.preview_every;
+                    if k > 0 && r.step % k == 0 && r.step < r.total_steps {
+                        if let Some(p) = preview(&self.sampler, &a.state, &r) {
+                            let _ = a.job.events.send(EngineEvent::Preview(p));
+                        }
+                    }
+                    let _ = a.job.events.send(EngineEvent::Progress(progress(&r)));
+                    if a.state.is_done() {
+                        finished.push(a);
+                    } else {
+                        keep.push(a);
+                    }
+                }
+            }
+        }
+        self.active = keep;
+        if !finished.is_empty() {
+            self.finish(finished);
+        }
+    }
+
+    fn finish(&mut self, finished: Vec<Active>) {
+        let states: Vec<&PlanState> = finished.iter().map(|a| &a.state).collect();
+        let decode: Vec<bool> = finished.iter().map(|a| a.job.request.return_frames).collect();
+        match self.sampler.finish(&states, &decode) {
+            Err(e) => {
+                for a in &finished {
+                    a.job.fail(ServiceError::Internal(format!("finishing the plan failed: {e}")));
+                }
+            }
+            Ok(plans) => {
+                for (a, plan) in finished.into_iter().zip(plans) {
+                    let result = plan_result(&self.sampler, &a, plan);
+                    metrics::histogram!(m::FINAL_BOUNDARY_RESIDUAL, "method" => a.state.spec.method.label())
+                        .record(result.stats.as_ref().map(|s| s.boundary_residual as f64).unwrap_or(0.0));
+                    let _ = a.job.events.send(EngineEvent::Done(Box::new(result)));
+                }
+            }
+        }
+    }
+}
+
+fn progress(r: &StepReport) -> pb::Progress {
+    pb::Progress {
+        step: r.step as u32,
+        total_steps: r.total_steps as u32,
+        timestep: r.timestep as i32,
+        boundary_residual: r.boundary_residual as f32,
+        loss: r.loss as f32,
+    }
+}
+
+pub fn to_proto_tensor(t: &tch::Tensor) -> pb::Tensor {
+    let t = t.to_device(Device::Cpu).to_kind(tch::Kind::Float).contiguous();
+    let mut data = vec![0f32; t.numel()];
+    t.copy_data(&mut data, t.numel());
+    pb::Tensor { shape: t.size(), data }
+}
+
+fn preview(sampler: &Sampler, state: &PlanState, r: &StepReport) -> Option<pb::Preview> {
+    let tweedie = state.merged_tweedie()?;
+    let frames_png = sampler.decode_frames(tweedie).unwrap_or_default();
+    Some(pb::Preview { step: r.step as u32, latent_plan: Some(to_proto_tensor(tweedie)), frames_png })
+}
+
+fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanResult {
+    let spec = &a.state.spec;
+    let rate = sampler.bundle.inverse_dynamics.control_rate_hz;
+    let sampling_seconds = a.admitted_at.elapsed().as_secs_f64() - plan.decode_seconds - plan.inverse_dynamics_seconds;
+    let (method, message_passing) = crate::service::method_to_proto(spec.method);
+    pb::PlanResult {
+        request_id: a.job.request.request_id.clone(),
+        actions: plan
+            .actions
+            .into_iter()
+            .enumerate()
+            .map(|(k, values)| pb::Action { time_s: k as f64 / rate, values })
+            .collect(),
+        action_layout: sampler.bundle.inverse_dynamics.action_layout.clone(),
+        frames_png: plan.frames_png,
+        latent_plan: Some(to_proto_tensor(&plan.latent_plan)),
+        stats: Some(pb::PlanStats {
+            queue_seconds: a.admitted_at.duration_since(a.job.accepted_at).as_secs_f64(),
+            encode_seconds: a.encode_seconds,
+            sampling_seconds,
+            decode_seconds: plan.decode_seconds,
+            inverse_dynamics_seconds: plan.inverse_dynamics_seconds,
+            total_seconds: a.job.accepted_at.elapsed().as_secs_f64(),
+            boundary_residual: plan.boundary_residual as f32,
+            start_residual: plan.start_residual as f32,
+            goal_residual: plan.goal_residual as f32,
+            seed: spec.seed,
+            method: method as i32,
+            message_passing: message_passing as i32,
+            sampling_steps: spec.sampling_steps as u32,
+            factors: spec.factors as u32,
+        }),
+        bundle_hash: sampler.bundle.hash.clone(),
+    }
+}
+
+/// Deadline from the `grpc-timeout` header (`<digits><unit>`, unit one of H M S m u n).
+pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
+    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n * 3600),
+        "M" => Duration::from_secs(n * 60),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_header_parses() {
+        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_grpc_timeout("5S"), Some(Duration::from_secs(5)));
+        assert_eq!(parse_grpc_timeout("2H"), Some(Duration::from_secs(7200)));
+        assert_eq!(parse_grpc_timeout("x"), None);
+        assert_eq!(parse_grpc_timeout(""), None);
+        assert_eq!(parse_grpc_timeout("12"), None);
+    }
+}

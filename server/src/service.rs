@@ -1,0 +1,223 @@
+//! The gRPC `Planner` service: admission (semaphore permit per response stream), validation at
+//! the edge, and translation of engine events into the streamed API.
+
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use cvp_planner::{MessagePassing, Method};
+use cvp_proto::v1::{self as pb, planner_server::Planner};
+use futures::Stream;
+use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
+use tonic::{Request, Response, Status};
+
+use crate::engine::{parse_grpc_timeout, EngineEvent, EngineHandle, Job};
+use crate::error::ServiceError;
+use crate::metrics as m;
+use crate::validation::Limits;
+
+pub fn method_to_proto(method: Method) -> (pb::Method, pb::MessagePassing) {
+    match method {
+        Method::Compositional(mp) => (
+            pb::Method::Compositional,
+            match mp {
+                MessagePassing::SyncAsync => pb::MessagePassing::SyncAsync,
+                MessagePassing::Sync => pb::MessagePassing::Sync,
+                MessagePassing::Async => pb::MessagePassing::Async,
+            },
+        ),
+        Method::DiffCollage => (pb::Method::Diffcollage, pb::MessagePassing::Unspecified),
+        Method::Unguided => (pb::Method::Unguided, pb::MessagePassing::Unspecified),
+    }
+}
+
+/// Server-wide state shared by the service, health and shutdown logic.
+pub struct Shared {
+    pub engine: EngineHandle,
+    pub limits: Limits,
+    pub info: pb::ModelInfo,
+    /// Permits = requests queued or running; past it, RESOURCE_EXHAUSTED at once.
+    pub admission: Arc<Semaphore>,
+    pub max_in_flight: usize,
+    pub ready: AtomicBool,
+    pub draining: AtomicBool,
+    pub in_flight: Arc<AtomicUsize>,
+}
+
+#[derive(Clone)]
+pub struct PlannerService {
+    pub shared: Arc<Shared>,
+}
+
+/// Lives as long as the response stream: holds the admission permit and records the outcome
+/// (a stream dropped before its terminal event counts as `cancelled`).
+struct RequestGuard {
+    method: &'static str,
+    accepted_at: Instant,
+    in_flight: Arc<AtomicUsize>,
+    outcome: Option<&'static str>,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Drop for RequestGuard {
+    fn drop(&mut self) {
+        let outcome = self.outcome.unwrap_or("cancelled");
+        metrics::counter!(m::REQUESTS, "method" => self.method, "outcome" => outcome).increment(1);
+        metrics::histogram!(m::REQUEST_DURATION, "method" => self.method).record(self.accepted_at.elapsed().as_secs_f64());
+        self.in_flight.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+pub fn count_rejected(method: &'static str, e: &ServiceError) {
+    metrics::counter!(m::REQUESTS, "method" => method, "outcome" => e.error_type()).increment(1);
+}
+
+struct Accepted {
+    accepted: pb::Accepted,
+    events: mpsc::UnboundedReceiver<EngineEvent>,
+    guard: RequestGuard,
+}
+
+impl PlannerService {
+    async fn accept(&self, request: Request<pb::PlanRequest>) -> Result<Accepted, ServiceError> {
+        let s = &self.shared;
+        if s.draining.load(Ordering::SeqCst) {
+            return Err(ServiceError::Unavailable);
+        }
+        if !s.ready.load(Ordering::SeqCst) {
+            return Err(ServiceError::Internal("engine is not ready (still warming up)".into()));
+        }
+        let accepted_at = Instant::now();
+        let deadline = request
+            .metadata()
+            .get("grpc-timeout")
+            .and_then(|v| v.to_str().ok())
+            .and_then(parse_grpc_timeout)
+            .map(|d| accepted_at + d);
+        let limits = s.limits.clone();
+        let body = request.into_inner();
+        // Image decoding is CPU work: keep it off the async workers.
+        let valid = tokio::task::spawn_blocking(move || limits.validate(body))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))??;
+        let method = valid.spec.method.label();
+        let permit = s.admission.clone().try_acquire_owned().map_err(|_| {
+            ServiceError::ResourceExhausted(format!(
+                "{} plan requests queued or running, limit {}; retry later",
+                s.max_in_flight, s.max_in_flight
+            ))
+        })?;
+        s.in_flight.fetch_add(1, Ordering::SeqCst);
+        let guard = RequestGuard { method, accepted_at, in_flight: s.in_flight.clone(), outcome: None, _permit: permit };
+
+        let spec = &valid.spec;
+        let (pm, pmp) = method_to_proto(spec.method);
+        let clip = s.info.clip_frames as usize;
+        let accepted = pb::Accepted {
+            request_id: valid.request_id.clone(),
+            options: Some(pb::ResolvedOptions {
+                method: pm as i32,
+                message_passing: pmp as i32,
+                factors: spec.factors as u32,
+                sampling_steps: spec.sampling_steps as u32,
+                guidance_weight: spec.guidance_weight as f32,
+                discount: spec.discount as f32,
+                seed: spec.seed,
+                preview_every: valid.preview_every as u32,
+                return_frames: valid.return_frames,
+            }),
+            bundle_name: s.info.bundle_name.clone(),
+            bundle_hash: s.info.bundle_hash.clone(),
+            merged_frames: spec.merged_frames(clip) as u32,
+            action_count: (spec.merged_frames(clip) - 1) as u32,
+        };
+        let span = tracing::info_span!("plan", request_id = %valid.request_id, method, factors = spec.factors, steps = spec.sampling_steps);
+        span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
+        let (tx, events) = mpsc::unbounded_channel();
+        s.engine.submit(Job { request: valid, accepted_at, deadline, events: tx, span })?;
+        Ok(Accepted { accepted, events, guard })
+    }
+
+    async fn accept_or_count(&self, request: Request<pb::PlanRequest>) -> Result<Accepted, Status> {
+        self.accept(request).await.map_err(|e| {
+            count_rejected("unknown", &e);
+            tracing::info!(error = %e, "plan request rejected");
+            Status::from(e)
+        })
+    }
+}
+
+/// Engine event -> API event; `None` for events the client does not see.
+fn to_event(event: EngineEvent, guard: &mut RequestGuard) -> Option<Result<pb::PlanEvent, Status>> {
+    use pb::plan_event::Event;
+    let event = match event {
+        EngineEvent::Started => return None,
+        EngineEvent::Progress(p) => Event::Progress(p),
+        EngineEvent::Preview(p) => Event::Preview(p),
+        EngineEvent::Done(r) => {
+            guard.outcome = Some("ok");
+            Event::Result(*r)
+        }
+        EngineEvent::Failed(e) => {
+            guard.outcome = Some(e.error_type());
+            return Some(Err(e.into()));
+        }
+    };
+    Some(Ok(pb::PlanEvent { event: Some(event) }))
+}
+
+type PlanStream = Pin<Box<dyn Stream<Item = Result<pb::PlanEvent, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Planner for PlannerService {
+    type PlanStream = PlanStream;
+
+    async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<PlanStream>, Status> {
+        let Accepted { accepted, events, guard } = self.accept_or_count(request).await?;
+        let first = pb::PlanEvent { event: Some(pb::plan_event::Event::Accepted(accepted)) };
+        let stream = futures::stream::unfold(
+            (Some(first), events, guard, false),
+            |(first, mut events, mut guard, done)| async move {
+                if let Some(f) = first {
+                    return Some((Ok(f), (None, events, guard, false)));
+                }
+                if done {
+                    return None;
+                }
+                loop {
+                    let item = match events.recv().await {
+                        Some(e) => match to_event(e, &mut guard) {
+                            Some(item) => item,
+                            None => continue,
+                        },
+                        None => {
+                            guard.outcome = Some("internal");
+                            Err(Status::internal("engine stopped before the plan finished"))
+                        }
+                    };
+                    let done = guard.outcome.is_some();
+                    return Some((item, (None, events, guard, done)));
+                }
+            },
+        );
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn plan_once(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResult>, Status> {
+        let Accepted { mut events, mut guard, .. } = self.accept_or_count(request).await?;
+        while let Some(e) = events.recv().await {
+            match to_event(e, &mut guard) {
+                Some(Ok(pb::PlanEvent { event: Some(pb::plan_event::Event::Result(r)) })) => return Ok(Response::new(r)),
+                Some(Err(status)) => return Err(status),
+                _ => {}
+            }
+        }
+        guard.outcome = Some("internal");
+        Err(Status::internal("engine stopped before the plan finished"))
+    }
+
+    async fn get_model_info(&self, _: Request<pb::GetModelInfoRequest>) -> Result<Response<pb::ModelInfo>, Status> {
+        Ok(Response::new(self.shared.info.clone()))
+    }
+}

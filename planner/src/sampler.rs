@@ -401,14 +401,11 @@ impl Sampler {
             let a = actions.narrow(0, offset, pairs);
             offset += pairs;
             let rows = Vec::<Vec<f32>>::try_from(a)?;
-            let (frames_png, decode_seconds) = match (&self.bundle.tokenizer, want_frames) {
-                (Some(tok), true) => {
-                    let t0 = Instant::now();
-                    let images = tok.decoder.run(&[&(plan / tok.latent_scale)])?.to_device(Device::Cpu);
-                    let pngs = images.unbind(0).iter().map(crate::observation::frame_to_png).collect::<Result<Vec<_>>>()?;
-                    (pngs, t0.elapsed().as_secs_f64())
-                }
-                _ => (Vec::new(), 0.0),
+            let (frames_png, decode_seconds) = if *want_frames {
+                let t0 = Instant::now();
+                (self.decode_frames(plan)?, t0.elapsed().as_secs_f64())
+            } else {
+                (Vec::new(), 0.0)
             };
             let factors = if s.spec.method == Method::DiffCollage {
                 s.factor_tweedie.as_ref().map(|t| t.shallow_clone()).unwrap_or_else(|| self.factor_view(s))
@@ -428,6 +425,13 @@ impl Sampler {
             });
         }
         Ok(out)
+    }
+
+    /// Decodes merged latent frames `[L,C,h,w]` to PNGs (empty for state-space bundles).
+    pub fn decode_frames(&self, plan: &Tensor) -> Result<Vec<Vec<u8>>> {
+        let Some(tok) = &self.bundle.tokenizer else { return Ok(Vec::new()) };
+        let images = tch::no_grad(|| tok.decoder.run(&[&(plan / tok.latent_scale)]))?.to_device(Device::Cpu);
+        images.unbind(0).iter().map(crate::observation::frame_to_png).collect()
     }
 
     /// Runs one request start to finish in-process (the reference point for serving overhead).

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Every test: Rust unit + integration tests, Python tests, deploy checks, Prometheus scrape test.
+# This is the README's test command; .ci/run calls it.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash scripts/setup-venv.sh
+source scripts/env.sh
+export CARGO_TERM_COLOR=never
+
+echo "== build"
+cargo build --workspace --bins --tests
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+echo "== Rust tests"
+cargo test --workspace -- --test-threads=2
+
+if [ -d training/tests ]; then
+  echo "== Python tests (training toolkit, reference sampler, parity)"
+  "$CVP_VENV/bin/python" -m pytest -q training/tests
+fi
+
+if [ -x scripts/check-deploy.sh ]; then
+  echo "== deploy checks"
+  bash scripts/install-deploy-tools.sh
+  bash scripts/check-deploy.sh
+fi
+
+if [ -x scripts/prometheus-it.sh ]; then
+  echo "== Prometheus scrape of a running cvp-server"
+  bash scripts/metrics-scrape-test.sh
+fi
+echo "== all tests passed"

@@ -320,6 +320,26 @@ def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
         for i, row in enumerate(r["matrix"]):
             lines.append(f"| start {i} | " + " | ".join(f"{v:.0f}" for v in row) + " |")
         lines.append("")
+    lines.append("## Definitions\n")
+    lines.append("- **Task**: start pad i (left, cube on it, gripper open above it) -> goal pad j (right). The cell has "
+                 "walls with one gap each side of a central hub, so every feasible path crosses the hub. "
+                 "Demonstrations exist only for i = j (IND); the 6 pairs i != j (OOD) can only be solved by stitching "
+                 "the start_i -> hub part of one demonstration to the hub -> goal_j part of another.")
+    lines.append("- **Success**: the returned actions are executed open-loop (absolute end-effector targets, one per frame, "
+                 "at most 10 cm per frame); the cube must be grasped, carried and released within "
+                 f"{world.SUCCESS_TOL * 100:.0f} cm of the goal pose without any collision of the gripper with a wall or the rim.")
+    lines.append("- **Boundary residual**: the planner's `stats.boundary_residual`: RMS of `B_i x_i - A_{i+1} x_{i+1}` over the "
+                 "inner boundaries of the final factors (docs/sampler.md). DiffCollage keeps one merged chain, so its final "
+                 "factors agree by construction (0).")
+    lines.append("- **Plan time**: client wall time of one request (encode + sampling + inverse dynamics, plus gRPC), with "
+                 "the requests of the run in flight concurrently as stated above.")
+    lines.append("- **Motion smoothness** (VBench-style): decoded plan frames f_0..f_{L-1} with pixels in [0,1]; "
+                 "MS = 1 - mean_k mean_px |f_k - (f_{k-1} + f_{k+1})/2| over interior frames (VBench predicts dropped "
+                 "frames with a learned interpolator; here the interpolator is the linear blend of the neighbours).")
+    lines.append("- **Background consistency** (VBench-style): BC = mean_{k>=1} (c(f_0, f_k) + c(f_{k-1}, f_k))/2 where "
+                 "c(a, b) is the fraction of pixels whose largest channel difference is below 0.1 (VBench: CLIP-feature "
+                 "cosine similarity to the first and the previous frame).")
+    lines.append("")
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 

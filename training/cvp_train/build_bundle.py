@@ -146,6 +146,11 @@ def build(out_dir: str, smoke: bool, threads: int, quiet: bool = False, examples
 
 
 def main(argv=None) -> int:
+    # TorchScript serialises some attribute sets in hash order: pin the hash seed so that the
+    # exported files are byte-identical across runs (re-exec once with PYTHONHASHSEED=0).
+    if os.environ.get("PYTHONHASHSEED") != "0" and argv is None:
+        env = dict(os.environ, PYTHONHASHSEED="0")
+        os.execve(sys.executable, [sys.executable, "-m", "cvp_train.build_bundle"] + sys.argv[1:], env)
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=None, help="bundle directory (default: ../bundles/demo, smoke: a temp dir)")
     ap.add_argument("--smoke", action="store_true", help="a few steps of each model on tiny data (CI)")

@@ -112,7 +112,7 @@ def step_coefs(ac: list[float], ts: list[int]) -> list[StepCoefs]:
     for k, t in enumerate(ts):
         a_t = ac[t]
         a_prev = ac[ts[k + 1]] if k + 1 < len(ts) else 1.0
-        sigma = math.sqrt((1.0 - a_prev) / (1.0 - a_t)) * math.sqrt(1.0 - a_t / a_prev)
+        sigma = math.sqrt((1.0 - a_prev) / (1.0 - a_t)) * math.sqrt(max(1.0 - a_t / a_prev, 0.0))
         out.append(StepCoefs(t, a_t, a_prev, sigma))
     return out
 
@@ -244,22 +244,41 @@ def boundary_rms(x: torch.Tensor) -> float:
 
 
 def sync_loss(x0: torch.Tensor, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """sqrt(sum_i ||first(x_i) - prev_i||^2 + ||last(x_i) - next_i||^2) (Sigma^-1 x - eta, c_i = 1)."""
+    """||Sigma^-1 x - eta|| (c_i = 1): the norm of the stacked blocks A_i x_i - B_{i-1} x_{i-1}
+    (B_0 x_0 := s) and B_i x_i - A_{i+1} x_{i+1} (A_{n+1} x_{n+1} := g); A_i^T and B_i^T write
+    distinct frames when T >= 2, so this is the norm of the full residual."""
+    n = x0.shape[0]
     first, last = x0[:, 0], x0[:, -1]
-    prev = torch.cat([s.unsqueeze(0), last[:-1]], 0)
+    prev = torch.cat([s.unsqueeze(0), last[: n - 1]], 0)
     nxt = torch.cat([first[1:], g.unsqueeze(0)], 0)
-    return torch.sqrt(((first - prev) ** 2).sum() + ((last - nxt) ** 2).sum())
+    return torch.cat([(first - prev).flatten(), (last - nxt).flatten()], 0).norm()
 
 
 def async_loss(x0: torch.Tensor, x0_hat: torch.Tensor, s: torch.Tensor, g: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Anchors + sum_i gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i - sg(A_{i+1} x^_{i+1})||."""
     n = x0.shape[0]
-    loss = torch.linalg.vector_norm(s - x0[0, 0]) + torch.linalg.vector_norm(x0[n - 1, -1] - g)
-    for i in range(1, n):  # 1-based boundary index i between factor i and i+1
-        fw = gamma**i
-        bw = gamma ** (n - i)
-        loss = loss + fw * torch.linalg.vector_norm(x0_hat[i - 1, -1].detach() - x0[i, 0])
-        loss = loss + bw * torch.linalg.vector_norm(x0[i - 1, -1] - x0_hat[i, 0].detach())
-    return loss
+    first, last = x0[:, 0], x0[:, -1]
+    anchors = (s - first[0]).norm() + (last[n - 1] - g).norm()
+    if n == 1:
+        return anchors
+    tgt = x0_hat.detach()
+    # aten::norm.ScalarOpt_dim: the same op (and backward formula) the Rust sampler calls
+    fwd = torch.ops.aten.norm.ScalarOpt_dim((tgt[: n - 1, -1] - first[1:]).flatten(1), 2.0, [1], False)
+    bwd = torch.ops.aten.norm.ScalarOpt_dim((last[: n - 1] - tgt[1:, 0]).flatten(1), 2.0, [1], False)
+    fw = torch.tensor([gamma**i for i in range(1, n)], dtype=torch.float32)  # gamma^i, i = 1..n-1
+    bw = torch.tensor([gamma ** (n - i) for i in range(1, n)], dtype=torch.float32)  # gamma^{n-i}
+    return anchors + (fwd * fw).sum() + (bwd * bw).sum()
+
+
+def dsg_step(mu: torch.Tensor, grad: torch.Tensor, eps: torch.Tensor, sigma: float, g_r: float) -> torch.Tensor:
+    """Diffusion Sphere Guidance: d* = -r grad/||grad||, d_m = d_s + g_r (d* - d_s), x = mu + r d_m/||d_m||."""
+    if sigma == 0.0:
+        return mu
+    r = math.sqrt(mu.numel()) * sigma
+    d_star = grad * (-r) / grad.norm().clamp_min(1e-12)
+    d_sample = eps * sigma
+    d_m = d_sample + (d_star - d_sample) * g_r
+    return mu + d_m * r / d_m.norm().clamp_min(1e-12)
 
 
 def guidance_loss(x0, x0_hat, s, g, mp: str, gamma: float) -> torch.Tensor:
@@ -285,10 +304,12 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
     g = g.to(torch.float32).reshape(shape)
     coefs = step_coefs(bundle.alphas_cumprod, timesteps(bundle.train_steps, int(opt.sampling_steps)))
     seed = int(opt.seed) & MASK64
+    # guidance weight and discount travel as float32 in the API (PlanOptions): use those values
+    g_r = float(np.float32(opt.guidance_weight))
+    gamma = float(np.float32(opt.discount))
     t0 = time.perf_counter()
     z = draw_noise(seed, 0, (L,) + shape)
     progress = []
-    S = n * T * int(np.prod(shape))
 
     if opt.method == "diffcollage":
         zt = z
@@ -326,20 +347,11 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                 with torch.no_grad():
                     x0_hat = bundle.online(x.detach(), tt)
                 mu = ddim_mean(x, x0.detach(), c)
-                loss = guidance_loss(x0, x0_hat, s, g, opt.message_passing, float(opt.discount))
+                loss = guidance_loss(x0, x0_hat, s, g, opt.message_passing, gamma)
                 (grad,) = torch.autograd.grad(loss, xg)
                 lval = float(loss.detach())
                 x0 = x0.detach()
-                if c.sigma > 0:
-                    r = math.sqrt(S) * c.sigma
-                    gn = max(float(torch.linalg.vector_norm(grad)), 1e-12)
-                    d_star = grad * (-r / gn)
-                    d_sample = eps * c.sigma
-                    d_m = d_sample + (d_star - d_sample) * float(opt.guidance_weight)
-                    dn = max(float(torch.linalg.vector_norm(d_m)), 1e-12)
-                    x = (mu + d_m * (r / dn)).detach()
-                else:
-                    x = mu.detach()
+                x = dsg_step(mu, grad, eps, c.sigma, g_r).detach()
             rec = {"step": k + 1, "timestep": c.t, "boundary_residual": boundary_rms(x0), "loss": lval}
             progress.append(rec)
             if progress_cb:
@@ -400,6 +412,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="merged latent plan [L,C,h,w] as .npy")
     ap.add_argument("--json", help="plan, actions and stats as JSON")
     ap.add_argument("--frames", help="directory for decoded PNG frames")
+    ap.add_argument("--sheet", help="contact sheet PNG of the decoded plan")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -440,8 +453,23 @@ def main(argv=None) -> int:
         os.makedirs(a.frames, exist_ok=True)
         for k, fr in enumerate(b.decode_latents(out.plan)):
             Image.fromarray(fr).save(os.path.join(a.frames, f"frame_{k:03d}.png"))
+    if a.sheet and b.has_tokenizer:
+        from PIL import Image
+
+        Image.fromarray(contact_sheet(b.decode_latents(out.plan))).save(a.sheet)
     print(json.dumps(stats), file=sys.stderr)
     return 0
+
+
+def contact_sheet(frames: np.ndarray, cols: int = 11, pad: int = 2) -> np.ndarray:
+    """uint8 [N,H,W,3] -> one image with the frames in rows of `cols`."""
+    n, h, w, _ = frames.shape
+    rows = (n + cols - 1) // cols
+    out = np.full((rows * (h + pad) + pad, cols * (w + pad) + pad, 3), 255, np.uint8)
+    for k in range(n):
+        r, c = divmod(k, cols)
+        out[pad + r * (h + pad) : pad + r * (h + pad) + h, pad + c * (w + pad) : pad + c * (w + pad) + w] = frames[k]
+    return out
 
 
 if __name__ == "__main__":

@@ -1,0 +1,95 @@
+"""Parity: cvp-server (Rust) vs the Python reference sampler, same bundle, seed and options.
+
+Starts the server binary (CVP_SERVER_BIN, else target/release or target/debug/cvp-server) on a
+random-weight bundle with the demo interfaces; skipped when no binary is built.
+"""
+
+import os
+import socket
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cvp_train import reference as ref
+
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+
+
+def _server_bin():
+    env = os.environ.get("CVP_SERVER_BIN")
+    if env:
+        return env
+    for prof in ("release", "debug"):
+        p = os.path.join(REPO, "target", prof, "cvp-server")
+        if os.path.exists(p):
+            return p
+    return None
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tiny_bundle):
+    binary = _server_bin()
+    if binary is None:
+        pytest.skip("cvp-server is not built")
+    port = _free_port()
+    log = open(os.path.join(tiny_bundle, "..", "server.log"), "w")
+    proc = subprocess.Popen([binary, "--bundle", tiny_bundle, "--listen", f"127.0.0.1:{port}", "--metrics-listen", "off", "--threads", "1"],
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        from cvp_train.benchmark import GrpcBackend
+
+        deadline = time.time() + 180
+        be = None
+        while time.time() < deadline:
+            if proc.poll() is not None:
+                pytest.fail(f"cvp-server exited ({proc.returncode}); see {log.name}")
+            try:
+                be = GrpcBackend(f"127.0.0.1:{port}")
+                break
+            except Exception:
+                time.sleep(0.5)
+        if be is None:
+            pytest.fail("cvp-server did not become ready")
+        yield be
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+@pytest.mark.parametrize("factors,steps,seed", [(3, 12, 7), (2, 5, 2**63 + 12345), (1, 3, 0)])
+def test_latent_plan_parity(server, tiny_bundle, factors, steps, seed):
+    from cvp_train.parity import compare
+
+    b = ref.Bundle(tiny_bundle)
+    g_ = torch.Generator().manual_seed(factors)
+    s = torch.randn(b.latent_shape, generator=g_)
+    g = torch.randn(b.latent_shape, generator=g_)
+    for r in compare(server, b, s, g, ["sync_async", "sync", "async", "diffcollage", "unguided"], factors, steps, 0.6, 0.6, seed):
+        assert r["relative_difference"] <= 1e-4, r
+        assert r["actions_max_abs_difference"] <= 1e-3, r
+
+
+def test_image_path_parity(server, tiny_bundle):
+    from cvp_train import world
+    from cvp_train.benchmark import png_bytes
+    from cvp_train.parity import compare
+
+    b = ref.Bundle(tiny_bundle)
+    rng = np.random.default_rng(0)
+    sp, gp = world.sample_task(rng, 0, 2)
+    pngs = (png_bytes(world.render(world.initial_state(sp))), png_bytes(world.render(world.goal_state(gp))))
+    for r in compare(server, b, None, None, ["sync_async", "diffcollage"], 3, 8, 0.6, 0.6, 99, images=pngs):
+        assert r["relative_difference"] <= 1e-4, r

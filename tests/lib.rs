@@ -56,7 +56,10 @@ pub struct TestServer {
 impl TestServer {
     /// Starts `serve` on 127.0.0.1:0 with the given extra flags and waits until it is SERVING.
     pub async fn start(bundle: &Path, extra: &[&str]) -> TestServer {
-        let mut argv = vec!["cvp-server", "--bundle", bundle.to_str().unwrap(), "--metrics-listen", "off", "--threads", "1"];
+        let mut argv = vec!["cvp-server", "--bundle", bundle.to_str().unwrap(), "--threads", "1"];
+        if !extra.contains(&"--metrics-listen") {
+            argv.extend(["--metrics-listen", "off"]);
+        }
         argv.extend_from_slice(extra);
         let server = Self::start_with(ServerArgs::parse_from(&argv), "http").await;
         server.wait_serving().await;
@@ -103,6 +106,24 @@ impl TestServer {
         let _ = self.stop.take().unwrap().send(());
         (&mut self.task).await.unwrap()
     }
+}
+
+/// A free loopback port (bound, read, released).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// `GET /metrics` from a Prometheus exporter on loopback.
+pub async fn scrape(port: u16) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").await.unwrap();
+    let mut body = String::new();
+    tokio::time::timeout(std::time::Duration::from_secs(10), s.read_to_string(&mut body))
+        .await
+        .expect("metrics response within 10 s")
+        .unwrap();
+    body
 }
 
 /// A PNG test image: a gradient with a coloured square at `(x, y)`.

@@ -48,19 +48,41 @@ pub fn install(addr: Option<SocketAddr>) -> anyhow::Result<()> {
             let seconds = [0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0];
             let counts = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
             let residual = [1e-4, 1e-3, 1e-2, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0];
-            let mut builder = PrometheusBuilder::new()
+            let builder = PrometheusBuilder::new()
                 .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &seconds)
                 .and_then(|b| b.set_buckets_for_metric(Matcher::Prefix("cvp_batch_".into()), &counts))
                 .and_then(|b| b.set_buckets_for_metric(Matcher::Full(FINAL_BOUNDARY_RESIDUAL.into()), &residual))
                 .map_err(|e| e.to_string())?;
-            builder = match addr {
-                Some(a) => builder.with_http_listener(a),
-                None => builder,
-            };
-            if addr.is_some() {
-                builder.install().map_err(|e| e.to_string())?;
-            } else {
-                builder.install_recorder().map_err(|e| e.to_string())?;
+            match addr {
+                Some(a) => {
+                    // The exporter (listener included: it registers with the runtime it is
+                    // built in) lives on its own thread and runtime, so it outlives whichever
+                    // runtime called install; tests start servers on short-lived runtimes.
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    std::thread::Builder::new()
+                        .name("cvp-metrics".into())
+                        .spawn(move || {
+                            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("metrics runtime");
+                            let built = rt.block_on(async { builder.with_http_listener(a).build() });
+                            match built {
+                                Ok((recorder, exporter)) => {
+                                    let _ = tx.send(Ok(recorder));
+                                    if let Err(e) = rt.block_on(exporter) {
+                                        tracing::error!(error = ?e, "metrics exporter stopped");
+                                    }
+                                }
+                                Err(e) => {
+                                    let _ = tx.send(Err(e.to_string()));
+                                }
+                            }
+                        })
+                        .map_err(|e| e.to_string())?;
+                    let recorder = rx.recv().map_err(|e| e.to_string())??;
+                    metrics::set_global_recorder(recorder).map_err(|e| e.to_string())?;
+                }
+                None => {
+                    builder.install_recorder().map_err(|e| e.to_string())?;
+                }
             }
             describe();
             Ok(())

@@ -6,19 +6,24 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use cvp_proto::v1::{self as pb, planner_client::PlannerClient};
 use clap::Parser;
+use cvp_proto::v1::{self as pb, planner_client::PlannerClient};
 use cvp_server::ServerArgs;
 use tonic::transport::Channel;
 
 pub use cvp_proto::v1 as proto;
 
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 fn python() -> PathBuf {
-    let venv = std::env::var_os("CVP_VENV").map(PathBuf::from).unwrap_or_else(|| repo_root().join(".venv"));
+    let venv = std::env::var_os("CVP_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo_root().join(".venv"));
     venv.join("bin/python")
 }
 
@@ -56,7 +61,13 @@ pub struct TestServer {
 impl TestServer {
     /// Starts `serve` on 127.0.0.1:0 with the given extra flags and waits until it is SERVING.
     pub async fn start(bundle: &Path, extra: &[&str]) -> TestServer {
-        let mut argv = vec!["cvp-server", "--bundle", bundle.to_str().unwrap(), "--threads", "1"];
+        let mut argv = vec![
+            "cvp-server",
+            "--bundle",
+            bundle.to_str().unwrap(),
+            "--threads",
+            "1",
+        ];
         if !extra.contains(&"--metrics-listen") {
             argv.extend(["--metrics-listen", "off"]);
         }
@@ -75,29 +86,52 @@ impl TestServer {
         let task = tokio::spawn(cvp_server::serve(config, listener, async {
             let _ = rx.await;
         }));
-        TestServer { addr, url: format!("{scheme}://{addr}"), stop: Some(tx), task }
+        TestServer {
+            addr,
+            url: format!("{scheme}://{addr}"),
+            stop: Some(tx),
+            task,
+        }
     }
 
     /// Waits for gRPC health SERVING over plaintext.
     pub async fn wait_serving(&self) {
         let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
         loop {
-            if let Ok(ch) = Channel::from_shared(self.url.clone()).unwrap().connect().await {
+            if let Ok(ch) = Channel::from_shared(self.url.clone())
+                .unwrap()
+                .connect()
+                .await
+            {
                 let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
-                if let Ok(r) = h.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await {
-                    if r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 {
+                if let Ok(r) = h
+                    .check(tonic_health::pb::HealthCheckRequest {
+                        service: String::new(),
+                    })
+                    .await
+                {
+                    if r.into_inner().status
+                        == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+                    {
                         return;
                     }
                 }
             }
             assert!(!self.task.is_finished(), "server exited during start-up");
-            assert!(tokio::time::Instant::now() < deadline, "server not SERVING within 120 s");
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "server not SERVING within 120 s"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
 
     pub async fn client(&self) -> PlannerClient<Channel> {
-        let ch = Channel::from_shared(self.url.clone()).unwrap().connect().await.unwrap();
+        let ch = Channel::from_shared(self.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
         PlannerClient::new(ch).max_decoding_message_size(64 << 20)
     }
 
@@ -110,19 +144,30 @@ impl TestServer {
 
 /// A free loopback port (bound, read, released).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// `GET /metrics` from a Prometheus exporter on loopback.
 pub async fn scrape(port: u16) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.expect("metrics port");
-    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").await.unwrap();
-    let mut body = String::new();
-    tokio::time::timeout(std::time::Duration::from_secs(10), s.read_to_string(&mut body))
+    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", port))
         .await
-        .expect("metrics response within 10 s")
+        .expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+        .await
         .unwrap();
+    let mut body = String::new();
+    tokio::time::timeout(
+        std::time::Duration::from_secs(10),
+        s.read_to_string(&mut body),
+    )
+    .await
+    .expect("metrics response within 10 s")
+    .unwrap();
     body
 }
 
@@ -136,17 +181,25 @@ pub fn png_image(size: u32, x: u32, y: u32) -> Vec<u8> {
         }
     });
     let mut out = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
     out
 }
 
 pub fn image_obs(bytes: Vec<u8>) -> pb::Observation {
-    pb::Observation { kind: Some(pb::observation::Kind::EncodedImage(bytes)) }
+    pb::Observation {
+        kind: Some(pb::observation::Kind::EncodedImage(bytes)),
+    }
 }
 
 pub fn latent_obs(shape: &[i64], value: f32) -> pb::Observation {
     let n: i64 = shape.iter().product();
-    pb::Observation { kind: Some(pb::observation::Kind::Latent(pb::Tensor { shape: shape.to_vec(), data: vec![value; n as usize] })) }
+    pb::Observation {
+        kind: Some(pb::observation::Kind::Latent(pb::Tensor {
+            shape: shape.to_vec(),
+            data: vec![value; n as usize],
+        })),
+    }
 }
 
 /// A plan request between two images with the given options.
@@ -160,7 +213,12 @@ pub fn image_request(options: pb::PlanOptions) -> pb::PlanRequest {
 }
 
 pub fn options(factors: u32, steps: u32, seed: u64) -> pb::PlanOptions {
-    pb::PlanOptions { factors: Some(factors), sampling_steps: Some(steps), seed: Some(seed), ..Default::default() }
+    pb::PlanOptions {
+        factors: Some(factors),
+        sampling_steps: Some(steps),
+        seed: Some(seed),
+        ..Default::default()
+    }
 }
 
 /// Collects a Plan stream: (events in order, terminal status if the stream ended in an error).
@@ -190,7 +248,17 @@ pub fn result_of(events: &[pb::plan_event::Event]) -> &pb::PlanResult {
 
 pub fn max_rel_diff(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
-    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>().sqrt();
-    let den: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt().max(1e-12);
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let den: f64 = a
+        .iter()
+        .map(|x| (*x as f64).powi(2))
+        .sum::<f64>()
+        .sqrt()
+        .max(1e-12);
     num / den
 }

@@ -19,7 +19,10 @@ fn metrics_port() -> u16 {
         cvp_server::metrics::install(Some(([127, 0, 0, 1], port).into())).unwrap();
         let t0 = Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(t0.elapsed() < Duration::from_secs(5), "metrics exporter did not start");
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "metrics exporter did not start"
+            );
             std::thread::sleep(Duration::from_millis(5));
         }
         port
@@ -43,13 +46,25 @@ async fn full_queue_is_resource_exhausted_at_once_and_cancel_frees_the_slot() {
     let mut client = srv.client().await;
     // A: long plan; hold its stream after the first progress.
     let mut a = client.plan(long_request(1)).await.unwrap().into_inner();
-    assert!(matches!(a.next().await.unwrap().unwrap().event, Some(Event::Accepted(_))));
-    assert!(matches!(a.next().await.unwrap().unwrap().event, Some(Event::Progress(_))));
+    assert!(matches!(
+        a.next().await.unwrap().unwrap().event,
+        Some(Event::Accepted(_))
+    ));
+    assert!(matches!(
+        a.next().await.unwrap().unwrap().event,
+        Some(Event::Progress(_))
+    ));
     let t0 = Instant::now();
-    let err = client.plan_once(image_request(options(1, 2, 2))).await.unwrap_err();
+    let err = client
+        .plan_once(image_request(options(1, 2, 2)))
+        .await
+        .unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted);
     assert!(err.message().contains("limit 1"), "{}", err.message());
-    assert!(t0.elapsed() < Duration::from_secs(2), "refused at once, not after a wait");
+    assert!(
+        t0.elapsed() < Duration::from_secs(2),
+        "refused at once, not after a wait"
+    );
 
     // Time A alone would need: a full plan of the same size, measured afterwards.
     drop(a);
@@ -58,7 +73,10 @@ async fn full_queue_is_resource_exhausted_at_once_and_cancel_frees_the_slot() {
     let c = loop {
         match client.plan(long_request(3)).await {
             Ok(s) => break s.into_inner(),
-            Err(s) if s.code() == Code::ResourceExhausted && cancelled_at.elapsed() < Duration::from_secs(5) => {
+            Err(s)
+                if s.code() == Code::ResourceExhausted
+                    && cancelled_at.elapsed() < Duration::from_secs(5) =>
+            {
                 tokio::time::sleep(Duration::from_millis(5)).await
             }
             Err(s) => panic!("{s:?}"),
@@ -90,7 +108,8 @@ async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
     let mut client = srv.client().await;
     let mut req = tonic::Request::new(long_request(5));
     // The header alone (no client-side timer): the server must enforce it.
-    req.metadata_mut().insert("grpc-timeout", "150m".parse().unwrap());
+    req.metadata_mut()
+        .insert("grpc-timeout", "150m".parse().unwrap());
     let t0 = Instant::now();
     let (events, status) = match client.plan(req).await {
         Ok(s) => {
@@ -110,9 +129,17 @@ async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
     let status = status.expect("the stream must end in an error");
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(!events.iter().any(|e| matches!(e, Event::Result(_))));
-    assert!(t0.elapsed() < Duration::from_secs(3), "enforced near the deadline, took {:?}", t0.elapsed());
+    assert!(
+        t0.elapsed() < Duration::from_secs(3),
+        "enforced near the deadline, took {:?}",
+        t0.elapsed()
+    );
     // Slot released: the next request (max-queue 1) is accepted.
-    let r = client.plan_once(image_request(options(1, 2, 1))).await.unwrap().into_inner();
+    let r = client
+        .plan_once(image_request(options(1, 2, 1)))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(r.actions.len(), 3);
     srv.stop().await.unwrap();
 }
@@ -122,8 +149,13 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let srv = server(&[]).await;
     let mut c1 = srv.client().await;
     let mut c2 = srv.client().await;
-    let info = c1.get_model_info(proto::GetModelInfoRequest {}).await.unwrap().into_inner();
-    let healthy = tokio::spawn(async move { c2.plan_once(image_request(options(3, 200, 1))).await });
+    let info = c1
+        .get_model_info(proto::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let healthy =
+        tokio::spawn(async move { c2.plan_once(image_request(options(3, 200, 1))).await });
     // Finite but overflowing latents: the guidance loss overflows to inf, the update to NaN.
     let poisoned = proto::PlanRequest {
         start: Some(latent_obs(&info.latent_shape, 3.0e38)),
@@ -134,9 +166,16 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let (events, status) = collect_plan(&mut c1, poisoned).await.unwrap();
     let status = status.expect("poisoned request must fail");
     assert_eq!(status.code(), Code::Internal);
-    assert!(status.message().contains("non-finite"), "{}", status.message());
+    assert!(
+        status.message().contains("non-finite"),
+        "{}",
+        status.message()
+    );
     assert!(matches!(events[0], Event::Accepted(_)));
-    let ok = healthy.await.unwrap().expect("the healthy request in the same batch succeeds");
+    let ok = healthy
+        .await
+        .unwrap()
+        .expect("the healthy request in the same batch succeeds");
     assert_eq!(ok.into_inner().actions.len(), 9);
     srv.stop().await.unwrap();
 }
@@ -149,22 +188,32 @@ async fn plans_are_batch_invariant() {
     let alone = client.plan_once(probe.clone()).await.unwrap().into_inner();
     // The same request beside others of other sizes, methods and step counts.
     let mut others = Vec::new();
-    for (i, m) in [proto::Method::Compositional, proto::Method::Diffcollage, proto::Method::Unguided, proto::Method::Compositional]
-        .into_iter()
-        .enumerate()
+    for (i, m) in [
+        proto::Method::Compositional,
+        proto::Method::Diffcollage,
+        proto::Method::Unguided,
+        proto::Method::Compositional,
+    ]
+    .into_iter()
+    .enumerate()
     {
         let mut c = srv.client().await;
         let mut o = options(1 + i as u32 * 2, 40 + 10 * i as u32, 100 + i as u64);
         o.method = m as i32;
         o.guidance_weight = Some(0.3 + 0.1 * i as f32);
-        others.push(tokio::spawn(async move { c.plan_once(image_request(o)).await }));
+        others.push(tokio::spawn(
+            async move { c.plan_once(image_request(o)).await },
+        ));
     }
     tokio::time::sleep(Duration::from_millis(20)).await;
     let together = client.plan_once(probe).await.unwrap().into_inner();
     for o in others {
         o.await.unwrap().unwrap();
     }
-    let d = max_rel_diff(&alone.latent_plan.unwrap().data, &together.latent_plan.unwrap().data);
+    let d = max_rel_diff(
+        &alone.latent_plan.unwrap().data,
+        &together.latent_plan.unwrap().data,
+    );
     assert!(d <= 1e-4, "relative difference {d} alone vs batched");
     srv.stop().await.unwrap();
 }
@@ -176,9 +225,14 @@ async fn every_accepted_request_ends_with_exactly_one_terminal_event() {
     for i in 0..16u64 {
         let mut client = srv.client().await;
         tasks.push(tokio::spawn(async move {
-            let mut req = tonic::Request::new(image_request(options(1 + (i % 4) as u32, 30 + (i % 3) as u32 * 20, i)));
+            let mut req = tonic::Request::new(image_request(options(
+                1 + (i % 4) as u32,
+                30 + (i % 3) as u32 * 20,
+                i,
+            )));
             if i % 4 == 1 {
-                req.metadata_mut().insert("grpc-timeout", "30m".parse().unwrap());
+                req.metadata_mut()
+                    .insert("grpc-timeout", "30m".parse().unwrap());
             }
             let mut stream = match client.plan(req).await {
                 Ok(s) => s.into_inner(),
@@ -187,7 +241,10 @@ async fn every_accepted_request_ends_with_exactly_one_terminal_event() {
             let mut events = Vec::new();
             let mut terminal = None;
             while let Some(item) = stream.next().await {
-                assert!(terminal.is_none(), "request {i}: event after the terminal status");
+                assert!(
+                    terminal.is_none(),
+                    "request {i}: event after the terminal status"
+                );
                 match item {
                     Ok(e) => events.push(e.event.unwrap()),
                     Err(s) => terminal = Some(s.code()),
@@ -200,24 +257,42 @@ async fn every_accepted_request_ends_with_exactly_one_terminal_event() {
         }));
     }
     for t in tasks {
-        let (i, events, terminal, cancelled) = tokio::time::timeout(Duration::from_secs(60), t).await.expect("no hang").unwrap();
+        let (i, events, terminal, cancelled) = tokio::time::timeout(Duration::from_secs(60), t)
+            .await
+            .expect("no hang")
+            .unwrap();
         if cancelled {
             continue;
         }
-        let results = events.iter().filter(|e| matches!(e, Event::Result(_))).count();
+        let results = events
+            .iter()
+            .filter(|e| matches!(e, Event::Result(_)))
+            .count();
         match terminal {
-            None => assert_eq!(results, 1, "request {i}: a clean end has exactly one result"),
+            None => assert_eq!(
+                results, 1,
+                "request {i}: a clean end has exactly one result"
+            ),
             Some(code) => {
-                assert_eq!(results, 0, "request {i}: an error ends a stream without a result");
+                assert_eq!(
+                    results, 0,
+                    "request {i}: an error ends a stream without a result"
+                );
                 // DEADLINE_EXCEEDED from the engine; tonic itself answers CANCELLED ("Timeout
                 // expired") when the deadline passes before the response headers are sent.
-                assert!(matches!(code, Code::DeadlineExceeded | Code::Cancelled), "request {i}: {code:?}");
+                assert!(
+                    matches!(code, Code::DeadlineExceeded | Code::Cancelled),
+                    "request {i}: {code:?}"
+                );
             }
         }
     }
     // Every slot is free again: max-queue plans at once are accepted.
     let mut client = srv.client().await;
-    client.plan_once(image_request(options(1, 2, 0))).await.unwrap();
+    client
+        .plan_once(image_request(options(1, 2, 0)))
+        .await
+        .unwrap();
     srv.stop().await.unwrap();
 }
 
@@ -226,12 +301,18 @@ async fn metrics_endpoint_has_the_named_series_after_plans() {
     let srv = server(&[]).await;
     let mut client = srv.client().await;
     for seed in 0..3 {
-        tokio::time::timeout(Duration::from_secs(30), client.plan_once(image_request(options(2, 6, seed))))
-            .await
-            .expect("plan within 30 s")
-            .unwrap();
+        tokio::time::timeout(
+            Duration::from_secs(30),
+            client.plan_once(image_request(options(2, 6, seed))),
+        )
+        .await
+        .expect("plan within 30 s")
+        .unwrap();
     }
-    let _ = client.plan_once(image_request(options(0, 6, 0))).await.unwrap_err();
+    let _ = client
+        .plan_once(image_request(options(0, 6, 0)))
+        .await
+        .unwrap_err();
     let text = scrape(metrics_port()).await;
     for name in [
         "cvp_requests_total{method=\"compositional_sync_async\",outcome=\"ok\"}",
@@ -254,7 +335,9 @@ async fn metrics_endpoint_has_the_named_series_after_plans() {
     }
     let ok: f64 = text
         .lines()
-        .find(|l| l.starts_with("cvp_requests_total{method=\"compositional_sync_async\",outcome=\"ok\"}"))
+        .find(|l| {
+            l.starts_with("cvp_requests_total{method=\"compositional_sync_async\",outcome=\"ok\"}")
+        })
         .and_then(|l| l.rsplit(' ').next())
         .and_then(|v| v.parse().ok())
         .unwrap();
@@ -275,18 +358,35 @@ async fn metrics_endpoint_has_the_named_series_after_plans() {
 async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving() {
     let srv = server(&["--drain-grace-seconds", "30"]).await;
     let mut client = srv.client().await;
-    let mut stream = client.plan(image_request(options(4, 400, 9))).await.unwrap().into_inner();
-    assert!(matches!(stream.next().await.unwrap().unwrap().event, Some(Event::Accepted(_))));
-    let channel = tonic::transport::Channel::from_shared(srv.url.clone()).unwrap().connect().await.unwrap();
+    let mut stream = client
+        .plan(image_request(options(4, 400, 9)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(matches!(
+        stream.next().await.unwrap().unwrap().event,
+        Some(Event::Accepted(_))
+    ));
+    let channel = tonic::transport::Channel::from_shared(srv.url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let url = srv.url.clone();
     let stopping = tokio::spawn(srv.stop());
     // NOT_SERVING and UNAVAILABLE while draining.
     let mut saw_not_serving = false;
     for _ in 0..200 {
-        let s = health.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await;
+        let s = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            })
+            .await;
         if let Ok(r) = s {
-            if r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::NotServing as i32 {
+            if r.into_inner().status
+                == tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+            {
                 saw_not_serving = true;
                 break;
             }
@@ -295,7 +395,10 @@ async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving
     }
     assert!(saw_not_serving, "health must be NOT_SERVING while draining");
     let mut c2 = proto::planner_client::PlannerClient::new(channel);
-    let refused = c2.plan_once(image_request(options(1, 2, 0))).await.unwrap_err();
+    let refused = c2
+        .plan_once(image_request(options(1, 2, 0)))
+        .await
+        .unwrap_err();
     assert_eq!(refused.code(), Code::Unavailable, "{refused:?} ({url})");
     // The in-flight plan still completes.
     let mut result = None;
@@ -304,7 +407,13 @@ async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving
             result = Some(r);
         }
     }
-    assert_eq!(result.expect("in-flight plan finishes during the drain").actions.len(), 12);
+    assert_eq!(
+        result
+            .expect("in-flight plan finishes during the drain")
+            .actions
+            .len(),
+        12
+    );
     stopping.await.unwrap().unwrap();
 }
 
@@ -312,17 +421,35 @@ async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving
 async fn bearer_token_is_required_when_configured() {
     let srv = server(&["--auth-token", "s3cret"]).await;
     let mut client = srv.client().await;
-    let err = client.plan_once(image_request(options(1, 2, 0))).await.unwrap_err();
+    let err = client
+        .plan_once(image_request(options(1, 2, 0)))
+        .await
+        .unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);
     let mut req = tonic::Request::new(image_request(options(1, 2, 0)));
-    req.metadata_mut().insert("authorization", "Bearer wrong".parse().unwrap());
-    assert_eq!(client.plan_once(req).await.unwrap_err().code(), Code::Unauthenticated);
+    req.metadata_mut()
+        .insert("authorization", "Bearer wrong".parse().unwrap());
+    assert_eq!(
+        client.plan_once(req).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
     let mut req = tonic::Request::new(proto::GetModelInfoRequest {});
-    req.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
+    req.metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
     client.get_model_info(req).await.unwrap();
     // The thin client sends it too.
-    let c = cvp_client::Client::new(&[srv.url.clone()], cvp_client::ClientOptions { bearer_token: Some("s3cret".into()), ..Default::default() }).unwrap();
-    let r = c.plan(image_request(options(1, 2, 0)), |_| {}).await.unwrap();
+    let c = cvp_client::Client::new(
+        &[srv.url.clone()],
+        cvp_client::ClientOptions {
+            bearer_token: Some("s3cret".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let r = c
+        .plan(image_request(options(1, 2, 0)), |_| {})
+        .await
+        .unwrap();
     assert_eq!(r.actions.len(), 3);
     srv.stop().await.unwrap();
 }
@@ -344,7 +471,10 @@ fn pki() -> Pki {
     let ca = CertifiedIssuer::self_signed(ca_params.clone(), KeyPair::generate().unwrap()).unwrap();
     let leaf = |names: Vec<String>, issuer: &CertifiedIssuer<'_, KeyPair>| {
         let key = KeyPair::generate().unwrap();
-        let cert = CertificateParams::new(names).unwrap().signed_by(&key, issuer).unwrap();
+        let cert = CertificateParams::new(names)
+            .unwrap()
+            .signed_by(&key, issuer)
+            .unwrap();
         (cert.pem(), key.serialize_pem())
     };
     let other_ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
@@ -366,13 +496,32 @@ async fn mutual_tls_admits_trusted_clients_only() {
         std::fs::write(&p, body).unwrap();
         p.to_str().unwrap().to_string()
     };
-    let (cert, key, ca) = (write("server.pem", &pki.server.0), write("server.key", &pki.server.1), write("ca.pem", &pki.ca));
+    let (cert, key, ca) = (
+        write("server.pem", &pki.server.0),
+        write("server.key", &pki.server.1),
+        write("ca.pem", &pki.ca),
+    );
     let mut argv = vec!["cvp-server", "--bundle"];
     let bundle = random_bundle("cosmos");
     argv.push(bundle.to_str().unwrap());
     let metrics = format!("127.0.0.1:{}", metrics_port());
-    argv.extend(["--metrics-listen", &metrics, "--threads", "1", "--tls-cert", &cert, "--tls-key", &key, "--tls-client-ca", &ca]);
-    let srv = TestServer::start_with(<cvp_server::ServerArgs as clap::Parser>::parse_from(&argv), "https").await;
+    argv.extend([
+        "--metrics-listen",
+        &metrics,
+        "--threads",
+        "1",
+        "--tls-cert",
+        &cert,
+        "--tls-key",
+        &key,
+        "--tls-client-ca",
+        &ca,
+    ]);
+    let srv = TestServer::start_with(
+        <cvp_server::ServerArgs as clap::Parser>::parse_from(&argv),
+        "https",
+    )
+    .await;
     let url = format!("https://localhost:{}", srv.addr.port());
     let tls = |identity: Option<(String, String)>| cvp_client::TlsOptions {
         ca_pem: Some(pki.ca.clone().into_bytes()),
@@ -390,17 +539,35 @@ async fn mutual_tls_admits_trusted_clients_only() {
     loop {
         match trusted.health().await.pop().unwrap().1 {
             Ok(true) => break,
-            _ if t0.elapsed() < Duration::from_secs(60) => tokio::time::sleep(Duration::from_millis(50)).await,
+            _ if t0.elapsed() < Duration::from_secs(60) => {
+                tokio::time::sleep(Duration::from_millis(50)).await
+            }
             other => panic!("TLS server never became healthy: {other:?}"),
         }
     }
-    let r = trusted.plan(image_request(options(1, 2, 0)), |_| {}).await.unwrap();
+    let r = trusted
+        .plan(image_request(options(1, 2, 0)), |_| {})
+        .await
+        .unwrap();
     assert_eq!(r.actions.len(), 3);
     // No client certificate, or one from another CA: refused before reaching the service.
     for identity in [None, Some(pki.stranger.clone())] {
-        let c = cvp_client::Client::new(&[url.clone()], cvp_client::ClientOptions { deadline: Duration::from_secs(2), ..opts(identity) }).unwrap();
+        let c = cvp_client::Client::new(
+            &[url.clone()],
+            cvp_client::ClientOptions {
+                deadline: Duration::from_secs(2),
+                ..opts(identity)
+            },
+        )
+        .unwrap();
         let err = c.model_info().await.unwrap_err();
-        assert!(matches!(err.code(), Code::Unavailable | Code::Unknown | Code::Unauthenticated), "{err:?}");
+        assert!(
+            matches!(
+                err.code(),
+                Code::Unavailable | Code::Unknown | Code::Unauthenticated
+            ),
+            "{err:?}"
+        );
     }
     srv.stop().await.unwrap();
 }

@@ -55,7 +55,10 @@ pub enum PlanUpdate<'a> {
     Progress(&'a pb::Progress),
     Preview(&'a pb::Preview),
     /// The previous replica failed with UNAVAILABLE; the plan restarts on another one.
-    Retrying { endpoint: &'a str, status: &'a Status },
+    Retrying {
+        endpoint: &'a str,
+        status: &'a Status,
+    },
 }
 
 #[derive(Clone)]
@@ -66,11 +69,12 @@ pub struct Client {
 }
 
 fn retryable(status: &Status) -> bool {
-    // UNAVAILABLE: replica down or draining; UNKNOWN with a transport cause: connection reset
-    // mid-stream (the replica died).
+    // UNAVAILABLE: replica down, draining or unreachable. A status with a transport-error source
+    // was made locally because the connection broke (the replica died mid-plan), not sent by a
+    // server, so the plan never reached a verdict there.
     status.code() == Code::Unavailable
-        || (status.code() == Code::Unknown && status.message().contains("transport"))
-        || (status.code() == Code::Cancelled && status.message().contains("h2 protocol error"))
+        || (matches!(status.code(), Code::Cancelled | Code::Unknown)
+            && std::error::Error::source(status).is_some())
 }
 
 impl Client {
@@ -98,7 +102,11 @@ impl Client {
             }
             endpoints.push((url.clone(), ep.connect_lazy()));
         }
-        Ok(Self { endpoints, next: Default::default(), options })
+        Ok(Self {
+            endpoints,
+            next: Default::default(),
+            options,
+        })
     }
 
     fn pick(&self) -> &(String, Channel) {
@@ -124,7 +132,11 @@ impl Client {
 
     pub async fn model_info(&self) -> Result<pb::ModelInfo, Status> {
         let (_, ch) = self.pick();
-        Ok(self.stub(ch).get_model_info(self.request(pb::GetModelInfoRequest {}, self.options.deadline)).await?.into_inner())
+        Ok(self
+            .stub(ch)
+            .get_model_info(self.request(pb::GetModelInfoRequest {}, self.options.deadline))
+            .await?
+            .into_inner())
     }
 
     /// gRPC health of every endpoint (service "" ): true when SERVING.
@@ -132,9 +144,14 @@ impl Client {
         let mut out = Vec::new();
         for (url, ch) in &self.endpoints {
             let mut h = tonic_health::pb::health_client::HealthClient::new(ch.clone());
-            let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest { service: String::new() });
+            let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            });
             req.set_timeout(self.options.connect_timeout);
-            let r = h.check(req).await.map(|r| r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+            let r = h.check(req).await.map(|r| {
+                r.into_inner().status
+                    == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+            });
             out.push((url.clone(), r));
         }
         out
@@ -151,15 +168,23 @@ impl Client {
         loop {
             let left = self.options.deadline.saturating_sub(started.elapsed());
             if left.is_zero() {
-                return Err(Status::deadline_exceeded("plan deadline exceeded (retries included)"));
+                return Err(Status::deadline_exceeded(
+                    "plan deadline exceeded (retries included)",
+                ));
             }
             let (url, channel) = self.pick();
-            let status = match self.plan_once_on(channel, request.clone(), left, &mut on_update).await {
+            let status = match self
+                .plan_once_on(channel, request.clone(), left, &mut on_update)
+                .await
+            {
                 Ok(result) => return Ok(result),
                 Err(s) if retryable(&s) && self.options.deadline > started.elapsed() + backoff => s,
                 Err(s) => return Err(s),
             };
-            on_update(PlanUpdate::Retrying { endpoint: url, status: &status });
+            on_update(PlanUpdate::Retrying {
+                endpoint: url,
+                status: &status,
+            });
             tracing::warn!(endpoint = %url, code = ?status.code(), "replica unavailable; retrying on the next one");
             tokio::time::sleep(backoff).await;
             backoff = (backoff * 2).min(Duration::from_secs(5));
@@ -174,7 +199,11 @@ impl Client {
         on_update: &mut impl FnMut(PlanUpdate<'_>),
     ) -> Result<pb::PlanResult, Status> {
         use pb::plan_event::Event;
-        let mut stream = self.stub(channel).plan(self.request(request, timeout)).await?.into_inner();
+        let mut stream = self
+            .stub(channel)
+            .plan(self.request(request, timeout))
+            .await?
+            .into_inner();
         while let Some(event) = stream.next().await {
             match event?.event {
                 Some(Event::Accepted(a)) => on_update(PlanUpdate::Accepted(&a)),
@@ -190,22 +219,35 @@ impl Client {
 
 /// An observation from an image file's bytes (PNG/JPEG; the server resizes it).
 pub fn image_observation(bytes: Vec<u8>) -> pb::Observation {
-    pb::Observation { kind: Some(pb::observation::Kind::EncodedImage(bytes)) }
+    pb::Observation {
+        kind: Some(pb::observation::Kind::EncodedImage(bytes)),
+    }
 }
 
 /// Lays frames out left to right, top to bottom, `columns` per row.
 pub fn contact_sheet(frames_png: &[Vec<u8>], columns: u32) -> anyhow::Result<image::RgbImage> {
     anyhow::ensure!(!frames_png.is_empty(), "no frames to lay out");
-    let frames: Vec<image::RgbImage> =
-        frames_png.iter().map(|b| Ok(image::load_from_memory(b)?.to_rgb8())).collect::<anyhow::Result<_>>()?;
+    let frames: Vec<image::RgbImage> = frames_png
+        .iter()
+        .map(|b| Ok(image::load_from_memory(b)?.to_rgb8()))
+        .collect::<anyhow::Result<_>>()?;
     let (w, h) = frames[0].dimensions();
     let cols = columns.clamp(1, frames.len() as u32);
     let rows = (frames.len() as u32).div_ceil(cols);
     let gap = 2;
-    let mut sheet = image::RgbImage::from_pixel(cols * (w + gap) - gap, rows * (h + gap) - gap, image::Rgb([255, 255, 255]));
+    let mut sheet = image::RgbImage::from_pixel(
+        cols * (w + gap) - gap,
+        rows * (h + gap) - gap,
+        image::Rgb([255, 255, 255]),
+    );
     for (i, f) in frames.iter().enumerate() {
         let (c, r) = (i as u32 % cols, i as u32 / cols);
-        image::imageops::replace(&mut sheet, f, (c * (w + gap)) as i64, (r * (h + gap)) as i64);
+        image::imageops::replace(
+            &mut sheet,
+            f,
+            (c * (w + gap)) as i64,
+            (r * (h + gap)) as i64,
+        );
     }
     Ok(sheet)
 }

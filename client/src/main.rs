@@ -4,11 +4,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use cvp_client::{actions_csv, contact_sheet, image_observation, proto as pb, Client, ClientOptions, PlanUpdate, TlsOptions};
+use cvp_client::{
+    actions_csv, contact_sheet, image_observation, proto as pb, Client, ClientOptions, PlanUpdate,
+    TlsOptions,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser)]
-#[command(name = "cvp-client", version, about = "Client for the cvp planning service")]
+#[command(
+    name = "cvp-client",
+    version,
+    about = "Client for the cvp planning service"
+)]
 struct Cli {
     #[command(flatten)]
     conn: Conn,
@@ -19,7 +26,12 @@ struct Cli {
 #[derive(Args)]
 struct Conn {
     /// Server URL; repeat for several replicas (balanced, UNAVAILABLE retried on the next).
-    #[arg(long = "server", global = true, default_value = "http://127.0.0.1:50051", env = "CVP_SERVER")]
+    #[arg(
+        long = "server",
+        global = true,
+        default_value = "http://127.0.0.1:50051",
+        env = "CVP_SERVER"
+    )]
     servers: Vec<String>,
     /// Bearer token sent as `authorization: Bearer …`.
     #[arg(long, global = true, env = "CVP_AUTH_TOKEN", hide_env_values = true)]
@@ -154,7 +166,10 @@ enum Command {
 
 fn client(conn: &Conn) -> anyhow::Result<Client> {
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
-    let tls = if conn.tls_ca.is_some() || conn.tls_cert.is_some() || conn.servers.iter().any(|s| s.starts_with("https")) {
+    let tls = if conn.tls_ca.is_some()
+        || conn.tls_cert.is_some()
+        || conn.servers.iter().any(|s| s.starts_with("https"))
+    {
         Some(TlsOptions {
             ca_pem: conn.tls_ca.as_ref().map(read).transpose()?,
             identity_pem: match (&conn.tls_cert, &conn.tls_key) {
@@ -168,11 +183,20 @@ fn client(conn: &Conn) -> anyhow::Result<Client> {
     };
     Client::new(
         &conn.servers,
-        ClientOptions { tls, bearer_token: conn.token.clone(), deadline: Duration::from_secs_f64(conn.deadline_s), ..Default::default() },
+        ClientOptions {
+            tls,
+            bearer_token: conn.token.clone(),
+            deadline: Duration::from_secs_f64(conn.deadline_s),
+            ..Default::default()
+        },
     )
 }
 
-fn plan_request(start: &PathBuf, goal: &PathBuf, opts: pb::PlanOptions) -> anyhow::Result<pb::PlanRequest> {
+fn plan_request(
+    start: &PathBuf,
+    goal: &PathBuf,
+    opts: pb::PlanOptions,
+) -> anyhow::Result<pb::PlanRequest> {
     let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     Ok(pb::PlanRequest {
         start: Some(image_observation(read(start)?)),
@@ -207,33 +231,54 @@ fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serd
 }
 
 async fn run_plan(
-    client: &Client, start: PathBuf, goal: PathBuf, opts: PlanOpts, out: PathBuf, csv: Option<PathBuf>,
-    frames_dir: Option<PathBuf>, sheet_columns: u32,
+    client: &Client,
+    start: PathBuf,
+    goal: PathBuf,
+    opts: PlanOpts,
+    out: PathBuf,
+    csv: Option<PathBuf>,
+    frames_dir: Option<PathBuf>,
+    sheet_columns: u32,
 ) -> anyhow::Result<()> {
     let request = plan_request(&start, &goal, opts.to_proto(frames_dir.is_some()))?;
     let bar = ProgressBar::new(0);
-    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}")?);
+    bar.set_style(ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}",
+    )?);
     let mut accepted = None;
     let result = client
         .plan(request, |u| match u {
             PlanUpdate::Accepted(a) => {
-                bar.set_length(a.options.as_ref().map(|o| o.sampling_steps as u64).unwrap_or(0));
+                bar.set_length(
+                    a.options
+                        .as_ref()
+                        .map(|o| o.sampling_steps as u64)
+                        .unwrap_or(0),
+                );
                 bar.set_message(format!("request {}", a.request_id));
                 accepted = Some(a.clone());
             }
             PlanUpdate::Progress(p) => {
                 bar.set_position(p.step as u64);
-                bar.set_message(format!("t={} residual={:.4} loss={:.3}", p.timestep, p.boundary_residual, p.loss));
+                bar.set_message(format!(
+                    "t={} residual={:.4} loss={:.3}",
+                    p.timestep, p.boundary_residual, p.loss
+                ));
             }
             PlanUpdate::Preview(p) => bar.println(format!("preview at step {}", p.step)),
-            PlanUpdate::Retrying { endpoint, status } => {
-                bar.println(format!("{endpoint}: {} — retrying on another replica", status.message()))
-            }
+            PlanUpdate::Retrying { endpoint, status } => bar.println(format!(
+                "{endpoint}: {} — retrying on another replica",
+                status.message()
+            )),
         })
         .await;
     bar.finish_and_clear();
-    let result = result.map_err(|s| anyhow::anyhow!("plan failed: {:?}: {}", s.code(), s.message()))?;
-    std::fs::write(&out, serde_json::to_vec_pretty(&result_json(&result, accepted.as_ref()))?)?;
+    let result =
+        result.map_err(|s| anyhow::anyhow!("plan failed: {:?}: {}", s.code(), s.message()))?;
+    std::fs::write(
+        &out,
+        serde_json::to_vec_pretty(&result_json(&result, accepted.as_ref()))?,
+    )?;
     if let Some(csv) = csv {
         std::fs::write(&csv, actions_csv(&result))?;
     }
@@ -243,7 +288,8 @@ async fn run_plan(
             std::fs::write(dir.join(format!("frame_{i:03}.png")), png)?;
         }
         if !result.frames_png.is_empty() {
-            contact_sheet(&result.frames_png, sheet_columns)?.save(dir.join("contact_sheet.png"))?;
+            contact_sheet(&result.frames_png, sheet_columns)?
+                .save(dir.join("contact_sheet.png"))?;
         }
     }
     let s = result.stats.unwrap_or_default();
@@ -263,7 +309,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 async fn run_bench(
-    client: Client, start: PathBuf, goal: PathBuf, opts: PlanOpts, concurrency: usize, requests: usize, mix: bool,
+    client: Client,
+    start: PathBuf,
+    goal: PathBuf,
+    opts: PlanOpts,
+    concurrency: usize,
+    requests: usize,
+    mix: bool,
     json: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     let base = plan_request(&start, &goal, opts.to_proto(false))?;
@@ -281,12 +333,19 @@ async fn run_bench(
                 }
                 let mut req = base.clone();
                 if mix {
-                    let methods = [pb::Method::Compositional, pb::Method::Diffcollage, pb::Method::Unguided];
+                    let methods = [
+                        pb::Method::Compositional,
+                        pb::Method::Diffcollage,
+                        pb::Method::Unguided,
+                    ];
                     req.options.as_mut().unwrap().method = methods[i % 3] as i32;
                 }
                 let started = Instant::now();
                 let r = client.plan(req, |_| {}).await;
-                out.push((started.elapsed().as_secs_f64(), r.err().map(|s| format!("{:?}", s.code()))));
+                out.push((
+                    started.elapsed().as_secs_f64(),
+                    r.err().map(|s| format!("{:?}", s.code())),
+                ));
             }
             out
         }));
@@ -321,11 +380,32 @@ async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let client = client(&cli.conn)?;
     match cli.command {
-        Command::Plan { start, goal, opts, out, csv, frames_dir, sheet_columns } => {
-            run_plan(&client, start, goal, opts, out, csv, frames_dir, sheet_columns).await
+        Command::Plan {
+            start,
+            goal,
+            opts,
+            out,
+            csv,
+            frames_dir,
+            sheet_columns,
+        } => {
+            run_plan(
+                &client,
+                start,
+                goal,
+                opts,
+                out,
+                csv,
+                frames_dir,
+                sheet_columns,
+            )
+            .await
         }
         Command::Info => {
-            let info = client.model_info().await.map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?;
+            let info = client
+                .model_info()
+                .await
+                .map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?;
             println!("{info:#?}");
             Ok(())
         }
@@ -334,14 +414,42 @@ async fn main() -> anyhow::Result<()> {
             for (url, r) in client.health().await {
                 match r {
                     Ok(true) => println!("{url}: SERVING"),
-                    Ok(false) => { all = false; println!("{url}: NOT_SERVING") }
-                    Err(s) => { all = false; println!("{url}: {:?} {}", s.code(), s.message()) }
+                    Ok(false) => {
+                        all = false;
+                        println!("{url}: NOT_SERVING")
+                    }
+                    Err(s) => {
+                        all = false;
+                        println!("{url}: {:?} {}", s.code(), s.message())
+                    }
                 }
             }
-            if all { Ok(()) } else { std::process::exit(1) }
+            if all {
+                Ok(())
+            } else {
+                std::process::exit(1)
+            }
         }
-        Command::Bench { start, goal, opts, concurrency, requests, mix_methods, json } => {
-            run_bench(client, start, goal, opts, concurrency, requests, mix_methods, json).await
+        Command::Bench {
+            start,
+            goal,
+            opts,
+            concurrency,
+            requests,
+            mix_methods,
+            json,
+        } => {
+            run_bench(
+                client,
+                start,
+                goal,
+                opts,
+                concurrency,
+                requests,
+                mix_methods,
+                json,
+            )
+            .await
         }
     }
 }

@@ -99,7 +99,9 @@ fn default_steps() -> usize {
     50
 }
 fn default_layout() -> Vec<String> {
-    ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper"].map(String::from).to_vec()
+    ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper"]
+        .map(String::from)
+        .to_vec()
 }
 
 /// A TorchScript module on a device, run in its precision with float32 in and out.
@@ -111,16 +113,28 @@ pub struct TorchModule {
 }
 
 impl TorchModule {
-    fn load(name: &'static str, path: PathBuf, device: Device, precision: Precision) -> Result<Self> {
+    fn load(
+        name: &'static str,
+        path: PathBuf,
+        device: Device,
+        precision: Precision,
+    ) -> Result<Self> {
         if !path.is_file() {
-            return Err(PlannerError::bundle(&path, format!("{name}: file not found")));
+            return Err(PlannerError::bundle(
+                &path,
+                format!("{name}: file not found"),
+            ));
         }
-        let mut module = CModule::load_on_device(&path, device)
-            .map_err(|e| PlannerError::bundle(&path, format!("{name}: not a TorchScript module: {e}")))?;
+        let mut module = CModule::load_on_device(&path, device).map_err(|e| {
+            PlannerError::bundle(&path, format!("{name}: not a TorchScript module: {e}"))
+        })?;
         module.set_eval();
         if precision != Precision::Float32 {
             if device == Device::Cpu {
-                return Err(PlannerError::bundle(&path, format!("{name}: {precision:?} needs a CUDA device")));
+                return Err(PlannerError::bundle(
+                    &path,
+                    format!("{name}: {precision:?} needs a CUDA device"),
+                ));
             }
             module.to(device, precision.kind(), false);
         }
@@ -128,7 +142,12 @@ impl TorchModule {
         for (_, p) in module.named_parameters()? {
             let _ = p.set_requires_grad(false);
         }
-        Ok(Self { name, path, module, kind: precision.kind() })
+        Ok(Self {
+            name,
+            path,
+            module,
+            kind: precision.kind(),
+        })
     }
 
     fn cast_in(&self, x: &Tensor) -> Tensor {
@@ -145,20 +164,44 @@ impl TorchModule {
             // Cosmos CI encoders return a tuple whose first element is the latent.
             IValue::Tuple(mut items) if !items.is_empty() => match items.swap_remove(0) {
                 IValue::Tensor(t) => t,
-                other => return Err(self.interface(format!("first tuple element is {other:?}, expected a tensor"))),
+                other => {
+                    return Err(self.interface(format!(
+                        "first tuple element is {other:?}, expected a tensor"
+                    )))
+                }
             },
-            _ => return Err(self.interface("expected a tensor or a tuple whose first element is a tensor".into())),
+            _ => {
+                return Err(self.interface(
+                    "expected a tensor or a tuple whose first element is a tensor".into(),
+                ))
+            }
         };
-        Ok(if t.kind() == Kind::Float { t } else { t.to_kind(Kind::Float) })
+        Ok(if t.kind() == Kind::Float {
+            t
+        } else {
+            t.to_kind(Kind::Float)
+        })
     }
 
     /// Runs the module on tensors and returns its (first) output tensor as float32.
     pub fn run(&self, inputs: &[&Tensor]) -> Result<Tensor> {
         let args: Vec<IValue> = inputs
             .iter()
-            .map(|t| IValue::Tensor(if t.is_floating_point() { self.cast_in(t) } else { t.shallow_clone() }))
+            .map(|t| {
+                IValue::Tensor(if t.is_floating_point() {
+                    self.cast_in(t)
+                } else {
+                    t.shallow_clone()
+                })
+            })
             .collect();
-        let out = self.module.forward_is(&args).map_err(|e| PlannerError::Model { module: self.name, source: e })?;
+        let out = self
+            .module
+            .forward_is(&args)
+            .map_err(|e| PlannerError::Model {
+                module: self.name,
+                source: e,
+            })?;
         self.output_tensor(out)
     }
 
@@ -176,7 +219,10 @@ impl TorchModule {
             other => other,
         })?;
         if out.size() != expected {
-            return Err(self.interface(format!("output shape {:?}, expected {expected:?}", out.size())));
+            return Err(self.interface(format!(
+                "output shape {:?}, expected {expected:?}",
+                out.size()
+            )));
         }
         Ok(())
     }
@@ -227,7 +273,8 @@ impl Bundle {
         let path = dir.join("bundle.toml");
         let text = std::fs::read_to_string(&path)
             .map_err(|e| PlannerError::bundle(&path, format!("cannot read manifest: {e}")))?;
-        toml::from_str(&text).map_err(|e| PlannerError::bundle(&path, format!("invalid manifest: {e}")))
+        toml::from_str(&text)
+            .map_err(|e| PlannerError::bundle(&path, format!("invalid manifest: {e}")))
     }
 
     /// Loads every module on `device` and validates the interfaces with a warm-up forward.
@@ -237,13 +284,26 @@ impl Bundle {
         let manifest_path = dir.join("bundle.toml");
         let d = &manifest.denoiser;
         if d.schedule.kind != "cosine" {
-            return Err(PlannerError::bundle(&manifest_path, format!("schedule kind '{}' unsupported (expected 'cosine')", d.schedule.kind)));
+            return Err(PlannerError::bundle(
+                &manifest_path,
+                format!(
+                    "schedule kind '{}' unsupported (expected 'cosine')",
+                    d.schedule.kind
+                ),
+            ));
         }
-        if d.clip_frames < 2 || d.schedule.train_steps < 2 || d.latent_shape.iter().any(|&s| s < 1) {
-            return Err(PlannerError::bundle(&manifest_path, "need clip_frames >= 2, train_steps >= 2 and a positive latent_shape"));
+        if d.clip_frames < 2 || d.schedule.train_steps < 2 || d.latent_shape.iter().any(|&s| s < 1)
+        {
+            return Err(PlannerError::bundle(
+                &manifest_path,
+                "need clip_frames >= 2, train_steps >= 2 and a positive latent_shape",
+            ));
         }
         if !(1..=d.schedule.train_steps).contains(&d.default_sampling_steps) {
-            return Err(PlannerError::bundle(&manifest_path, "default_sampling_steps must be in 1..=train_steps"));
+            return Err(PlannerError::bundle(
+                &manifest_path,
+                "default_sampling_steps must be in 1..=train_steps",
+            ));
         }
         let idm = &manifest.inverse_dynamics;
         let a = idm.action_layout.len();
@@ -253,7 +313,10 @@ impl Bundle {
                 idm.action_min.len(), idm.action_max.len())));
         }
         if !(idm.control_rate_hz > 0.0) {
-            return Err(PlannerError::bundle(&manifest_path, "control_rate_hz must be positive"));
+            return Err(PlannerError::bundle(
+                &manifest_path,
+                "control_rate_hz must be positive",
+            ));
         }
 
         let hash = bundle_hash(&dir, &manifest)?;
@@ -263,19 +326,39 @@ impl Bundle {
 
         let tokenizer = match &manifest.tokenizer {
             TokenizerManifest::None => None,
-            TokenizerManifest::Cosmos { encoder, decoder, input_height, input_width, latent_scale, precision } => {
-                let enc = TorchModule::load("tokenizer encoder", dir.join(encoder), device, *precision)?;
-                let dec = TorchModule::load("tokenizer decoder", dir.join(decoder), device, *precision)?;
+            TokenizerManifest::Cosmos {
+                encoder,
+                decoder,
+                input_height,
+                input_width,
+                latent_scale,
+                precision,
+            } => {
+                let enc =
+                    TorchModule::load("tokenizer encoder", dir.join(encoder), device, *precision)?;
+                let dec =
+                    TorchModule::load("tokenizer decoder", dir.join(decoder), device, *precision)?;
                 let (ih, iw) = (*input_height as i64, *input_width as i64);
                 enc.check(&[&Tensor::zeros([1, 3, ih, iw], opts)], &[1, c, h, w])?;
                 dec.check(&[&Tensor::zeros([1, c, h, w], opts)], &[1, 3, ih, iw])?;
-                Some(Tokenizer { encoder: enc, decoder: dec, input_height: *input_height, input_width: *input_width, latent_scale: *latent_scale })
+                Some(Tokenizer {
+                    encoder: enc,
+                    decoder: dec,
+                    input_height: *input_height,
+                    input_width: *input_width,
+                    latent_scale: *latent_scale,
+                })
             }
         };
 
         let ema = TorchModule::load("denoiser ema", dir.join(&d.ema), device, d.precision)?;
         let online = match &d.online {
-            Some(p) if *p != d.ema => Some(TorchModule::load("denoiser online", dir.join(p), device, d.precision)?),
+            Some(p) if *p != d.ema => Some(TorchModule::load(
+                "denoiser online",
+                dir.join(p),
+                device,
+                d.precision,
+            )?),
             _ => None,
         };
         let x = Tensor::zeros([2, t, c, h, w], opts);
@@ -284,7 +367,12 @@ impl Bundle {
             m.check(&[&x, &ts], &[2, t, c, h, w])?;
         }
 
-        let model = TorchModule::load("inverse dynamics", dir.join(&idm.model), device, idm.precision)?;
+        let model = TorchModule::load(
+            "inverse dynamics",
+            dir.join(&idm.model),
+            device,
+            idm.precision,
+        )?;
         let z = Tensor::zeros([2, c, h, w], opts);
         model.check(&[&z, &z], &[2, a as i64])?;
         let action_min = Tensor::from_slice(&idm.action_min).to_device(device);
@@ -314,9 +402,15 @@ impl Bundle {
 pub fn bundle_hash(dir: &Path, manifest: &Manifest) -> Result<String> {
     let mut hasher = Sha256::new();
     let manifest_path = dir.join("bundle.toml");
-    hasher.update(std::fs::read(&manifest_path).map_err(|e| PlannerError::bundle(&manifest_path, e.to_string()))?);
+    hasher.update(
+        std::fs::read(&manifest_path)
+            .map_err(|e| PlannerError::bundle(&manifest_path, e.to_string()))?,
+    );
     let mut files: Vec<&PathBuf> = Vec::new();
-    if let TokenizerManifest::Cosmos { encoder, decoder, .. } = &manifest.tokenizer {
+    if let TokenizerManifest::Cosmos {
+        encoder, decoder, ..
+    } = &manifest.tokenizer
+    {
         files.extend([encoder, decoder]);
     }
     files.push(&manifest.denoiser.ema);
@@ -324,7 +418,10 @@ pub fn bundle_hash(dir: &Path, manifest: &Manifest) -> Result<String> {
     files.push(&manifest.inverse_dynamics.model);
     for rel in files {
         let path = dir.join(rel);
-        let bytes = std::fs::read(&path).map_err(|e| PlannerError::bundle(&path, format!("cannot read: {e}")))?;
+        let bytes = std::fs::read(&path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => PlannerError::bundle(&path, "file not found"),
+            _ => PlannerError::bundle(&path, format!("cannot read: {e}")),
+        })?;
         hasher.update(rel.to_string_lossy().as_bytes());
         hasher.update([0u8]);
         hasher.update(&bytes);

@@ -6,7 +6,10 @@ pub enum PlannerError {
     #[error("bundle {path}: {message}")]
     Bundle { path: PathBuf, message: String },
     #[error("invalid {field}: {message}")]
-    InvalidInput { field: &'static str, message: String },
+    InvalidInput {
+        field: &'static str,
+        message: String,
+    },
     #[error("numerical failure: {0}")]
     NonFinite(String),
     #[error("device: {0}")]
@@ -23,10 +26,16 @@ pub enum PlannerError {
 
 impl PlannerError {
     pub fn bundle(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
-        Self::Bundle { path: path.into(), message: message.into() }
+        Self::Bundle {
+            path: path.into(),
+            message: message.into(),
+        }
     }
     pub fn invalid(field: &'static str, message: impl Into<String>) -> Self {
-        Self::InvalidInput { field, message: message.into() }
+        Self::InvalidInput {
+            field,
+            message: message.into(),
+        }
     }
 }
 

@@ -26,7 +26,10 @@ fn sync_residual(x0: &Tensor, start: &Tensor, goal: &Tensor) -> Tensor {
     let last = last_frame(x0);
     let prev = Tensor::cat(&[start.unsqueeze(0), last.narrow(0, 0, n - 1)], 0);
     let next = Tensor::cat(&[first.narrow(0, 1, n - 1), goal.unsqueeze(0)], 0);
-    Tensor::cat(&[(first - prev).flatten(0, -1), (last - next).flatten(0, -1)], 0)
+    Tensor::cat(
+        &[(first - prev).flatten(0, -1), (last - next).flatten(0, -1)],
+        0,
+    )
 }
 
 /// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11), without building `Sigma^-1`.
@@ -37,7 +40,13 @@ pub fn sync_loss(x0: &Tensor, start: &Tensor, goal: &Tensor) -> Tensor {
 /// `L_async` (Eq. 12): anchors to start and goal, forward messages `gamma^i ||sg(B_i x̂_i) -
 /// A_{i+1} x_{i+1}||` and backward messages `gamma^{n-i} ||B_i x_i - sg(A_{i+1} x̂_{i+1})||`,
 /// where `x̂` are the online model's estimates (targets, never differentiated).
-pub fn async_loss(x0: &Tensor, x0_target: &Tensor, start: &Tensor, goal: &Tensor, gamma: f64) -> Tensor {
+pub fn async_loss(
+    x0: &Tensor,
+    x0_target: &Tensor,
+    start: &Tensor,
+    goal: &Tensor,
+    gamma: f64,
+) -> Tensor {
     let n = x0.size()[0];
     let first = first_frame(x0);
     let last = last_frame(x0);
@@ -52,18 +61,31 @@ pub fn async_loss(x0: &Tensor, x0_target: &Tensor, start: &Tensor, goal: &Tensor
     let forward = per_boundary(target_last.narrow(0, 0, n - 1) - first.narrow(0, 1, n - 1));
     let backward = per_boundary(last.narrow(0, 0, n - 1) - target_first.narrow(0, 1, n - 1));
     let weights = |exponents: Vec<f64>| {
-        Tensor::from_slice(&exponents.iter().map(|e| gamma.powf(*e) as f32).collect::<Vec<_>>())
-            .to_device(x0.device())
+        Tensor::from_slice(
+            &exponents
+                .iter()
+                .map(|e| gamma.powf(*e) as f32)
+                .collect::<Vec<_>>(),
+        )
+        .to_device(x0.device())
     };
     let forward_w = weights((1..n).map(|i| i as f64).collect()); // gamma^i, i = 1..n-1
     let backward_w = weights((1..n).map(|i| (n - i) as f64).collect()); // gamma^{n-i}
-    anchors + (forward * forward_w).sum(tch::Kind::Float) + (backward * backward_w).sum(tch::Kind::Float)
+    anchors
+        + (forward * forward_w).sum(tch::Kind::Float)
+        + (backward * backward_w).sum(tch::Kind::Float)
 }
 
 /// Diffusion Sphere Guidance step (Eq. 13): `d* = -r grad/||grad||`, `d_sample = sigma eps`,
 /// `d_m = d_sample + g_r (d* - d_sample)`, `x_{t-1} = mu + r d_m/||d_m||`, `r = sqrt(s) sigma`,
 /// with every norm over the whole request (all of its factors).
-pub fn dsg_step(mu: &Tensor, grad: &Tensor, eps: &Tensor, sigma: f64, guidance_weight: f64) -> Tensor {
+pub fn dsg_step(
+    mu: &Tensor,
+    grad: &Tensor,
+    eps: &Tensor,
+    sigma: f64,
+    guidance_weight: f64,
+) -> Tensor {
     if sigma == 0.0 {
         return mu.shallow_clone();
     }
@@ -95,8 +117,9 @@ pub fn merge_factors(x: &Tensor) -> Tensor {
 
 /// Merged plan `[n(T-1)+1, ...]` -> overlapping factors `[n, T, ...]`.
 pub fn split_factors(z: &Tensor, factors: i64, clip_frames: i64) -> Tensor {
-    let chunks: Vec<Tensor> =
-        (0..factors).map(|i| z.narrow(0, i * (clip_frames - 1), clip_frames)).collect();
+    let chunks: Vec<Tensor> = (0..factors)
+        .map(|i| z.narrow(0, i * (clip_frames - 1), clip_frames))
+        .collect();
     Tensor::stack(&chunks, 0)
 }
 
@@ -119,7 +142,10 @@ pub fn boundary_residual(x: &Tensor) -> f64 {
 /// RMS of `A_1 x_1 - s` and of `B_n x_n - g`.
 pub fn anchor_residuals(x: &Tensor, start: &Tensor, goal: &Tensor) -> (f64, f64) {
     let n = x.size()[0];
-    (rms(&(first_frame(x).get(0) - start)), rms(&(last_frame(x).get(n - 1) - goal)))
+    (
+        rms(&(first_frame(x).get(0) - start)),
+        rms(&(last_frame(x).get(n - 1) - goal)),
+    )
 }
 
 #[cfg(test)]
@@ -147,7 +173,10 @@ mod tests {
         let (a, b) = (select(0), select(t - 1));
         let big = Tensor::zeros([(n * m) as i64, (n * m) as i64], OPTS);
         let eta = Tensor::zeros([(n * m) as i64], OPTS);
-        let block = |i: usize, j: usize| big.narrow(0, (i * m) as i64, m as i64).narrow(1, (j * m) as i64, m as i64);
+        let block = |i: usize, j: usize| {
+            big.narrow(0, (i * m) as i64, m as i64)
+                .narrow(1, (j * m) as i64, m as i64)
+        };
         for i in 0..n {
             let diag = a.tr().matmul(&a) + b.tr().matmul(&b);
             block(i, i).copy_(&diag);
@@ -156,8 +185,10 @@ mod tests {
                 block(i + 1, i).copy_(&(-a.tr().matmul(&b)));
             }
         }
-        eta.narrow(0, 0, m as i64).copy_(&a.tr().matmul(&s.flatten(0, -1)));
-        eta.narrow(0, ((n - 1) * m) as i64, m as i64).copy_(&b.tr().matmul(&g.flatten(0, -1)));
+        eta.narrow(0, 0, m as i64)
+            .copy_(&a.tr().matmul(&s.flatten(0, -1)));
+        eta.narrow(0, ((n - 1) * m) as i64, m as i64)
+            .copy_(&b.tr().matmul(&g.flatten(0, -1)));
         (big, eta)
     }
 
@@ -177,7 +208,8 @@ mod tests {
     #[test]
     fn async_loss_never_differentiates_targets() {
         let x = Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let target = Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let target =
+            Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let s = Tensor::randn([2, 2, 2], (Kind::Float, Device::Cpu));
         let g = Tensor::randn([2, 2, 2], (Kind::Float, Device::Cpu));
         let loss = async_loss(&x, &target, &s, &g, 0.6);
@@ -187,7 +219,12 @@ mod tests {
             Err(_) => {}
             Ok(g) => assert!(!g[1].defined() || max_abs(&g[1]) == 0.0),
         }
-        let gx = Tensor::run_backward(&[&async_loss(&x, &target, &s, &g, 0.6)], &[&x], false, false);
+        let gx = Tensor::run_backward(
+            &[&async_loss(&x, &target, &s, &g, 0.6)],
+            &[&x],
+            false,
+            false,
+        );
         assert!(max_abs(&gx[0]) > 0.0);
     }
 
@@ -213,7 +250,10 @@ mod tests {
             let x = dsg_step(&mu, &grad, &eps, sigma, g_r);
             let r = (mu.numel() as f64).sqrt() * sigma;
             let dist = f64::try_from((&x - &mu).norm()).unwrap();
-            assert!((dist - r).abs() < 1e-9 * r.max(1.0), "sigma {sigma}: {dist} vs {r}");
+            assert!(
+                (dist - r).abs() < 1e-9 * r.max(1.0),
+                "sigma {sigma}: {dist} vs {r}"
+            );
         }
         // g_r = 1: pure steepest descent direction.
         let x = dsg_step(&mu, &grad, &eps, 0.3, 1.0);

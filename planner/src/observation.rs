@@ -12,7 +12,11 @@ use crate::error::{PlannerError, Result};
 #[derive(Debug, Clone, PartialEq)]
 pub enum Observation {
     /// `[3, H, W]` float pixels in [-1, 1] at the tokenizer's input size (row-major).
-    Pixels { height: u32, width: u32, chw: Vec<f32> },
+    Pixels {
+        height: u32,
+        width: u32,
+        chw: Vec<f32>,
+    },
     /// One latent frame of the bundle's `latent_shape`, already scaled (diffusion space).
     Latent(Vec<f32>),
 }
@@ -26,42 +30,79 @@ pub struct ImageLimits {
 /// Decodes PNG/JPEG bytes into RGB8, refusing images over the pixel limit before allocating them.
 pub fn decode_image(field: &'static str, bytes: &[u8], limits: ImageLimits) -> Result<RgbImage> {
     if bytes.len() as u64 > limits.max_bytes {
-        return Err(PlannerError::invalid(field, format!("encoded image is {} bytes, limit {}", bytes.len(), limits.max_bytes)));
+        return Err(PlannerError::invalid(
+            field,
+            format!(
+                "encoded image is {} bytes, limit {}",
+                bytes.len(),
+                limits.max_bytes
+            ),
+        ));
     }
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| PlannerError::invalid(field, format!("cannot read image: {e}")))?;
-    if !matches!(reader.format(), Some(image::ImageFormat::Png | image::ImageFormat::Jpeg)) {
+    if !matches!(
+        reader.format(),
+        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg)
+    ) {
         return Err(PlannerError::invalid(field, "not a PNG or JPEG image"));
     }
     let (w, h) = reader
         .into_dimensions()
         .map_err(|e| PlannerError::invalid(field, format!("corrupt image header: {e}")))?;
     check_pixels(field, w, h, limits)?;
-    let mut reader = ImageReader::new(Cursor::new(bytes)).with_guessed_format().expect("cursor read cannot fail");
+    let mut reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .expect("cursor read cannot fail");
     let mut lim = image::Limits::default();
     lim.max_image_width = Some(w);
     lim.max_image_height = Some(h);
     lim.max_alloc = Some(limits.max_pixels.saturating_mul(8).max(1 << 20));
     reader.limits(lim);
-    let img = reader.decode().map_err(|e| PlannerError::invalid(field, format!("corrupt image: {e}")))?;
+    let img = reader
+        .decode()
+        .map_err(|e| PlannerError::invalid(field, format!("corrupt image: {e}")))?;
     Ok(img.to_rgb8())
 }
 
-pub fn check_pixels(field: &'static str, width: u32, height: u32, limits: ImageLimits) -> Result<()> {
+pub fn check_pixels(
+    field: &'static str,
+    width: u32,
+    height: u32,
+    limits: ImageLimits,
+) -> Result<()> {
     let pixels = width as u64 * height as u64;
     if width == 0 || height == 0 || pixels > limits.max_pixels {
-        return Err(PlannerError::invalid(field, format!("image is {width}x{height} = {pixels} pixels, must be 1..={}", limits.max_pixels)));
+        return Err(PlannerError::invalid(
+            field,
+            format!(
+                "image is {width}x{height} = {pixels} pixels, must be 1..={}",
+                limits.max_pixels
+            ),
+        ));
     }
     Ok(())
 }
 
 /// Wraps raw interleaved RGB8 pixels, checking that the buffer matches width*height*3.
-pub fn raw_image(field: &'static str, width: u32, height: u32, rgb8: Vec<u8>, limits: ImageLimits) -> Result<RgbImage> {
+pub fn raw_image(
+    field: &'static str,
+    width: u32,
+    height: u32,
+    rgb8: Vec<u8>,
+    limits: ImageLimits,
+) -> Result<RgbImage> {
     check_pixels(field, width, height, limits)?;
     let expected = width as usize * height as usize * 3;
     if rgb8.len() != expected {
-        return Err(PlannerError::invalid(field, format!("raw image has {} bytes, expected width*height*3 = {expected}", rgb8.len())));
+        return Err(PlannerError::invalid(
+            field,
+            format!(
+                "raw image has {} bytes, expected width*height*3 = {expected}",
+                rgb8.len()
+            ),
+        ));
     }
     Ok(RgbImage::from_raw(width, height, rgb8).expect("length checked"))
 }
@@ -108,19 +149,25 @@ pub fn frame_to_png(frame: &Tensor) -> Result<Vec<u8>> {
 mod tests {
     use super::*;
 
-    const LIMITS: ImageLimits = ImageLimits { max_pixels: 64 * 64, max_bytes: 1 << 20 };
+    const LIMITS: ImageLimits = ImageLimits {
+        max_pixels: 64 * 64,
+        max_bytes: 1 << 20,
+    };
 
     fn png(w: u32, h: u32) -> Vec<u8> {
         let img = RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 7]));
         let mut out = Vec::new();
-        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
         out
     }
 
     #[test]
     fn decodes_resizes_and_scales() {
         let img = decode_image("start", &png(40, 20), LIMITS).unwrap();
-        let Observation::Pixels { chw, .. } = to_pixels(&img, 16, 16) else { panic!() };
+        let Observation::Pixels { chw, .. } = to_pixels(&img, 16, 16) else {
+            panic!()
+        };
         assert_eq!(chw.len(), 3 * 16 * 16);
         assert!(chw.iter().all(|v| (-1.0..=1.0).contains(v)));
     }
@@ -129,9 +176,14 @@ mod tests {
     fn rejects_corrupt_oversized_and_mismatched_images() {
         let mut bad = png(8, 8);
         bad.truncate(bad.len() / 2);
-        assert!(matches!(decode_image("start", &bad, LIMITS), Err(PlannerError::InvalidInput { field: "start", .. })));
+        assert!(matches!(
+            decode_image("start", &bad, LIMITS),
+            Err(PlannerError::InvalidInput { field: "start", .. })
+        ));
         assert!(decode_image("goal", b"not an image", LIMITS).is_err());
-        let err = decode_image("goal", &png(100, 100), LIMITS).unwrap_err().to_string();
+        let err = decode_image("goal", &png(100, 100), LIMITS)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("4096"), "{err}");
         assert!(raw_image("start", 2, 2, vec![0; 11], LIMITS).is_err());
         assert!(raw_image("start", 2, 2, vec![0; 12], LIMITS).is_ok());

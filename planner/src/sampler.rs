@@ -10,7 +10,8 @@ use tch::{Device, Kind, Tensor};
 use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
-    anchor_residuals, async_loss, boundary_residual, dsg_step, merge_factors, split_factors, sync_loss,
+    anchor_residuals, async_loss, boundary_residual, dsg_step, merge_factors, split_factors,
+    sync_loss,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -181,7 +182,10 @@ impl Sampler {
             Vec::new().into_iter()
         } else {
             let tok = self.bundle.tokenizer.as_ref().ok_or_else(|| {
-                PlannerError::invalid("start", "this bundle has no tokenizer: give latent observations")
+                PlannerError::invalid(
+                    "start",
+                    "this bundle has no tokenizer: give latent observations",
+                )
             })?;
             let batch = Tensor::stack(&pixels, 0).to_device(device);
             let z = tch::no_grad(|| tok.encoder.run(&[&batch]))? * tok.latent_scale;
@@ -191,7 +195,9 @@ impl Sampler {
             .iter()
             .map(|o| match o {
                 Observation::Pixels { .. } => Ok(encoded.next().expect("one latent per image")),
-                Observation::Latent(v) => Ok(Tensor::from_slice(v).view(shape.as_slice()).to_device(device)),
+                Observation::Latent(v) => Ok(Tensor::from_slice(v)
+                    .view(shape.as_slice())
+                    .to_device(device)),
             })
             .collect()
     }
@@ -203,14 +209,31 @@ impl Sampler {
         let mut shape = vec![spec.merged_frames(t as usize) as i64];
         shape.extend(self.frame_shape());
         let z = noise::draw(spec.seed, noise::INITIAL_STREAM, &shape, self.device());
-        let x = if spec.method == Method::DiffCollage { z } else { split_factors(&z, n, t) };
+        let x = if spec.method == Method::DiffCollage {
+            z
+        } else {
+            split_factors(&z, n, t)
+        };
         let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
-        PlanState { spec, start, goal, x, timesteps, step: 0, tweedie: None, factor_tweedie: None }
+        PlanState {
+            spec,
+            start,
+            goal,
+            x,
+            timesteps,
+            step: 0,
+            tweedie: None,
+            factor_tweedie: None,
+        }
     }
 
     fn factor_view(&self, state: &PlanState) -> Tensor {
         if state.spec.method == Method::DiffCollage {
-            split_factors(&state.x, state.spec.factors as i64, self.bundle.clip_frames() as i64)
+            split_factors(
+                &state.x,
+                state.spec.factors as i64,
+                self.bundle.clip_frames() as i64,
+            )
         } else {
             state.x.shallow_clone()
         }
@@ -226,19 +249,27 @@ impl Sampler {
 
     /// One diffusion step for every state (none may be done). The outer error is a failure of
     /// the whole batch (a model call failed); the inner ones fail single requests (NaN/Inf).
-    pub fn step(&self, states: &mut [&mut PlanState]) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
-        assert!(states.iter().all(|s| !s.is_done()), "step() on a finished plan");
+    pub fn step(
+        &self,
+        states: &mut [&mut PlanState],
+    ) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
+        assert!(
+            states.iter().all(|s| !s.is_done()),
+            "step() on a finished plan"
+        );
         let mut timings = StepTimings {
             factors: states.iter().map(|s| s.spec.factors).sum(),
             requests: states.len(),
             ..Default::default()
         };
-        let mut reports: Vec<Option<Result<StepReport>>> = (0..states.len()).map(|_| None).collect();
-        let (mut guided, mut plain): (Vec<(usize, &mut PlanState)>, Vec<(usize, &mut PlanState)>) = states
-            .iter_mut()
-            .map(|s| &mut **s)
-            .enumerate()
-            .partition(|(_, s)| matches!(s.spec.method, Method::Compositional(_)));
+        let mut reports: Vec<Option<Result<StepReport>>> =
+            (0..states.len()).map(|_| None).collect();
+        let (mut guided, mut plain): (Vec<(usize, &mut PlanState)>, Vec<(usize, &mut PlanState)>) =
+            states
+                .iter_mut()
+                .map(|s| &mut **s)
+                .enumerate()
+                .partition(|(_, s)| matches!(s.spec.method, Method::Compositional(_)));
         if !guided.is_empty() {
             let mut group: Vec<&mut PlanState> = guided.iter_mut().map(|(_, s)| &mut **s).collect();
             let out = self.guided_step(&mut group, &mut timings)?;
@@ -253,10 +284,22 @@ impl Sampler {
                 reports[*i] = Some(r);
             }
         }
-        Ok((reports.into_iter().map(|r| r.expect("every state stepped")).collect(), timings))
+        Ok((
+            reports
+                .into_iter()
+                .map(|r| r.expect("every state stepped"))
+                .collect(),
+            timings,
+        ))
     }
 
-    fn advance(&self, state: &mut PlanState, x_new: Tensor, x0: &Tensor, loss: f64) -> Result<StepReport> {
+    fn advance(
+        &self,
+        state: &mut PlanState,
+        x_new: Tensor,
+        x0: &Tensor,
+        loss: f64,
+    ) -> Result<StepReport> {
         let report = StepReport {
             step: state.step + 1,
             total_steps: state.timesteps.len(),
@@ -282,11 +325,21 @@ impl Sampler {
     }
 
     /// Compositional requests: EMA forward with autograd, online forward without, one backward.
-    fn guided_step(&self, states: &mut [&mut PlanState], timings: &mut StepTimings) -> Result<Vec<Result<StepReport>>> {
+    fn guided_step(
+        &self,
+        states: &mut [&mut PlanState],
+        timings: &mut StepTimings,
+    ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
-        let x_in = Tensor::cat(&states.iter().map(|s| s.x.shallow_clone()).collect::<Vec<_>>(), 0)
-            .detach()
-            .set_requires_grad(true);
+        let x_in = Tensor::cat(
+            &states
+                .iter()
+                .map(|s| s.x.shallow_clone())
+                .collect::<Vec<_>>(),
+            0,
+        )
+        .detach()
+        .set_requires_grad(true);
         let t_in = self.timestep_rows(states);
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
@@ -304,23 +357,29 @@ impl Sampler {
         for s in states.iter() {
             let n = s.spec.factors as i64;
             let (xi, ti) = (x0.narrow(0, offset, n), x0_target.narrow(0, offset, n));
-            let Method::Compositional(mp) = s.spec.method else { unreachable!() };
+            let Method::Compositional(mp) = s.spec.method else {
+                unreachable!()
+            };
             let loss = match mp {
                 MessagePassing::Sync => sync_loss(&xi, &s.start, &s.goal),
                 MessagePassing::Async => async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount),
                 MessagePassing::SyncAsync => {
-                    sync_loss(&xi, &s.start, &s.goal) + async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount)
+                    sync_loss(&xi, &s.start, &s.goal)
+                        + async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount)
                 }
             };
             losses.push(loss);
             offset += n;
         }
         let total = Tensor::stack(&losses, 0).sum(Kind::Float);
-        let (grad, d) = timed(device, || Tensor::f_run_backward(&[&total], &[&x_in], false, false));
+        let (grad, d) = timed(device, || {
+            Tensor::f_run_backward(&[&total], &[&x_in], false, false)
+        });
         timings.backward += d;
         let grad = grad?.pop().expect("one input");
         let x0 = x0.detach();
-        let loss_values = Vec::<f64>::try_from(Tensor::stack(&losses, 0).detach().to_kind(Kind::Double))?;
+        let loss_values =
+            Vec::<f64>::try_from(Tensor::stack(&losses, 0).detach().to_kind(Kind::Double))?;
 
         let mut offset = 0;
         let mut out = Vec::with_capacity(states.len());
@@ -330,7 +389,13 @@ impl Sampler {
             let c = self.coefficients(s);
             let mu = c.mean(&s.x, &x0_i);
             let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
-            let x_new = dsg_step(&mu, &grad.narrow(0, offset, n), &eps, c.sigma, s.spec.guidance_weight);
+            let x_new = dsg_step(
+                &mu,
+                &grad.narrow(0, offset, n),
+                &eps,
+                c.sigma,
+                s.spec.guidance_weight,
+            );
             s.tweedie = Some(merge_factors(&x0_i));
             out.push(self.advance(s, x_new, &x0_i, loss));
             offset += n;
@@ -339,10 +404,20 @@ impl Sampler {
     }
 
     /// Unguided and DiffCollage requests: one EMA forward without autograd.
-    fn plain_step(&self, states: &mut [&mut PlanState], timings: &mut StepTimings) -> Result<Vec<Result<StepReport>>> {
+    fn plain_step(
+        &self,
+        states: &mut [&mut PlanState],
+        timings: &mut StepTimings,
+    ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let _guard = tch::no_grad_guard();
-        let x_in = Tensor::cat(&states.iter().map(|s| self.factor_view(s)).collect::<Vec<_>>(), 0);
+        let x_in = Tensor::cat(
+            &states
+                .iter()
+                .map(|s| self.factor_view(s))
+                .collect::<Vec<_>>(),
+            0,
+        );
         let t_in = self.timestep_rows(states);
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
@@ -359,7 +434,11 @@ impl Sampler {
                 let merged = merge_factors(&x0_i);
                 let l = merged.size()[0];
                 let inpainted = Tensor::cat(
-                    &[s.start.unsqueeze(0), merged.narrow(0, 1, l - 2), s.goal.unsqueeze(0)],
+                    &[
+                        s.start.unsqueeze(0),
+                        merged.narrow(0, 1, l - 2),
+                        s.goal.unsqueeze(0),
+                    ],
                     0,
                 );
                 let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
@@ -382,13 +461,27 @@ impl Sampler {
         let device = self.device();
         let plans: Vec<Tensor> = states
             .iter()
-            .map(|s| if s.spec.method == Method::DiffCollage { s.x.shallow_clone() } else { merge_factors(&s.x) })
+            .map(|s| {
+                if s.spec.method == Method::DiffCollage {
+                    s.x.shallow_clone()
+                } else {
+                    merge_factors(&s.x)
+                }
+            })
             .collect();
         let idm = &self.bundle.inverse_dynamics;
         let (actions, idm_time) = timed(device, || -> Result<Tensor> {
-            let cur: Vec<Tensor> = plans.iter().map(|p| p.narrow(0, 0, p.size()[0] - 1)).collect();
-            let next: Vec<Tensor> = plans.iter().map(|p| p.narrow(0, 1, p.size()[0] - 1)).collect();
-            let a = idm.model.run(&[&Tensor::cat(&cur, 0), &Tensor::cat(&next, 0)])?;
+            let cur: Vec<Tensor> = plans
+                .iter()
+                .map(|p| p.narrow(0, 0, p.size()[0] - 1))
+                .collect();
+            let next: Vec<Tensor> = plans
+                .iter()
+                .map(|p| p.narrow(0, 1, p.size()[0] - 1))
+                .collect();
+            let a = idm
+                .model
+                .run(&[&Tensor::cat(&cur, 0), &Tensor::cat(&next, 0)])?;
             Ok((a + 1.0) * 0.5 * &idm.action_range + &idm.action_min)
         });
         let actions = actions?.to_device(Device::Cpu);
@@ -408,11 +501,15 @@ impl Sampler {
                 (Vec::new(), 0.0)
             };
             let factors = if s.spec.method == Method::DiffCollage {
-                s.factor_tweedie.as_ref().map(|t| t.shallow_clone()).unwrap_or_else(|| self.factor_view(s))
+                s.factor_tweedie
+                    .as_ref()
+                    .map(|t| t.shallow_clone())
+                    .unwrap_or_else(|| self.factor_view(s))
             } else {
                 s.x.shallow_clone()
             };
-            let (start_residual, goal_residual) = anchor_residuals(&self.factor_view(s), &s.start, &s.goal);
+            let (start_residual, goal_residual) =
+                anchor_residuals(&self.factor_view(s), &s.start, &s.goal);
             out.push(FinishedPlan {
                 latent_plan: plan.to_device(Device::Cpu),
                 actions: rows,
@@ -429,13 +526,26 @@ impl Sampler {
 
     /// Decodes merged latent frames `[L,C,h,w]` to PNGs (empty for state-space bundles).
     pub fn decode_frames(&self, plan: &Tensor) -> Result<Vec<Vec<u8>>> {
-        let Some(tok) = &self.bundle.tokenizer else { return Ok(Vec::new()) };
-        let images = tch::no_grad(|| tok.decoder.run(&[&(plan / tok.latent_scale)]))?.to_device(Device::Cpu);
-        images.unbind(0).iter().map(crate::observation::frame_to_png).collect()
+        let Some(tok) = &self.bundle.tokenizer else {
+            return Ok(Vec::new());
+        };
+        let images =
+            tch::no_grad(|| tok.decoder.run(&[&(plan / tok.latent_scale)]))?.to_device(Device::Cpu);
+        images
+            .unbind(0)
+            .iter()
+            .map(crate::observation::frame_to_png)
+            .collect()
     }
 
     /// Runs one request start to finish in-process (the reference point for serving overhead).
-    pub fn plan(&self, spec: PlanSpec, start: &Observation, goal: &Observation, decode: bool) -> Result<FinishedPlan> {
+    pub fn plan(
+        &self,
+        spec: PlanSpec,
+        start: &Observation,
+        goal: &Observation,
+        decode: bool,
+    ) -> Result<FinishedPlan> {
         let mut latents = self.encode(&[start, goal])?.into_iter();
         let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
         let mut state = self.start(spec, s, g);

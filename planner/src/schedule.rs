@@ -8,7 +8,11 @@ pub struct CosineSchedule {
 
 impl CosineSchedule {
     pub fn new(train_steps: usize) -> Self {
-        let abar = |u: f64| ((u + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let abar = |u: f64| {
+            ((u + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
         let n = train_steps as f64;
         let mut acc = 1.0;
         let alphas_cumprod = (0..train_steps)
@@ -43,7 +47,9 @@ impl CosineSchedule {
         if k == 1 {
             return vec![n - 1];
         }
-        (0..k).map(|i| (2 * (n - 1) * (k - 1 - i) + (k - 1)) / (2 * (k - 1))).collect()
+        (0..k)
+            .map(|i| (2 * (n - 1) * (k - 1 - i) + (k - 1)) / (2 * (k - 1)))
+            .collect()
     }
 
     /// DDIM coefficients for the step `t -> t_prev` with eta = 1.
@@ -89,10 +95,17 @@ mod tests {
     #[test]
     fn cosine_schedule_matches_reference_values() {
         let s = CosineSchedule::new(500);
-        assert!((s.alpha_bar(299) - 0.341).abs() < 1e-3, "abar[299] = {}", s.alpha_bar(299));
+        assert!(
+            (s.alpha_bar(299) - 0.341).abs() < 1e-3,
+            "abar[299] = {}",
+            s.alpha_bar(299)
+        );
         assert!(s.alpha_bar(499) < 1e-6, "abar[499] = {}", s.alpha_bar(499));
         assert!(s.alpha_bar(0) > 0.999);
-        assert!((1..500).all(|t| s.alpha_bar(t) < s.alpha_bar(t - 1)), "strictly decreasing");
+        assert!(
+            (1..500).all(|t| s.alpha_bar(t) < s.alpha_bar(t - 1)),
+            "strictly decreasing"
+        );
     }
 
     #[test]
@@ -105,7 +118,10 @@ mod tests {
             if k > 1 {
                 assert_eq!(*ts.last().unwrap(), 0);
             }
-            assert!(ts.windows(2).all(|w| w[0] > w[1]), "strictly descending for k={k}");
+            assert!(
+                ts.windows(2).all(|w| w[0] > w[1]),
+                "strictly descending for k={k}"
+            );
         }
         assert_eq!(s.timesteps(500), (0..500).rev().collect::<Vec<_>>());
     }

@@ -8,7 +8,11 @@ use clap::Parser;
 use serde::Deserialize;
 
 #[derive(Debug, Clone, Default, Parser, Deserialize)]
-#[command(name = "cvp-server", version, about = "Compositional visual planning gRPC server")]
+#[command(
+    name = "cvp-server",
+    version,
+    about = "Compositional visual planning gRPC server"
+)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServerArgs {
     /// TOML file with any of the options below (snake_case keys); flags and env override it.
@@ -105,7 +109,11 @@ pub fn default_bundle() -> PathBuf {
             candidates.push(dir.join("../share/cvp/bundles/demo")); // installed layout
         }
     }
-    candidates.iter().find(|p| p.join("bundle.toml").is_file()).cloned().unwrap_or_else(|| rel.to_path_buf())
+    candidates
+        .iter()
+        .find(|p| p.join("bundle.toml").is_file())
+        .cloned()
+        .unwrap_or_else(|| rel.to_path_buf())
 }
 
 impl ServerArgs {
@@ -113,8 +121,10 @@ impl ServerArgs {
     pub fn resolve(self) -> anyhow::Result<ServerConfig> {
         let file: ServerArgs = match &self.config {
             Some(path) => {
-                let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
-                toml::from_str(&text).map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?;
+                toml::from_str(&text)
+                    .map_err(|e| anyhow::anyhow!("config {}: {e}", path.display()))?
             }
             None => ServerArgs::default(),
         };
@@ -125,7 +135,10 @@ impl ServerArgs {
         }
         let metrics_listen = match pick!(metrics_listen).as_deref() {
             Some("off") => None,
-            Some(a) => Some(a.parse().map_err(|e| anyhow::anyhow!("--metrics-listen '{a}': {e}"))?),
+            Some(a) => Some(
+                a.parse()
+                    .map_err(|e| anyhow::anyhow!("--metrics-listen '{a}': {e}"))?,
+            ),
             None => Some("0.0.0.0:9400".parse().unwrap()),
         };
         let tls = match (pick!(tls_cert), pick!(tls_key)) {
@@ -134,12 +147,21 @@ impl ServerArgs {
             _ => anyhow::bail!("TLS needs both --tls-cert and --tls-key (and they are required for --tls-client-ca)"),
         };
         let log_format = pick!(log_format).unwrap_or_else(|| "plain".into());
-        anyhow::ensure!(matches!(log_format.as_str(), "plain" | "json"), "--log-format must be plain or json, got '{log_format}'");
+        anyhow::ensure!(
+            matches!(log_format.as_str(), "plain" | "json"),
+            "--log-format must be plain or json, got '{log_format}'"
+        );
         let drain = pick!(drain_grace_seconds).unwrap_or(30.0);
-        anyhow::ensure!(drain >= 0.0 && drain.is_finite(), "--drain-grace-seconds must be >= 0");
+        anyhow::ensure!(
+            drain >= 0.0 && drain.is_finite(),
+            "--drain-grace-seconds must be >= 0"
+        );
         let max_queue = pick!(max_queue).unwrap_or(64);
         let max_batch_factors = pick!(max_batch_factors).unwrap_or(32);
-        anyhow::ensure!(max_queue >= 1 && max_batch_factors >= 1, "--max-queue and --max-batch-factors must be >= 1");
+        anyhow::ensure!(
+            max_queue >= 1 && max_batch_factors >= 1,
+            "--max-queue and --max-batch-factors must be >= 1"
+        );
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
             device: pick!(device).unwrap_or_else(|| "cpu".into()),
@@ -170,13 +192,21 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("server.toml");
         std::fs::write(&path, "max_queue = 5\nmax_factors = 4\ndevice = \"cpu\"\n").unwrap();
-        let args = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap(), "--max-factors", "8"]);
+        let args = ServerArgs::parse_from([
+            "cvp-server",
+            "--config",
+            path.to_str().unwrap(),
+            "--max-factors",
+            "8",
+        ]);
         let c = args.resolve().unwrap();
         assert_eq!(c.max_queue, 5);
         assert_eq!(c.max_factors, 8);
         assert_eq!(c.max_batch_factors, 32);
         std::fs::write(&path, "no_such_key = 1\n").unwrap();
-        let err = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap()]).resolve().unwrap_err();
+        let err = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap()])
+            .resolve()
+            .unwrap_err();
         assert!(err.to_string().contains("no_such_key"), "{err}");
     }
 }

@@ -78,7 +78,13 @@ impl EngineHandle {
 
 /// Starts the engine thread: it loads the bundle, warms every module up at the batch sizes it
 /// will use, then reports ready (or the load error) through the returned receiver.
-pub fn start(config: EngineConfig) -> (EngineHandle, oneshot::Receiver<anyhow::Result<()>>, std::thread::JoinHandle<()>) {
+pub fn start(
+    config: EngineConfig,
+) -> (
+    EngineHandle,
+    oneshot::Receiver<anyhow::Result<()>>,
+    std::thread::JoinHandle<()>,
+) {
     let (tx, rx) = mpsc::unbounded_channel();
     let (ready_tx, ready_rx) = oneshot::channel();
     let queued = Arc::new(AtomicUsize::new(0));
@@ -89,14 +95,26 @@ pub fn start(config: EngineConfig) -> (EngineHandle, oneshot::Receiver<anyhow::R
             if let Some(n) = config.threads {
                 tch::set_num_threads(n);
             }
-            let loaded = Bundle::load(&config.bundle, config.device).map(Sampler::new).and_then(|s| {
-                warm_up(&s, config.max_batch_factors)?;
-                Ok(s)
-            });
+            let loaded = Bundle::load(&config.bundle, config.device)
+                .map(Sampler::new)
+                .and_then(|s| {
+                    warm_up(&s, config.max_batch_factors)?;
+                    Ok(s)
+                });
             match loaded {
                 Ok(sampler) => {
                     let _ = ready_tx.send(Ok(()));
-                    Engine { sampler, rx, queued: q, config, pending: VecDeque::new(), active: Vec::new() }.run();
+                    let memory = DeviceMemory::new(config.device);
+                    Engine {
+                        memory,
+                        sampler,
+                        rx,
+                        queued: q,
+                        config,
+                        pending: VecDeque::new(),
+                        active: Vec::new(),
+                    }
+                    .run();
                 }
                 Err(e) => {
                     let _ = ready_tx.send(Err(anyhow::anyhow!("{e}")));
@@ -116,15 +134,34 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<(
     let image;
     if let Some(tok) = &sampler.bundle.tokenizer {
         let (h, w) = (tok.input_height, tok.input_width);
-        image = Observation::Pixels { height: h, width: w, chw: vec![0.0; (3 * h * w) as usize] };
+        image = Observation::Pixels {
+            height: h,
+            width: w,
+            chw: vec![0.0; (3 * h * w) as usize],
+        };
         obs.push(&image);
     }
     let latents = sampler.encode(&obs)?;
-    let spec = |method, factors| PlanSpec { method, factors, sampling_steps: 2, guidance_weight: 0.6, discount: 0.6, seed: 0 };
+    let spec = |method, factors| PlanSpec {
+        method,
+        factors,
+        sampling_steps: 2,
+        guidance_weight: 0.6,
+        discount: 0.6,
+        seed: 0,
+    };
     let guided = Method::Compositional(cvp_planner::MessagePassing::SyncAsync);
     for factors in [1, max_batch_factors.max(1)] {
-        let mut a = sampler.start(spec(guided, factors), latents[0].shallow_clone(), latents[1].shallow_clone());
-        let mut b = sampler.start(spec(Method::Unguided, factors), latents[0].shallow_clone(), latents[1].shallow_clone());
+        let mut a = sampler.start(
+            spec(guided, factors),
+            latents[0].shallow_clone(),
+            latents[1].shallow_clone(),
+        );
+        let mut b = sampler.start(
+            spec(Method::Unguided, factors),
+            latents[0].shallow_clone(),
+            latents[1].shallow_clone(),
+        );
         sampler.step(&mut [&mut a])?;
         sampler.step(&mut [&mut b])?;
         sampler.finish(&[&a], &[sampler.bundle.tokenizer.is_some()])?;
@@ -147,6 +184,47 @@ struct Engine {
     config: EngineConfig,
     pending: VecDeque<Job>,
     active: Vec<Active>,
+    memory: Option<DeviceMemory>,
+}
+
+/// `cvp_device_memory_used_bytes` from NVML (loaded at run time; absent on CPU-only machines).
+struct DeviceMemory {
+    nvml: nvml_wrapper::Nvml,
+    index: u32,
+    label: String,
+    last: Instant,
+}
+
+impl DeviceMemory {
+    fn new(device: Device) -> Option<Self> {
+        let Device::Cuda(i) = device else { return None };
+        match nvml_wrapper::Nvml::init() {
+            Ok(nvml) => Some(Self {
+                nvml,
+                index: i as u32,
+                label: format!("cuda:{i}"),
+                last: Instant::now() - Duration::from_secs(60),
+            }),
+            Err(e) => {
+                tracing::warn!(error = %e, "NVML unavailable: no cvp_device_memory_used_bytes");
+                None
+            }
+        }
+    }
+
+    fn update(&mut self) {
+        if self.last.elapsed() < Duration::from_secs(1) {
+            return;
+        }
+        self.last = Instant::now();
+        if let Ok(info) = self
+            .nvml
+            .device_by_index(self.index)
+            .and_then(|d| d.memory_info())
+        {
+            metrics::gauge!(m::DEVICE_MEMORY, "device" => self.label.clone()).set(info.used as f64);
+        }
+    }
 }
 
 impl Engine {
@@ -167,6 +245,9 @@ impl Engine {
                 self.step();
             }
             metrics::gauge!(m::ACTIVE_REQUESTS).set(self.active.len() as f64);
+            if let Some(mem) = &mut self.memory {
+                mem.update();
+            }
         }
     }
 
@@ -205,7 +286,10 @@ impl Engine {
     /// Moves queued requests into the batch while the factor budget allows (FIFO), encoding
     /// their start/goal observations in one tokenizer call.
     fn admit(&mut self) {
-        let mut budget = self.config.max_batch_factors.saturating_sub(self.active.iter().map(|a| a.state.factors()).sum());
+        let mut budget = self
+            .config
+            .max_batch_factors
+            .saturating_sub(self.active.iter().map(|a| a.state.factors()).sum());
         let mut jobs = Vec::new();
         while let Some(job) = self.pending.front() {
             let f = job.request.spec.factors;
@@ -221,7 +305,10 @@ impl Engine {
         }
         self.dequeued(jobs.len());
         let now = Instant::now();
-        let obs: Vec<&Observation> = jobs.iter().flat_map(|j| [&j.request.start, &j.request.goal]).collect();
+        let obs: Vec<&Observation> = jobs
+            .iter()
+            .flat_map(|j| [&j.request.start, &j.request.goal])
+            .collect();
         let t0 = Instant::now();
         let latents = self.sampler.encode(&obs);
         let encode_seconds = t0.elapsed().as_secs_f64() / jobs.len() as f64;
@@ -236,10 +323,17 @@ impl Engine {
                 let mut latents = latents.into_iter();
                 for job in jobs {
                     let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
-                    metrics::histogram!(m::QUEUE_DURATION).record(now.duration_since(job.accepted_at).as_secs_f64());
+                    metrics::histogram!(m::QUEUE_DURATION)
+                        .record(now.duration_since(job.accepted_at).as_secs_f64());
                     let _ = job.events.send(EngineEvent::Started);
                     let state = self.sampler.start(job.request.spec.clone(), s, g);
-                    self.active.push(Active { job, state, admitted_at: now, encode_seconds, sent_progress: false });
+                    self.active.push(Active {
+                        job,
+                        state,
+                        admitted_at: now,
+                        encode_seconds,
+                        sent_progress: false,
+                    });
                 }
             }
         }
@@ -252,14 +346,17 @@ impl Engine {
         }
         let _enter = step_span.enter();
         let t0 = Instant::now();
-        let mut states: Vec<&mut PlanState> = self.active.iter_mut().map(|a| &mut a.state).collect();
+        let mut states: Vec<&mut PlanState> =
+            self.active.iter_mut().map(|a| &mut a.state).collect();
         let result = self.sampler.step(&mut states);
         let (reports, timings) = match result {
             Ok(r) => r,
             Err(e) => {
                 tracing::error!(error = %e, "batched step failed; failing every request in the batch");
                 for a in self.active.drain(..) {
-                    a.job.fail(ServiceError::Internal(format!("batched model call failed: {e}")));
+                    a.job.fail(ServiceError::Internal(format!(
+                        "batched model call failed: {e}"
+                    )));
                 }
                 return;
             }
@@ -267,7 +364,8 @@ impl Engine {
         metrics::histogram!(m::STEP_DURATION).record(t0.elapsed().as_secs_f64());
         metrics::histogram!(m::FORWARD, "model" => "ema").record(timings.ema_forward.as_secs_f64());
         if !timings.online_forward.is_zero() {
-            metrics::histogram!(m::FORWARD, "model" => "online").record(timings.online_forward.as_secs_f64());
+            metrics::histogram!(m::FORWARD, "model" => "online")
+                .record(timings.online_forward.as_secs_f64());
         }
         if !timings.backward.is_zero() {
             metrics::histogram!(m::BACKWARD).record(timings.backward.as_secs_f64());
@@ -286,7 +384,8 @@ impl Engine {
                 Ok(r) => {
                     if !a.sent_progress {
                         a.sent_progress = true;
-                        metrics::histogram!(m::FIRST_PROGRESS).record(a.job.accepted_at.elapsed().as_secs_f64());
+                        metrics::histogram!(m::FIRST_PROGRESS)
+                            .record(a.job.accepted_at.elapsed().as_secs_f64());
                     }
                     let k = a.job.request.preview_every;
                     if k > 0 && r.step % k == 0 && r.step < r.total_steps {
@@ -311,11 +410,16 @@ impl Engine {
 
     fn finish(&mut self, finished: Vec<Active>) {
         let states: Vec<&PlanState> = finished.iter().map(|a| &a.state).collect();
-        let decode: Vec<bool> = finished.iter().map(|a| a.job.request.return_frames).collect();
+        let decode: Vec<bool> = finished
+            .iter()
+            .map(|a| a.job.request.return_frames)
+            .collect();
         match self.sampler.finish(&states, &decode) {
             Err(e) => {
                 for a in &finished {
-                    a.job.fail(ServiceError::Internal(format!("finishing the plan failed: {e}")));
+                    a.job.fail(ServiceError::Internal(format!(
+                        "finishing the plan failed: {e}"
+                    )));
                 }
             }
             Ok(plans) => {
@@ -341,22 +445,33 @@ fn progress(r: &StepReport) -> pb::Progress {
 }
 
 pub fn to_proto_tensor(t: &tch::Tensor) -> pb::Tensor {
-    let t = t.to_device(Device::Cpu).to_kind(tch::Kind::Float).contiguous();
+    let t = t
+        .to_device(Device::Cpu)
+        .to_kind(tch::Kind::Float)
+        .contiguous();
     let mut data = vec![0f32; t.numel()];
     t.copy_data(&mut data, t.numel());
-    pb::Tensor { shape: t.size(), data }
+    pb::Tensor {
+        shape: t.size(),
+        data,
+    }
 }
 
 fn preview(sampler: &Sampler, state: &PlanState, r: &StepReport) -> Option<pb::Preview> {
     let tweedie = state.merged_tweedie()?;
     let frames_png = sampler.decode_frames(tweedie).unwrap_or_default();
-    Some(pb::Preview { step: r.step as u32, latent_plan: Some(to_proto_tensor(tweedie)), frames_png })
+    Some(pb::Preview {
+        step: r.step as u32,
+        latent_plan: Some(to_proto_tensor(tweedie)),
+        frames_png,
+    })
 }
 
 fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanResult {
     let spec = &a.state.spec;
     let rate = sampler.bundle.inverse_dynamics.control_rate_hz;
-    let sampling_seconds = a.admitted_at.elapsed().as_secs_f64() - plan.decode_seconds - plan.inverse_dynamics_seconds;
+    let sampling_seconds =
+        a.admitted_at.elapsed().as_secs_f64() - plan.decode_seconds - plan.inverse_dynamics_seconds;
     let (method, message_passing) = crate::service::method_to_proto(spec.method);
     pb::PlanResult {
         request_id: a.job.request.request_id.clone(),
@@ -364,13 +479,19 @@ fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanRes
             .actions
             .into_iter()
             .enumerate()
-            .map(|(k, values)| pb::Action { time_s: k as f64 / rate, values })
+            .map(|(k, values)| pb::Action {
+                time_s: k as f64 / rate,
+                values,
+            })
             .collect(),
         action_layout: sampler.bundle.inverse_dynamics.action_layout.clone(),
         frames_png: plan.frames_png,
         latent_plan: Some(to_proto_tensor(&plan.latent_plan)),
         stats: Some(pb::PlanStats {
-            queue_seconds: a.admitted_at.duration_since(a.job.accepted_at).as_secs_f64(),
+            queue_seconds: a
+                .admitted_at
+                .duration_since(a.job.accepted_at)
+                .as_secs_f64(),
             encode_seconds: a.encode_seconds,
             sampling_seconds,
             decode_seconds: plan.decode_seconds,

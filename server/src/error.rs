@@ -6,7 +6,10 @@ use tonic::{Code, Status};
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     #[error("invalid {field}: {message}")]
-    InvalidArgument { field: &'static str, message: String },
+    InvalidArgument {
+        field: &'static str,
+        message: String,
+    },
     #[error("server busy: {0}")]
     ResourceExhausted(String),
     #[error("deadline exceeded after {elapsed_ms} ms (client deadline {deadline_ms} ms)")]
@@ -51,7 +54,9 @@ impl ServiceError {
 impl From<PlannerError> for ServiceError {
     fn from(e: PlannerError) -> Self {
         match e {
-            PlannerError::InvalidInput { field, message } => Self::InvalidArgument { field, message },
+            PlannerError::InvalidInput { field, message } => {
+                Self::InvalidArgument { field, message }
+            }
             PlannerError::NonFinite(m) => Self::Internal(format!("numerical failure: {m}")),
             other => Self::Internal(other.to_string()),
         }

@@ -35,7 +35,11 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
     let hash = bundle_hash(&config.bundle, &manifest)?;
     let d = &manifest.denoiser;
     let image_size = match &manifest.tokenizer {
-        TokenizerManifest::Cosmos { input_height, input_width, .. } => Some((*input_height, *input_width)),
+        TokenizerManifest::Cosmos {
+            input_height,
+            input_width,
+            ..
+        } => Some((*input_height, *input_width)),
         TokenizerManifest::None => None,
     };
     let limits = Limits {
@@ -47,7 +51,10 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         default_discount: 0.6,
         latent_shape: d.latent_shape,
         image_size,
-        image: ImageLimits { max_pixels: config.max_image_pixels, max_bytes: config.max_image_bytes },
+        image: ImageLimits {
+            max_pixels: config.max_image_pixels,
+            max_bytes: config.max_image_bytes,
+        },
     };
     let idm = &manifest.inverse_dynamics;
     let info = pb::ModelInfo {
@@ -71,14 +78,20 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
     Ok((limits, info))
 }
 
-fn bearer_check(token: Option<String>) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
+fn bearer_check(
+    token: Option<String>,
+) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
     move |req: Request<()>| {
         let Some(want) = &token else { return Ok(req) };
-        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        let got = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
         match got.and_then(|v| v.strip_prefix("Bearer ")) {
             Some(t) if constant_time_eq(t.as_bytes(), want.as_bytes()) => Ok(req),
             _ => {
-                let e = error::ServiceError::Unauthenticated("missing or wrong bearer token".into());
+                let e =
+                    error::ServiceError::Unauthenticated("missing or wrong bearer token".into());
                 service::count_rejected("unknown", &e);
                 Err(e.into())
             }
@@ -91,8 +104,10 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 }
 
 fn tls_config(files: &config::TlsFiles) -> anyhow::Result<ServerTlsConfig> {
-    let read = |p: &std::path::Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
-    let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(&files.cert)?, read(&files.key)?));
+    let read =
+        |p: &std::path::Path| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+    let mut tls =
+        ServerTlsConfig::new().identity(Identity::from_pem(read(&files.cert)?, read(&files.key)?));
     if let Some(ca) = &files.client_ca {
         tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
     }
@@ -101,7 +116,11 @@ fn tls_config(files: &config::TlsFiles) -> anyhow::Result<ServerTlsConfig> {
 
 /// Runs the server on `listener` until `shutdown` resolves, then drains: health goes
 /// NOT_SERVING, new plans get UNAVAILABLE, in-flight plans run up to the grace period.
-pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl Future<Output = ()>) -> anyhow::Result<()> {
+pub async fn serve(
+    config: ServerConfig,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()>,
+) -> anyhow::Result<()> {
     let device = cvp_planner::parse_device(&config.device)?;
     let device_name = cvp_planner::device_name(device);
     metrics::install(config.metrics_listen)?;
@@ -125,16 +144,25 @@ pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl F
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
-    health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing).await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    health
+        .set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing)
+        .await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(cvp_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
-    let planner = PlannerServer::new(PlannerService { shared: shared.clone() })
-        .max_decoding_message_size(config.max_message_bytes)
-        .max_encoding_message_size(config.max_message_bytes);
-    let planner = tonic::service::interceptor::InterceptedService::new(planner, bearer_check(config.auth_token.clone()));
+    let planner = PlannerServer::new(PlannerService {
+        shared: shared.clone(),
+    })
+    .max_decoding_message_size(config.max_message_bytes)
+    .max_encoding_message_size(config.max_message_bytes);
+    let planner = tonic::service::interceptor::InterceptedService::new(
+        planner,
+        bearer_check(config.auth_token.clone()),
+    );
 
     let mut builder = Server::builder();
     if let Some(files) = &config.tls {
@@ -176,10 +204,18 @@ pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl F
     }
     // Phase 3: drain.
     shared.draining.store(true, Ordering::SeqCst);
-    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
-    health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing).await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    health
+        .set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing)
+        .await;
     let in_flight = shared.in_flight.load(Ordering::SeqCst);
-    tracing::info!(in_flight, grace_s = config.drain_grace.as_secs_f64(), "draining");
+    tracing::info!(
+        in_flight,
+        grace_s = config.drain_grace.as_secs_f64(),
+        "draining"
+    );
     let drained = tokio::time::timeout(config.drain_grace, async {
         while shared.in_flight.load(Ordering::SeqCst) > 0 {
             tokio::time::sleep(Duration::from_millis(20)).await;
@@ -187,7 +223,10 @@ pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl F
     })
     .await;
     if drained.is_err() {
-        tracing::warn!(left = shared.in_flight.load(Ordering::SeqCst), "grace period over; exiting with plans in flight");
+        tracing::warn!(
+            left = shared.in_flight.load(Ordering::SeqCst),
+            "grace period over; exiting with plans in flight"
+        );
     }
     let _ = stop_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(2), &mut server).await;
@@ -197,7 +236,14 @@ pub async fn serve(config: ServerConfig, listener: TcpListener, shutdown: impl F
 
 /// Logging: plain or JSON lines, filtered by RUST_LOG (default info).
 pub fn init_tracing(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = if json { builder.json().try_init() } else { builder.try_init() };
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
 }

@@ -3,7 +3,8 @@ use cvp_server::{serve, ServerArgs};
 
 async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("SIGTERM handler");
     tokio::select! {
         _ = ctrl_c => tracing::info!("SIGINT received"),
         _ = term.recv() => tracing::info!("SIGTERM received"),

@@ -22,18 +22,46 @@ pub const BUNDLE_INFO: &str = "cvp_bundle_info";
 pub const DEVICE_MEMORY: &str = "cvp_device_memory_used_bytes";
 
 fn describe() {
-    describe_counter!(REQUESTS, Unit::Count, "Finished plan requests by method and outcome");
-    describe_histogram!(REQUEST_DURATION, Unit::Seconds, "Plan request duration, accept to terminal event");
-    describe_histogram!(QUEUE_DURATION, Unit::Seconds, "Time from accept to the first engine step");
-    describe_histogram!(FIRST_PROGRESS, Unit::Seconds, "Time from accept to the first progress event");
-    describe_histogram!(STEP_DURATION, Unit::Seconds, "One batched diffusion step over all active requests");
+    describe_counter!(
+        REQUESTS,
+        Unit::Count,
+        "Finished plan requests by method and outcome"
+    );
+    describe_histogram!(
+        REQUEST_DURATION,
+        Unit::Seconds,
+        "Plan request duration, accept to terminal event"
+    );
+    describe_histogram!(
+        QUEUE_DURATION,
+        Unit::Seconds,
+        "Time from accept to the first engine step"
+    );
+    describe_histogram!(
+        FIRST_PROGRESS,
+        Unit::Seconds,
+        "Time from accept to the first progress event"
+    );
+    describe_histogram!(
+        STEP_DURATION,
+        Unit::Seconds,
+        "One batched diffusion step over all active requests"
+    );
     describe_histogram!(FORWARD, Unit::Seconds, "One batched denoiser forward");
     describe_histogram!(BACKWARD, Unit::Seconds, "One batched guidance backward");
     describe_histogram!(BATCH_FACTORS, Unit::Count, "Factors in one batched step");
     describe_histogram!(BATCH_REQUESTS, Unit::Count, "Requests in one batched step");
     describe_gauge!(QUEUE_DEPTH, Unit::Count, "Requests waiting for the engine");
-    describe_gauge!(ACTIVE_REQUESTS, Unit::Count, "Requests in the running batch");
-    describe_histogram!(FINAL_BOUNDARY_RESIDUAL, Unit::Count, "Boundary RMS of finished plans");
+    describe_gauge!(
+        ACTIVE_REQUESTS,
+        Unit::Count,
+        "Requests in the running batch"
+    );
+    describe_histogram!(
+        FINAL_BOUNDARY_RESIDUAL,
+        Unit::Count,
+        "Boundary RMS of finished plans"
+    );
     describe_gauge!(BUNDLE_INFO, Unit::Count, "Loaded bundle (value 1)");
     describe_gauge!(DEVICE_MEMORY, Unit::Bytes, "CUDA memory in use");
 }
@@ -45,13 +73,23 @@ static INSTALLED: OnceLock<Result<(), String>> = OnceLock::new();
 pub fn install(addr: Option<SocketAddr>) -> anyhow::Result<()> {
     INSTALLED
         .get_or_init(|| {
-            let seconds = [0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0];
+            let seconds = [
+                0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
+                120.0, 300.0,
+            ];
             let counts = [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
             let residual = [1e-4, 1e-3, 1e-2, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0];
             let builder = PrometheusBuilder::new()
                 .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &seconds)
-                .and_then(|b| b.set_buckets_for_metric(Matcher::Prefix("cvp_batch_".into()), &counts))
-                .and_then(|b| b.set_buckets_for_metric(Matcher::Full(FINAL_BOUNDARY_RESIDUAL.into()), &residual))
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Prefix("cvp_batch_".into()), &counts)
+                })
+                .and_then(|b| {
+                    b.set_buckets_for_metric(
+                        Matcher::Full(FINAL_BOUNDARY_RESIDUAL.into()),
+                        &residual,
+                    )
+                })
                 .map_err(|e| e.to_string())?;
             match addr {
                 Some(a) => {
@@ -62,8 +100,12 @@ pub fn install(addr: Option<SocketAddr>) -> anyhow::Result<()> {
                     std::thread::Builder::new()
                         .name("cvp-metrics".into())
                         .spawn(move || {
-                            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("metrics runtime");
-                            let built = rt.block_on(async { builder.with_http_listener(a).build() });
+                            let rt = tokio::runtime::Builder::new_current_thread()
+                                .enable_all()
+                                .build()
+                                .expect("metrics runtime");
+                            let built =
+                                rt.block_on(async { builder.with_http_listener(a).build() });
                             match built {
                                 Ok((recorder, exporter)) => {
                                     let _ = tx.send(Ok(recorder));

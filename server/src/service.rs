@@ -64,7 +64,8 @@ impl Drop for RequestGuard {
     fn drop(&mut self) {
         let outcome = self.outcome.unwrap_or("cancelled");
         metrics::counter!(m::REQUESTS, "method" => self.method, "outcome" => outcome).increment(1);
-        metrics::histogram!(m::REQUEST_DURATION, "method" => self.method).record(self.accepted_at.elapsed().as_secs_f64());
+        metrics::histogram!(m::REQUEST_DURATION, "method" => self.method)
+            .record(self.accepted_at.elapsed().as_secs_f64());
         self.in_flight.fetch_sub(1, Ordering::SeqCst);
     }
 }
@@ -86,7 +87,9 @@ impl PlannerService {
             return Err(ServiceError::Unavailable);
         }
         if !s.ready.load(Ordering::SeqCst) {
-            return Err(ServiceError::Internal("engine is not ready (still warming up)".into()));
+            return Err(ServiceError::Internal(
+                "engine is not ready (still warming up)".into(),
+            ));
         }
         let accepted_at = Instant::now();
         let deadline = request
@@ -109,7 +112,13 @@ impl PlannerService {
             ))
         })?;
         s.in_flight.fetch_add(1, Ordering::SeqCst);
-        let guard = RequestGuard { method, accepted_at, in_flight: s.in_flight.clone(), outcome: None, _permit: permit };
+        let guard = RequestGuard {
+            method,
+            accepted_at,
+            in_flight: s.in_flight.clone(),
+            outcome: None,
+            _permit: permit,
+        };
 
         let spec = &valid.spec;
         let (pm, pmp) = method_to_proto(spec.method);
@@ -135,8 +144,18 @@ impl PlannerService {
         let span = tracing::info_span!("plan", request_id = %valid.request_id, method, factors = spec.factors, steps = spec.sampling_steps);
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
         let (tx, events) = mpsc::unbounded_channel();
-        s.engine.submit(Job { request: valid, accepted_at, deadline, events: tx, span })?;
-        Ok(Accepted { accepted, events, guard })
+        s.engine.submit(Job {
+            request: valid,
+            accepted_at,
+            deadline,
+            events: tx,
+            span,
+        })?;
+        Ok(Accepted {
+            accepted,
+            events,
+            guard,
+        })
     }
 
     async fn accept_or_count(&self, request: Request<pb::PlanRequest>) -> Result<Accepted, Status> {
@@ -173,9 +192,18 @@ type PlanStream = Pin<Box<dyn Stream<Item = Result<pb::PlanEvent, Status>> + Sen
 impl Planner for PlannerService {
     type PlanStream = PlanStream;
 
-    async fn plan(&self, request: Request<pb::PlanRequest>) -> Result<Response<PlanStream>, Status> {
-        let Accepted { accepted, events, guard } = self.accept_or_count(request).await?;
-        let first = pb::PlanEvent { event: Some(pb::plan_event::Event::Accepted(accepted)) };
+    async fn plan(
+        &self,
+        request: Request<pb::PlanRequest>,
+    ) -> Result<Response<PlanStream>, Status> {
+        let Accepted {
+            accepted,
+            events,
+            guard,
+        } = self.accept_or_count(request).await?;
+        let first = pb::PlanEvent {
+            event: Some(pb::plan_event::Event::Accepted(accepted)),
+        };
         let stream = futures::stream::unfold(
             (Some(first), events, guard, false),
             |(first, mut events, mut guard, done)| async move {
@@ -204,11 +232,20 @@ impl Planner for PlannerService {
         Ok(Response::new(Box::pin(stream)))
     }
 
-    async fn plan_once(&self, request: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResult>, Status> {
-        let Accepted { mut events, mut guard, .. } = self.accept_or_count(request).await?;
+    async fn plan_once(
+        &self,
+        request: Request<pb::PlanRequest>,
+    ) -> Result<Response<pb::PlanResult>, Status> {
+        let Accepted {
+            mut events,
+            mut guard,
+            ..
+        } = self.accept_or_count(request).await?;
         while let Some(e) = events.recv().await {
             match to_event(e, &mut guard) {
-                Some(Ok(pb::PlanEvent { event: Some(pb::plan_event::Event::Result(r)) })) => return Ok(Response::new(r)),
+                Some(Ok(pb::PlanEvent {
+                    event: Some(pb::plan_event::Event::Result(r)),
+                })) => return Ok(Response::new(r)),
                 Some(Err(status)) => return Err(status),
                 _ => {}
             }
@@ -217,7 +254,10 @@ impl Planner for PlannerService {
         Err(Status::internal("engine stopped before the plan finished"))
     }
 
-    async fn get_model_info(&self, _: Request<pb::GetModelInfoRequest>) -> Result<Response<pb::ModelInfo>, Status> {
+    async fn get_model_info(
+        &self,
+        _: Request<pb::GetModelInfoRequest>,
+    ) -> Result<Response<pb::ModelInfo>, Status> {
         Ok(Response::new(self.shared.info.clone()))
     }
 }

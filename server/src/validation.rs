@@ -33,16 +33,39 @@ pub struct ValidPlanRequest {
 }
 
 fn invalid(field: &'static str, message: impl Into<String>) -> ServiceError {
-    ServiceError::InvalidArgument { field, message: message.into() }
+    ServiceError::InvalidArgument {
+        field,
+        message: message.into(),
+    }
 }
 
 impl Limits {
     pub fn option_ranges(&self) -> Vec<pb::OptionRange> {
-        let r = |name: &str, min: f64, max: f64, default_value: f64| pb::OptionRange { name: name.into(), min, max, default_value };
+        let r = |name: &str, min: f64, max: f64, default_value: f64| pb::OptionRange {
+            name: name.into(),
+            min,
+            max,
+            default_value,
+        };
         vec![
-            r("factors", 1.0, self.max_factors as f64, self.default_factors as f64),
-            r("sampling_steps", 1.0, self.train_steps as f64, self.default_steps as f64),
-            r("guidance_weight", 0.0, 1.0, self.default_guidance_weight as f64),
+            r(
+                "factors",
+                1.0,
+                self.max_factors as f64,
+                self.default_factors as f64,
+            ),
+            r(
+                "sampling_steps",
+                1.0,
+                self.train_steps as f64,
+                self.default_steps as f64,
+            ),
+            r(
+                "guidance_weight",
+                0.0,
+                1.0,
+                self.default_guidance_weight as f64,
+            ),
             r("discount", 0.0, 1.0, self.default_discount as f64),
         ]
     }
@@ -52,44 +75,86 @@ impl Limits {
         let method = match pb::Method::try_from(o.method) {
             Ok(pb::Method::Unspecified | pb::Method::Compositional) => {
                 let mp = match pb::MessagePassing::try_from(o.message_passing) {
-                    Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => MessagePassing::SyncAsync,
+                    Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => {
+                        MessagePassing::SyncAsync
+                    }
                     Ok(pb::MessagePassing::Sync) => MessagePassing::Sync,
                     Ok(pb::MessagePassing::Async) => MessagePassing::Async,
-                    Err(_) => return Err(invalid("options.message_passing", format!("unknown value {}", o.message_passing))),
+                    Err(_) => {
+                        return Err(invalid(
+                            "options.message_passing",
+                            format!("unknown value {}", o.message_passing),
+                        ))
+                    }
                 };
                 Method::Compositional(mp)
             }
             Ok(pb::Method::Diffcollage) => Method::DiffCollage,
             Ok(pb::Method::Unguided) => Method::Unguided,
-            Err(_) => return Err(invalid("options.method", format!("unknown value {}", o.method))),
+            Err(_) => {
+                return Err(invalid(
+                    "options.method",
+                    format!("unknown value {}", o.method),
+                ))
+            }
         };
         let factors = o.factors.unwrap_or(self.default_factors);
         if !(1..=self.max_factors).contains(&factors) {
-            return Err(invalid("options.factors", format!("{factors} is outside 1..={}", self.max_factors)));
+            return Err(invalid(
+                "options.factors",
+                format!("{factors} is outside 1..={}", self.max_factors),
+            ));
         }
         let steps = o.sampling_steps.unwrap_or(self.default_steps);
         if !(1..=self.train_steps).contains(&steps) {
-            return Err(invalid("options.sampling_steps", format!("{steps} is outside 1..={} (the bundle's train_steps)", self.train_steps)));
+            return Err(invalid(
+                "options.sampling_steps",
+                format!(
+                    "{steps} is outside 1..={} (the bundle's train_steps)",
+                    self.train_steps
+                ),
+            ));
         }
         let g_r = o.guidance_weight.unwrap_or(self.default_guidance_weight);
         if !(0.0..=1.0).contains(&g_r) {
-            return Err(invalid("options.guidance_weight", format!("{g_r} is outside [0, 1]")));
+            return Err(invalid(
+                "options.guidance_weight",
+                format!("{g_r} is outside [0, 1]"),
+            ));
         }
         let gamma = o.discount.unwrap_or(self.default_discount);
         if !(gamma > 0.0 && gamma <= 1.0) {
-            return Err(invalid("options.discount", format!("{gamma} is outside (0, 1]")));
+            return Err(invalid(
+                "options.discount",
+                format!("{gamma} is outside (0, 1]"),
+            ));
         }
         if o.preview_every > steps {
-            return Err(invalid("options.preview_every", format!("{} is larger than sampling_steps {steps}", o.preview_every)));
+            return Err(invalid(
+                "options.preview_every",
+                format!("{} is larger than sampling_steps {steps}", o.preview_every),
+            ));
         }
         if o.return_frames && self.image_size.is_none() {
-            return Err(invalid("options.return_frames", "the bundle has no tokenizer to decode frames"));
+            return Err(invalid(
+                "options.return_frames",
+                "the bundle has no tokenizer to decode frames",
+            ));
         }
         if req.request_id.len() > 128 {
-            return Err(invalid("request_id", format!("{} characters, limit 128", req.request_id.len())));
+            return Err(invalid(
+                "request_id",
+                format!("{} characters, limit 128", req.request_id.len()),
+            ));
         }
-        let request_id = if req.request_id.is_empty() { uuid::Uuid::new_v4().to_string() } else { req.request_id };
-        let seed = o.seed.unwrap_or_else(|| uuid::Uuid::new_v4().as_u64_pair().0);
+        let request_id = if req.request_id.is_empty() {
+            uuid::Uuid::new_v4().to_string()
+        } else {
+            req.request_id
+        };
+        let seed = o
+            .seed
+            .unwrap_or_else(|| uuid::Uuid::new_v4().as_u64_pair().0);
         Ok(ValidPlanRequest {
             request_id,
             spec: PlanSpec {
@@ -107,24 +172,47 @@ impl Limits {
         })
     }
 
-    fn observation(&self, field: &'static str, obs: Option<pb::Observation>) -> Result<Observation, ServiceError> {
-        let kind = obs.and_then(|o| o.kind).ok_or_else(|| invalid(field, "missing (give an encoded image, a raw image or a latent)"))?;
+    fn observation(
+        &self,
+        field: &'static str,
+        obs: Option<pb::Observation>,
+    ) -> Result<Observation, ServiceError> {
+        let kind = obs.and_then(|o| o.kind).ok_or_else(|| {
+            invalid(
+                field,
+                "missing (give an encoded image, a raw image or a latent)",
+            )
+        })?;
         let pixels = |img: image::RgbImage| match self.image_size {
             Some((h, w)) => Ok(observation::to_pixels(&img, h, w)),
-            None => Err(invalid(field, "this bundle has no tokenizer: give a latent observation")),
+            None => Err(invalid(
+                field,
+                "this bundle has no tokenizer: give a latent observation",
+            )),
         };
         match kind {
-            pb::observation::Kind::EncodedImage(bytes) => pixels(observation::decode_image(field, &bytes, self.image)?),
-            pb::observation::Kind::RawImage(raw) => {
-                pixels(observation::raw_image(field, raw.width, raw.height, raw.rgb8, self.image)?)
+            pb::observation::Kind::EncodedImage(bytes) => {
+                pixels(observation::decode_image(field, &bytes, self.image)?)
             }
+            pb::observation::Kind::RawImage(raw) => pixels(observation::raw_image(
+                field, raw.width, raw.height, raw.rgb8, self.image,
+            )?),
             pb::observation::Kind::Latent(t) => {
                 if t.shape != self.latent_shape {
-                    return Err(invalid(field, format!("latent shape {:?}, expected {:?}", t.shape, self.latent_shape)));
+                    return Err(invalid(
+                        field,
+                        format!(
+                            "latent shape {:?}, expected {:?}",
+                            t.shape, self.latent_shape
+                        ),
+                    ));
                 }
                 let numel: i64 = self.latent_shape.iter().product();
                 if t.data.len() as i64 != numel {
-                    return Err(invalid(field, format!("latent has {} values, expected {numel}", t.data.len())));
+                    return Err(invalid(
+                        field,
+                        format!("latent has {} values, expected {numel}", t.data.len()),
+                    ));
                 }
                 if t.data.iter().any(|v| !v.is_finite()) {
                     return Err(invalid(field, "latent contains NaN or Inf"));

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Serving benchmarks, side by side in one run, written to docs/benchmarks.md (and printed):
+#  (a) throughput and p50/p99 at concurrency 1, 4, 8, 16 vs sequential (cvp-client bench)
+#  (b) sampler time over the model floor (cvp-bench: the same batched calls timed alone)
+#  (c) end-to-end gRPC plan time over the in-process sampler
+#  (d) Rust server vs the Python reference sampler (latency at c=1, throughput at c=8)
+#  (e) server RSS growth over a 1,000-request soak
+# Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
+#        CVP_BENCH_SOAK (1000).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash scripts/build.sh --release >/dev/null
+source scripts/env.sh
+bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
+factors="${CVP_BENCH_FACTORS:-3}"
+steps="${CVP_BENCH_STEPS:-50}"
+soak="${CVP_BENCH_SOAK:-1000}"
+py="$CVP_VENV/bin/python"
+work=$(mktemp -d)
+free_port() { "$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+start_png=examples/start.png; goal_png=examples/goal.png
+
+grpc=$(free_port); mport=$(free_port)
+./target/release/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" \
+  --max-queue 256 --max-batch-factors 64 2>"$work/server.log" &
+server=$!
+trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$work"' EXIT
+for _ in $(seq 1 600); do
+  ./target/release/cvp-client --server "http://127.0.0.1:$grpc" health >/dev/null 2>&1 && break; sleep 0.2
+done
+client() { ./target/release/cvp-client --server "http://127.0.0.1:$grpc" "$@"; }
+bench() { client bench --start "$start_png" --goal "$goal_png" --factors "$factors" --steps "$steps" --seed 1 "$@"; }
+
+echo "(a) concurrency sweep" >&2
+for c in 1 4 8 16; do
+  n=$(( c < 4 ? 8 : 2 * c ))
+  bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
+done
+echo "(b, c) in-process sampler and model floor" >&2
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 > "$work/inproc.json"
+echo "(d) Python reference" >&2
+"$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 3 --concurrency 8 > "$work/python.json"
+echo "(e) soak: $soak requests" >&2
+rss() { awk '/VmRSS/ {print $2 * 1024}' "/proc/$server/status"; }
+client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests 100 >/dev/null
+rss > "$work/rss_warm"
+client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --json "$work/soak.json" >/dev/null
+rss > "$work/rss_end"
+"$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" | tee docs/benchmarks.md

@@ -1,0 +1,69 @@
+"""Formats scripts/benchmarks.sh measurements as docs/benchmarks.md (stdout)."""
+import datetime
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+work, bundle, factors, steps, soak = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5]
+load = lambda name: json.loads((work / name).read_text())
+conc = {c: load(f"conc_{c}.json") for c in (1, 4, 8, 16)}
+inproc, python, soak_r = load("inproc.json"), load("python.json"), load("soak.json")
+rss_warm, rss_end = (int((work / f).read_text()) for f in ("rss_warm", "rss_end"))
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+cores = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
+mem = next(l.split()[1] for l in open("/proc/meminfo") if l.startswith("MemTotal"))
+seq = conc[1]["throughput_plans_per_s"]
+
+def verdict(ok):
+    return "met" if ok else "**missed**"
+
+out = []
+p = out.append
+p("# Serving benchmarks\n")
+p(f"Produced by `scripts/benchmarks.sh` on {datetime.date.today().isoformat()}, machine: {cpu}, "
+  f"{cores} cores, {int(mem) // 1024 // 1024} GiB RAM, CPU only (device `cpu`). Bundle `{bundle}`; "
+  f"request: compositional sync+async, {factors} factors, {steps} DDIM steps, seed 1, start/goal "
+  f"`examples/{{start,goal}}.png`. All rows were measured in the same run, side by side; the "
+  f"machine is shared and noisy, so read ratios, not absolute seconds.\n")
+p("## (a) Concurrency sweep (`cvp-client bench`, gRPC, release build)\n")
+p("| concurrency | requests | ok | throughput (plans/s) | vs sequential | p50 (s) | p90 (s) | p99 (s) |")
+p("| --- | --- | --- | --- | --- | --- | --- | --- |")
+for c, r in conc.items():
+    l = r["latency_seconds"]
+    p(f"| {c} | {r['requests']} | {r['ok']} | {r['throughput_plans_per_s']:.3f} | "
+      f"{r['throughput_plans_per_s'] / seq:.2f}x | {l['p50']:.3f} | {l['p90']:.3f} | {l['p99']:.3f} |")
+p("\nConcurrency 1 is the sequential baseline (one plan at a time).\n")
+over_floor = inproc["sampler_over_floor"]
+p("## (b) Sampler over the model floor\n")
+p("| sampler steps (s) | model floor (s) | ratio | target | |")
+p("| --- | --- | --- | --- | --- |")
+p(f"| {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
+p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
+  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`, median of 5).\n")
+grpc1 = conc[1]["latency_seconds"]["p50"]
+ratio_c = grpc1 / inproc["in_process_plan_seconds"]
+p("## (c) End-to-end gRPC over the in-process sampler\n")
+p("| gRPC plan p50, c=1 (s) | in-process plan (s) | ratio | target | |")
+p("| --- | --- | --- | --- | --- |")
+p(f"| {grpc1:.4f} | {inproc['in_process_plan_seconds']:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
+p("\ngRPC includes PNG decode/resize and tokenizer encode of the two images, streaming of every "
+  "progress event and the result; the in-process plan encodes latents and runs steps + inverse dynamics.\n")
+lat_ratio = grpc1 / python["latency_p50_seconds"]
+thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
+p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
+p("| metric | Rust server | Python reference | ratio | target | |")
+p("| --- | --- | --- | --- | --- | --- |")
+p(f"| latency at concurrency 1 (s) | {grpc1:.4f} | {python['latency_p50_seconds']:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
+p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
+p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
+  "with no server around it and no batching: 8 requests run back to back.\n")
+growth = (rss_end - rss_warm) / rss_warm
+p(f"## (e) Memory over a {soak}-request soak\n")
+p("| RSS after 100 warm-up requests (MiB) | RSS after the soak (MiB) | growth | target | errors |")
+p("| --- | --- | --- | --- | --- |")
+p(f"| {rss_warm / 2**20:.1f} | {rss_end / 2**20:.1f} | {growth * 100:+.2f} % | <= 5 % | {soak_r['errors'] or 0} |")
+p(f"\nSoak: {soak} plans (2 factors, 5 steps, concurrency 8, methods as above) after 100 warm-up plans; "
+  "RSS from /proc of the server process.\n")
+print("\n".join(out))

@@ -1,0 +1,107 @@
+//! In-process measurements for docs/benchmarks.md (scripts/benchmarks.sh runs it):
+//! - the sampler's time for one request vs the "model floor": the same batched EMA forward
+//!   (with autograd), online forward and backward calls, timed alone;
+//! - the in-process plan time of a request, the reference point for gRPC overhead.
+//! Prints one JSON object.
+
+use std::time::Instant;
+
+use clap::Parser;
+use cvp_planner::observation::Observation;
+use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
+use tch::{Kind, Tensor};
+
+#[derive(Parser)]
+struct Args {
+    #[arg(long, default_value_os_t = cvp_server::config::default_bundle())]
+    bundle: std::path::PathBuf,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    #[arg(long, default_value_t = 5)]
+    factors: usize,
+    #[arg(long, default_value_t = 50)]
+    steps: usize,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    if let Some(n) = a.threads {
+        tch::set_num_threads(n);
+    }
+    let device = cvp_planner::parse_device(&a.device)?;
+    let sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
+    let shape = sampler.bundle.latent_shape();
+    let numel: i64 = shape.iter().product();
+    let start = Observation::Latent(vec![-0.5; numel as usize]);
+    let goal = Observation::Latent(vec![0.5; numel as usize]);
+    let spec = PlanSpec {
+        method: Method::Compositional(MessagePassing::SyncAsync),
+        factors: a.factors,
+        sampling_steps: a.steps,
+        guidance_weight: 0.6,
+        discount: 0.6,
+        seed: 1,
+    };
+    sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+
+    // Full sampler (encode + steps + inverse dynamics), the in-process plan time.
+    let mut plan_s = Vec::new();
+    let mut steps_s = Vec::new();
+    for _ in 0..a.repeats {
+        let t0 = Instant::now();
+        let mut latents = sampler.encode(&[&start, &goal])?.into_iter();
+        let mut state = sampler.start(
+            spec.clone(),
+            latents.next().unwrap(),
+            latents.next().unwrap(),
+        );
+        let ts = Instant::now();
+        while !state.is_done() {
+            sampler.step(&mut [&mut state])?.0.pop().unwrap()?;
+        }
+        steps_s.push(ts.elapsed().as_secs_f64());
+        sampler.finish(&[&state], &[false])?;
+        plan_s.push(t0.elapsed().as_secs_f64());
+    }
+
+    // Model floor: the same batched calls with nothing around them.
+    let t = sampler.bundle.clip_frames() as i64;
+    let x = Tensor::randn(
+        [a.factors as i64, t, shape[0], shape[1], shape[2]],
+        (Kind::Float, device),
+    );
+    let ts = Tensor::full([a.factors as i64], 250i64, (Kind::Int64, device));
+    let mut floor_s = Vec::new();
+    for _ in 0..a.repeats {
+        let t0 = Instant::now();
+        for _ in 0..a.steps {
+            let xi = x.detach().set_requires_grad(true);
+            let x0 = sampler.bundle.ema.run(&[&xi, &ts])?;
+            if let Some(online) = &sampler.bundle.online {
+                let _ = tch::no_grad(|| online.run(&[&xi, &ts]))?;
+            }
+            let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
+            let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
+        }
+        floor_s.push(t0.elapsed().as_secs_f64());
+    }
+    let (plan, steps, floor) = (median(plan_s), median(steps_s), median(floor_s));
+    println!(
+        "{}",
+        serde_json::json!({
+            "bundle": a.bundle.display().to_string(), "device": a.device, "factors": a.factors, "steps": a.steps,
+            "repeats": a.repeats, "in_process_plan_seconds": plan, "sampler_steps_seconds": steps,
+            "model_floor_seconds": floor, "sampler_over_floor": steps / floor,
+        })
+    );
+    Ok(())
+}

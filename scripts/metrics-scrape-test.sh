@@ -9,7 +9,7 @@ bundle=target/test-bundles/cosmos
 [ -f "$bundle/bundle.toml" ] || "$CVP_VENV/bin/python" scripts/make-random-bundle.py "$bundle" >/dev/null
 free_port() { "$CVP_VENV/bin/python" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 grpc=$(free_port); mport=$(free_port)
-./target/debug/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" --threads 1 &
+./target/debug/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" --threads 1 2>/dev/null &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
 for _ in $(seq 1 300); do

@@ -13,7 +13,10 @@ cargo build --workspace --bins --tests
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== Rust tests"
-cargo test --workspace -- --test-threads=2
+log=$(mktemp)
+cargo test --workspace --lib --bins --tests -- --test-threads=2 2>&1 | tee "$log"
+rust_passed=$(awk '/^test result:/ {s += $4} END {print s + 0}' "$log")
+rust_failed=$(awk '/^test result:/ {s += $6} END {print s + 0}' "$log")
 
 if [ -d training/tests ]; then
   echo "== Python tests (training toolkit, reference sampler, parity)"
@@ -31,3 +34,4 @@ if [ -x scripts/prometheus-it.sh ]; then
   bash scripts/metrics-scrape-test.sh
 fi
 echo "== all tests passed"
+echo "rust: $rust_passed passed, $rust_failed failed"

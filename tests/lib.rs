@@ -142,6 +142,14 @@ impl TestServer {
     }
 }
 
+pub async fn model_info(client: &mut PlannerClient<Channel>) -> pb::ModelInfo {
+    client
+        .get_model_info(pb::GetModelInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+}
+
 /// A free loopback port (bound, read, released).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

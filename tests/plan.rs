@@ -12,11 +12,7 @@ async fn server() -> TestServer {
 async fn stream_is_accepted_then_progress_then_exactly_one_result() {
     let srv = server().await;
     let mut client = srv.client().await;
-    let info = client
-        .get_model_info(proto::GetModelInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = model_info(&mut client).await;
     let t = info.clip_frames as usize;
     let (n, steps) = (3usize, 12u32);
     let mut opts = options(n as u32, steps, 7);
@@ -170,11 +166,7 @@ async fn every_method_runs_and_same_seed_gives_the_same_actions() {
 async fn frames_are_decoded_to_pngs_at_the_tokenizer_size() {
     let srv = server().await;
     let mut client = srv.client().await;
-    let info = client
-        .get_model_info(proto::GetModelInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = model_info(&mut client).await;
     let mut o = options(2, 4, 1);
     o.return_frames = true;
     let r = client
@@ -195,11 +187,7 @@ async fn frames_are_decoded_to_pngs_at_the_tokenizer_size() {
 async fn state_space_bundle_plans_from_latents() {
     let srv = TestServer::start(&random_bundle("none"), &[]).await;
     let mut client = srv.client().await;
-    let info = client
-        .get_model_info(proto::GetModelInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = model_info(&mut client).await;
     assert!(!info.has_tokenizer);
     let req = proto::PlanRequest {
         start: Some(latent_obs(&info.latent_shape, -0.5)),

@@ -149,11 +149,7 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let srv = server(&[]).await;
     let mut c1 = srv.client().await;
     let mut c2 = srv.client().await;
-    let info = c1
-        .get_model_info(proto::GetModelInfoRequest {})
-        .await
-        .unwrap()
-        .into_inner();
+    let info = model_info(&mut c1).await;
     let healthy =
         tokio::spawn(async move { c2.plan_once(image_request(options(3, 200, 1))).await });
     // Finite but overflowing latents: the guidance loss overflows to inf, the update to NaN.

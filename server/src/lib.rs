@@ -114,6 +114,15 @@ fn tls_config(files: &config::TlsFiles) -> anyhow::Result<ServerTlsConfig> {
     Ok(tls)
 }
 
+/// Health of the whole server ("") and of the Planner service, always set together.
+async fn set_health(
+    health: &tonic_health::server::HealthReporter,
+    status: tonic_health::ServingStatus,
+) {
+    health.set_service_status("", status).await;
+    health.set_service_status(PLANNER_SERVICE, status).await;
+}
+
 /// Runs the server on `listener` until `shutdown` resolves, then drains: health goes
 /// NOT_SERVING, new plans get UNAVAILABLE, in-flight plans run up to the grace period.
 pub async fn serve(
@@ -144,12 +153,7 @@ pub async fn serve(
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_service_status("", tonic_health::ServingStatus::NotServing)
-        .await;
-    health
-        .set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing)
-        .await;
+    set_health(&health, tonic_health::ServingStatus::NotServing).await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(cvp_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -186,8 +190,7 @@ pub async fn serve(
         r = ready => {
             r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
             shared.ready.store(true, Ordering::SeqCst);
-            health.set_service_status("", tonic_health::ServingStatus::Serving).await;
-            health.set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::Serving).await;
+            set_health(&health, tonic_health::ServingStatus::Serving).await;
             ::metrics::gauge!(metrics::BUNDLE_INFO, "name" => info.bundle_name.clone(), "hash" => info.bundle_hash.clone(), "device" => device_name.clone()).set(1.0);
             tracing::info!(bundle = %config.bundle.display(), hash = %info.bundle_hash, device = %device_name, "ready");
         }
@@ -204,12 +207,7 @@ pub async fn serve(
     }
     // Phase 3: drain.
     shared.draining.store(true, Ordering::SeqCst);
-    health
-        .set_service_status("", tonic_health::ServingStatus::NotServing)
-        .await;
-    health
-        .set_service_status(PLANNER_SERVICE, tonic_health::ServingStatus::NotServing)
-        .await;
+    set_health(&health, tonic_health::ServingStatus::NotServing).await;
     let in_flight = shared.in_flight.load(Ordering::SeqCst);
     tracing::info!(
         in_flight,

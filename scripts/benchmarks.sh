@@ -19,7 +19,7 @@ soak="${CVP_BENCH_SOAK:-1000}"
 py="$CVP_VENV/bin/python"
 work=$(mktemp -d)
 free_port() { "$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
-start_png=examples/start.png; goal_png=examples/goal.png
+start_png="${CVP_BENCH_START:-examples/start.png}"; goal_png="${CVP_BENCH_GOAL:-examples/goal.png}"
 
 grpc=$(free_port); mport=$(free_port)
 ./target/release/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" \

@@ -74,9 +74,10 @@ pub struct PlanState {
     x: Tensor,
     timesteps: Vec<i64>,
     step: usize,
-    /// Merged Tweedie estimate of the last step (previews).
+    /// DiffCollage: the merged, inpainted Tweedie estimate of the last step.
     tweedie: Option<Tensor>,
-    /// Per-factor Tweedie estimate of the last step (DiffCollage residuals).
+    /// Per-factor Tweedie estimate of the last step (previews, DiffCollage residuals); merged
+    /// only when a preview asks for it.
     factor_tweedie: Option<Tensor>,
 }
 
@@ -94,8 +95,12 @@ impl PlanState {
         self.spec.factors
     }
     /// The merged Tweedie estimate `[L,C,h,w]` after the last step.
-    pub fn merged_tweedie(&self) -> Option<&Tensor> {
-        self.tweedie.as_ref()
+    pub fn merged_tweedie(&self) -> Option<Tensor> {
+        match (&self.tweedie, &self.factor_tweedie) {
+            (Some(t), _) => Some(t.shallow_clone()),
+            (None, Some(f)) => Some(merge_factors(f)),
+            (None, None) => None,
+        }
     }
 }
 
@@ -396,7 +401,7 @@ impl Sampler {
                 c.sigma,
                 s.spec.guidance_weight,
             );
-            s.tweedie = Some(merge_factors(&x0_i));
+            s.factor_tweedie = Some(x0_i.shallow_clone());
             out.push(self.advance(s, x_new, &x0_i, loss));
             offset += n;
         }
@@ -446,7 +451,7 @@ impl Sampler {
                 s.factor_tweedie = Some(x0_i.shallow_clone());
                 x_new
             } else {
-                s.tweedie = Some(merge_factors(&x0_i));
+                s.factor_tweedie = Some(x0_i.shallow_clone());
                 c.mean(&s.x, &x0_i) + &eps * c.sigma
             };
             out.push(self.advance(s, x_new, &x0_i, 0.0));

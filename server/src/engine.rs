@@ -459,10 +459,10 @@ pub fn to_proto_tensor(t: &tch::Tensor) -> pb::Tensor {
 
 fn preview(sampler: &Sampler, state: &PlanState, r: &StepReport) -> Option<pb::Preview> {
     let tweedie = state.merged_tweedie()?;
-    let frames_png = sampler.decode_frames(tweedie).unwrap_or_default();
+    let frames_png = sampler.decode_frames(&tweedie).unwrap_or_default();
     Some(pb::Preview {
         step: r.step as u32,
-        latent_plan: Some(to_proto_tensor(tweedie)),
+        latent_plan: Some(to_proto_tensor(&tweedie)),
         frames_png,
     })
 }

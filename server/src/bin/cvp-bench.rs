@@ -25,6 +25,9 @@ struct Args {
     repeats: usize,
     #[arg(long)]
     threads: Option<i32>,
+    /// Also time this many identical requests stepped together in one batch.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -73,6 +76,27 @@ fn main() -> anyhow::Result<()> {
         plan_s.push(t0.elapsed().as_secs_f64());
     }
 
+    // Batched: `batch` requests stepped together (different seeds), in-process.
+    let t0 = Instant::now();
+    let mut states: Vec<_> = (0..a.batch)
+        .map(|i| {
+            let mut latents = sampler.encode(&[&start, &goal]).unwrap().into_iter();
+            let spec = PlanSpec {
+                seed: i as u64,
+                ..spec.clone()
+            };
+            sampler.start(spec, latents.next().unwrap(), latents.next().unwrap())
+        })
+        .collect();
+    while !states[0].is_done() {
+        let mut refs: Vec<_> = states.iter_mut().collect();
+        for r in sampler.step(&mut refs)?.0 {
+            r?;
+        }
+    }
+    sampler.finish(&states.iter().collect::<Vec<_>>(), &vec![false; a.batch])?;
+    let batched = t0.elapsed().as_secs_f64();
+
     // Model floor: the same batched calls with nothing around them.
     let t = sampler.bundle.clip_frames() as i64;
     let x = Tensor::randn(
@@ -101,6 +125,7 @@ fn main() -> anyhow::Result<()> {
             "bundle": a.bundle.display().to_string(), "device": a.device, "factors": a.factors, "steps": a.steps,
             "repeats": a.repeats, "in_process_plan_seconds": plan, "sampler_steps_seconds": steps,
             "model_floor_seconds": floor, "sampler_over_floor": steps / floor,
+            "batch": a.batch, "batched_plans_seconds": batched, "batched_speedup": plan * a.batch as f64 / batched,
         })
     );
     Ok(())

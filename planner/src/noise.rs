@@ -22,10 +22,16 @@ pub fn step_stream(step: usize) -> u64 {
 }
 
 /// `torch.manual_seed(noise_seed(seed, stream)); torch.randn(shape)` on the CPU, then to `device`.
-/// Must only be called from the thread that owns the models (it reseeds the global generator).
+/// The reseed and the draw happen under one process-wide lock: the generator is global, and a
+/// process may run several engines (the integration tests do).
 pub fn draw(seed: u64, stream: u64, shape: &[i64], device: Device) -> Tensor {
-    tch::manual_seed(noise_seed(seed, stream));
-    Tensor::randn(shape, (Kind::Float, Device::Cpu)).to_device(device)
+    static GLOBAL_GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let cpu = {
+        let _held = GLOBAL_GENERATOR.lock().unwrap_or_else(|e| e.into_inner());
+        tch::manual_seed(noise_seed(seed, stream));
+        Tensor::randn(shape, (Kind::Float, Device::Cpu))
+    };
+    cpu.to_device(device)
 }
 
 #[cfg(test)]

@@ -305,3 +305,31 @@ async fn multi_replica_client_survives_a_replica_going_away() {
     assert!(t0.elapsed() < Duration::from_secs(5));
     b.stop().await.unwrap();
 }
+
+#[tokio::test]
+async fn a_name_resolving_to_several_addresses_is_balanced_over_all_of_them() {
+    let srv = TestServer::start(&random_bundle("cosmos"), &[]).await;
+    let url = format!("http://localhost:{}", srv.addr.port());
+    let client = cvp_client::Client::new(&[url], Default::default()).unwrap();
+    let resolved = std::net::ToSocketAddrs::to_socket_addrs(&("localhost", srv.addr.port()))
+        .unwrap()
+        .count();
+    if resolved > 1 {
+        // e.g. 127.0.0.1 and ::1; the server listens on 127.0.0.1 only, so every plan sent to
+        // ::1 is refused (UNAVAILABLE) and retried on the other address.
+        assert_eq!(
+            client.endpoints().len(),
+            resolved,
+            "{:?}",
+            client.endpoints()
+        );
+    }
+    for seed in 0..4 {
+        let r = client
+            .plan(image_request(options(1, 3, seed)), |_| {})
+            .await
+            .unwrap();
+        assert_eq!(r.actions.len(), 3);
+    }
+    srv.stop().await.unwrap();
+}

@@ -34,6 +34,9 @@ pub struct ClientOptions {
     pub connect_timeout: Duration,
     pub initial_backoff: Duration,
     pub max_message_bytes: usize,
+    /// A URL whose host name resolves to several addresses (e.g. a Kubernetes headless Service)
+    /// becomes one endpoint per address, so plans spread over every replica behind the name.
+    pub expand_dns: bool,
 }
 
 impl Default for ClientOptions {
@@ -45,6 +48,7 @@ impl Default for ClientOptions {
             connect_timeout: Duration::from_secs(5),
             initial_backoff: Duration::from_millis(100),
             max_message_bytes: 64 << 20,
+            expand_dns: true,
         }
     }
 }
@@ -82,7 +86,14 @@ impl Client {
     pub fn new(urls: &[String], options: ClientOptions) -> anyhow::Result<Self> {
         anyhow::ensure!(!urls.is_empty(), "at least one server URL is needed");
         let mut endpoints = Vec::new();
+        let mut expanded = Vec::new();
         for url in urls {
+            match options.expand_dns.then(|| resolve_all(url)).flatten() {
+                Some(list) => expanded.extend(list),
+                None => expanded.push((url.clone(), None)),
+            }
+        }
+        for (url, host) in &expanded {
             let mut ep = Endpoint::from_shared(url.clone())
                 .map_err(|e| anyhow::anyhow!("bad server URL '{url}': {e}"))?
                 .connect_timeout(options.connect_timeout)
@@ -95,7 +106,7 @@ impl Client {
                 if let Some((cert, key)) = &tls.identity_pem {
                     cfg = cfg.identity(Identity::from_pem(cert, key));
                 }
-                if let Some(d) = &tls.domain {
+                if let Some(d) = tls.domain.as_ref().or(host.as_ref()) {
                     cfg = cfg.domain_name(d.clone());
                 }
                 ep = ep.tls_config(cfg)?;
@@ -107,6 +118,11 @@ impl Client {
             next: Default::default(),
             options,
         })
+    }
+
+    /// The endpoints plans are balanced over (after DNS expansion).
+    pub fn endpoints(&self) -> Vec<String> {
+        self.endpoints.iter().map(|(u, _)| u.clone()).collect()
     }
 
     fn pick(&self) -> &(String, Channel) {
@@ -215,6 +231,30 @@ impl Client {
         }
         Err(Status::unavailable("stream ended without a result"))
     }
+}
+
+/// `scheme://name:port[/…]` with a host name resolving to 2+ addresses -> one URL per address,
+/// each paired with the name (kept for TLS verification). `None`: use the URL as it is.
+fn resolve_all(url: &str) -> Option<Vec<(String, Option<String>)>> {
+    use std::net::ToSocketAddrs;
+    let (scheme, rest) = url.split_once("://")?;
+    let authority = rest.split('/').next()?;
+    let (host, port) = authority.rsplit_once(':')?;
+    if host.parse::<std::net::IpAddr>().is_ok() || host.starts_with('[') {
+        return None;
+    }
+    let mut addrs: Vec<std::net::SocketAddr> = (host, port.parse::<u16>().ok()?)
+        .to_socket_addrs()
+        .ok()?
+        .collect();
+    addrs.sort();
+    addrs.dedup();
+    (addrs.len() > 1).then(|| {
+        addrs
+            .into_iter()
+            .map(|a| (format!("{scheme}://{a}"), Some(host.to_string())))
+            .collect()
+    })
 }
 
 /// An observation from an image file's bytes (PNG/JPEG; the server resizes it).

@@ -293,6 +293,34 @@ def _fmt(ms, digits=0, pct=False):
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def bundle_section(bundle_dir: str) -> list[str]:
+    import tomllib
+
+    from .export import bundle_hash
+
+    try:
+        with open(os.path.join(bundle_dir, "bundle.toml"), "rb") as f:
+            m = tomllib.load(f)
+    except OSError:
+        return []
+    size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(bundle_dir) for f in fs)
+    tr = m.get("training", {})
+    cfg = tr.get("config", {})
+    met = tr.get("metrics", {})
+    out = ["## Bundle\n"]
+    out.append(f"- `{os.path.relpath(bundle_dir, REPO)}`: {m.get('name')} v{m.get('version')}, bundle_hash `{bundle_hash(bundle_dir)}`, {size / 1e6:.1f} MB")
+    out.append(f"- latent {m['denoiser']['latent_shape']} per 64×64 frame, clip T = {m['denoiser']['clip_frames']}, "
+               f"N = {m['denoiser']['schedule']['train_steps']} cosine; DiT width {cfg.get('dit_width')} × {cfg.get('dit_depth')} blocks, "
+               f"{cfg.get('dit_steps')} steps of batch {cfg.get('dit_batch')}; {cfg.get('demos_per_pair')} demos per IND pair (data seed {tr.get('data_seed')})")
+    if met:
+        out.append(f"- training metrics: tokenizer recon MSE {met.get('tokenizer_recon_mse', float('nan')):.5f} "
+                   f"(foreground {met.get('tokenizer_recon_fg_mse', float('nan')):.4f}), DiT final loss {met.get('dit_final_loss', float('nan')):.4f}, "
+                   f"IDM position error on demo latents {100 * met.get('idm_xy_err_mean_m', float('nan')):.2f} cm mean / "
+                   f"{100 * met.get('idm_xy_err_p99_m', float('nan')):.2f} cm p99")
+    out.append("")
+    return out
+
+
 def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
     lines = []
     lines.append("# Benchmark results: the demo robot cell\n")
@@ -320,6 +348,7 @@ def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
         for i, row in enumerate(r["matrix"]):
             lines.append(f"| start {i} | " + " | ".join(f"{v:.0f}" for v in row) + " |")
         lines.append("")
+    lines += bundle_section(args.bundle)
     lines.append("## Definitions\n")
     lines.append("- **Task**: start pad i (left, cube on it, gripper open above it) -> goal pad j (right). The cell has "
                  "walls with one gap each side of a central hub, so every feasible path crosses the hub. "
@@ -329,8 +358,9 @@ def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
                  "at most 10 cm per frame); the cube must be grasped, carried and released within "
                  f"{world.SUCCESS_TOL * 100:.0f} cm of the goal pose without any collision of the gripper with a wall or the rim.")
     lines.append("- **Boundary residual**: the planner's `stats.boundary_residual`: RMS of `B_i x_i - A_{i+1} x_{i+1}` over the "
-                 "inner boundaries of the final factors (docs/sampler.md). DiffCollage keeps one merged chain, so its final "
-                 "factors agree by construction (0).")
+                 "inner boundaries of the final factors (docs/sampler.md). DiffCollage keeps one merged chain that agrees "
+                 "with itself by construction; for it the value is the disagreement of the last step's per-factor Tweedie "
+                 "estimates before they are averaged.")
     lines.append("- **Plan time**: client wall time of one request (encode + sampling + inverse dynamics, plus gRPC), with "
                  "the requests of the run in flight concurrently as stated above.")
     lines.append("- **Motion smoothness** (VBench-style): decoded plan frames f_0..f_{L-1} with pixels in [0,1]; "
@@ -340,6 +370,9 @@ def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
                  "c(a, b) is the fraction of pixels whose largest channel difference is below 0.1 (VBench: CLIP-feature "
                  "cosine similarity to the first and the previous frame).")
     lines.append("")
+    if args.notes:
+        with open(args.notes) as f:
+            lines.append(f.read())
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
@@ -363,6 +396,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-video-metrics", action="store_true")
     ap.add_argument("--out", help="write the markdown table here (e.g. ../docs/results.md)")
     ap.add_argument("--json", help="write all episode records here")
+    ap.add_argument("--notes", help="markdown file appended to --out")
+    ap.add_argument("--records", help="append each finished episode to this JSONL file and skip episodes already in it (resume)")
+    ap.add_argument("--retries", type=int, default=3, help="retries of a failed request (e.g. server restarted)")
     a = ap.parse_args(argv)
 
     import torch
@@ -380,18 +416,46 @@ def main(argv=None) -> int:
     t0 = time.time()
     records = []
     workers = a.concurrency if a.server else 1
+    rec_f = None
+    if a.records:
+        cfg_key = {"factors": a.factors, "steps": a.steps, "guidance_weight": a.guidance_weight, "discount": a.discount}
+        have = {}
+        if os.path.exists(a.records):
+            with open(a.records) as f:
+                for line in f:
+                    if line.strip():
+                        r = json.loads(line)
+                        if all(r.get(k) == v for k, v in cfg_key.items()):
+                            have[(r["method"], r["seed"], r["start"], r["goal"], r["episode"])] = r
+        records = [have[k] for k in keys if k in have]
+        keys = [k for k in keys if k not in have]
+        print(f"resuming: {len(records)} episodes already in {a.records}, {len(keys)} to run", file=sys.stderr)
+        rec_f = open(a.records, "a")
 
     def job(k):
-        return run_episode(backend, decoder, k, a, METHOD_SPECS[k[0]])
+        for attempt in range(a.retries + 1):
+            try:
+                return run_episode(backend, decoder, k, a, METHOD_SPECS[k[0]])
+            except Exception as e:  # noqa: BLE001 - report and retry (server restarts, timeouts)
+                if attempt == a.retries:
+                    raise
+                print(f"episode {k} failed ({type(e).__name__}: {str(e)[:200]}); retrying", file=sys.stderr, flush=True)
+                time.sleep(5.0 * (attempt + 1))
 
     done = 0
     with cf.ThreadPoolExecutor(max_workers=workers) as ex:
         for rec in ex.map(job, keys):
+            rec.update({"factors": a.factors, "steps": a.steps, "guidance_weight": a.guidance_weight, "discount": a.discount})
             records.append(rec)
+            if rec_f:
+                rec_f.write(json.dumps(rec) + "\n")
+                rec_f.flush()
             done += 1
             if done % 50 == 0 or done == len(keys):
                 print(f"[{time.time() - t0:7.1f}s] {done}/{len(keys)} episodes", file=sys.stderr, flush=True)
     elapsed = time.time() - t0
+    if rec_f:
+        rec_f.close()
     rows = summarise(records, a.methods, a.seeds)
     for m, r in rows.items():
         print(f"{m:12s} IND {_fmt(r['ind'], 1):>14s}  OOD {_fmt(r['ood'], 1):>14s}  boundary {_fmt(r['boundary_residual'], 4)}  time {_fmt(r['plan_seconds'], 2)}s")

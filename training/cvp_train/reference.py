@@ -213,7 +213,7 @@ class Options:
 class PlanOut:
     plan: torch.Tensor  # merged [L,C,h,w]
     factors: torch.Tensor  # final factors [n,T,C,h,w] (DiffCollage: split of the merged plan)
-    boundary_residual: float
+    boundary_residual: float  # final factors (DiffCollage: last step's Tweedie factors before averaging)
     start_residual: float
     goal_residual: float
     progress: list  # per step dicts: step, timestep, boundary_residual, loss
@@ -330,6 +330,9 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                 progress_cb(rec, x0)
         plan = zt
         xf = split(plan, n, T)
+        # the merged chain agrees with itself by construction: report the disagreement of the
+        # last step's per-factor Tweedie estimates before averaging (as the server does)
+        final_br = br
     else:
         x = split(z, n, T).contiguous()
         for k, c in enumerate(coefs):
@@ -358,11 +361,12 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                 progress_cb(rec, merge(x0))
         xf = x
         plan = merge(x)
+        final_br = boundary_rms(xf)
     dt = time.perf_counter() - t0
     return PlanOut(
         plan=plan.detach(),
         factors=xf.detach(),
-        boundary_residual=boundary_rms(xf),
+        boundary_residual=final_br,
         start_residual=rms(xf[0, 0] - s),
         goal_residual=rms(xf[-1, -1] - g),
         progress=progress,

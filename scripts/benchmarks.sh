@@ -16,6 +16,7 @@ bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
 soak="${CVP_BENCH_SOAK:-1000}"
+threads="${CVP_BENCH_THREADS:-1}"   # libtorch threads, the same for server, cvp-bench and Python
 py="$CVP_VENV/bin/python"
 work=$(mktemp -d)
 free_port() { "$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
@@ -23,7 +24,7 @@ start_png="${CVP_BENCH_START:-examples/start.png}"; goal_png="${CVP_BENCH_GOAL:-
 
 grpc=$(free_port); mport=$(free_port)
 ./target/release/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" \
-  --max-queue 256 --max-batch-factors 64 2>"$work/server.log" &
+  --max-queue 256 --max-batch-factors 64 --threads "$threads" 2>"$work/server.log" &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$work"' EXIT
 for _ in $(seq 1 600); do
@@ -32,19 +33,22 @@ done
 client() { ./target/release/cvp-client --server "http://127.0.0.1:$grpc" "$@"; }
 bench() { client bench --start "$start_png" --goal "$goal_png" --factors "$factors" --steps "$steps" --seed 1 "$@"; }
 
+bench --concurrency 1 --requests 2 >/dev/null   # warm the server's allocator and caches
 echo "(a) concurrency sweep" >&2
 for c in 1 4 8 16; do
   n=$(( c < 4 ? 8 : 2 * c ))
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 > "$work/inproc.json"
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --threads "$threads" > "$work/inproc.json"
+# (c) gRPC at concurrency 1 again right after the in-process run (A-B-A with (a)'s c=1 run).
+bench --concurrency 1 --requests 8 --json "$work/conc_1_again.json" >/dev/null
 echo "(d) Python reference" >&2
-"$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 3 --concurrency 8 > "$work/python.json"
+"$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 3 --concurrency 8 --threads "$threads" > "$work/python.json"
 echo "(e) soak: $soak requests" >&2
 rss() { awk '/VmRSS/ {print $2 * 1024}' "/proc/$server/status"; }
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests 100 >/dev/null
 rss > "$work/rss_warm"
-client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --json "$work/soak.json" >/dev/null
+client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --mix-methods --json "$work/soak.json" >/dev/null
 rss > "$work/rss_end"
-"$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" | tee docs/benchmarks.md
+"$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" "$threads" | tee docs/benchmarks.md

@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-work, bundle, factors, steps, soak = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5]
+work, bundle, factors, steps, soak, threads = Path(sys.argv[1]), *sys.argv[2:7]
 load = lambda name: json.loads((work / name).read_text())
 conc = {c: load(f"conc_{c}.json") for c in (1, 4, 8, 16)}
 inproc, python, soak_r = load("inproc.json"), load("python.json"), load("soak.json")
@@ -25,7 +25,8 @@ p("# Serving benchmarks\n")
 p(f"Produced by `scripts/benchmarks.sh` on {datetime.date.today().isoformat()}, machine: {cpu}, "
   f"{cores} cores, {int(mem) // 1024 // 1024} GiB RAM, CPU only (device `cpu`). Bundle `{bundle}`; "
   f"request: compositional sync+async, {factors} factors, {steps} DDIM steps, seed 1, start/goal "
-  f"`examples/{{start,goal}}.png`. All rows were measured in the same run, side by side; the "
+  f"`examples/{{start,goal}}.png`; {threads} libtorch thread(s) in the server, `cvp-bench` and the Python "
+  f"reference alike (`CVP_BENCH_THREADS`). All rows were measured in the same run, side by side; the "
   f"machine is shared and noisy, so read ratios, not absolute seconds.\n")
 p("## (a) Concurrency sweep (`cvp-client bench`, gRPC, release build)\n")
 p("| concurrency | requests | ok | throughput (plans/s) | vs sequential | p50 (s) | p90 (s) | p99 (s) |")
@@ -34,7 +35,9 @@ for c, r in conc.items():
     l = r["latency_seconds"]
     p(f"| {c} | {r['requests']} | {r['ok']} | {r['throughput_plans_per_s']:.3f} | "
       f"{r['throughput_plans_per_s'] / seq:.2f}x | {l['p50']:.3f} | {l['p90']:.3f} | {l['p99']:.3f} |")
-p("\nConcurrency 1 is the sequential baseline (one plan at a time).\n")
+p("\nConcurrency 1 is the sequential baseline (one plan at a time). In-process, "
+  f"{inproc['batch']} requests stepped as one batch take {inproc['batched_plans_seconds']:.3f} s vs "
+  f"{inproc['in_process_plan_seconds'] * inproc['batch']:.3f} s one after another ({inproc['batched_speedup']:.2f}x).\n")
 over_floor = inproc["sampler_over_floor"]
 p("## (b) Sampler over the model floor\n")
 p("| sampler steps (s) | model floor (s) | ratio | target | |")
@@ -42,13 +45,15 @@ p("| --- | --- | --- | --- | --- |")
 p(f"| {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
   f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`, median of 5).\n")
-grpc1 = conc[1]["latency_seconds"]["p50"]
+again = load("conc_1_again.json")
+grpc1 = (conc[1]["latency_seconds"]["p50"] + again["latency_seconds"]["p50"]) / 2
 ratio_c = grpc1 / inproc["in_process_plan_seconds"]
 p("## (c) End-to-end gRPC over the in-process sampler\n")
-p("| gRPC plan p50, c=1 (s) | in-process plan (s) | ratio | target | |")
+p("| gRPC plan p50, c=1 (s), mean of the runs before and after | in-process plan (s) | ratio | target | |")
 p("| --- | --- | --- | --- | --- |")
 p(f"| {grpc1:.4f} | {inproc['in_process_plan_seconds']:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
-p("\ngRPC includes PNG decode/resize and tokenizer encode of the two images, streaming of every "
+p(f"\ngRPC p50 before: {conc[1]['latency_seconds']['p50']:.4f} s, after: {again['latency_seconds']['p50']:.4f} s. "
+  "gRPC includes PNG decode/resize and tokenizer encode of the two images, streaming of every "
   "progress event and the result; the in-process plan encodes latents and runs steps + inverse dynamics.\n")
 lat_ratio = grpc1 / python["latency_p50_seconds"]
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
@@ -64,6 +69,6 @@ p(f"## (e) Memory over a {soak}-request soak\n")
 p("| RSS after 100 warm-up requests (MiB) | RSS after the soak (MiB) | growth | target | errors |")
 p("| --- | --- | --- | --- | --- |")
 p(f"| {rss_warm / 2**20:.1f} | {rss_end / 2**20:.1f} | {growth * 100:+.2f} % | <= 5 % | {soak_r['errors'] or 0} |")
-p(f"\nSoak: {soak} plans (2 factors, 5 steps, concurrency 8, methods as above) after 100 warm-up plans; "
+p(f"\nSoak: {soak} plans (2 factors, 5 steps, concurrency 8, methods cycling compositional / DiffCollage / unguided) after 100 warm-up plans; "
   "RSS from /proc of the server process.\n")
 print("\n".join(out))

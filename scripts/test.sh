@@ -23,6 +23,9 @@ if [ -d training/tests ]; then
   "$CVP_VENV/bin/python" -m pytest -q training/tests
 fi
 
+echo "== training smoke (train a few steps, export, load in cvp-server, plan)"
+bash scripts/training-smoke-test.sh
+
 if [ -x scripts/check-deploy.sh ]; then
   echo "== deploy checks"
   bash scripts/install-deploy-tools.sh

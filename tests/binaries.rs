@@ -99,21 +99,8 @@ fn cuda_device_on_a_machine_without_one_fails_at_start_up_with_a_clear_message()
     if tch_cuda_available() {
         return; // exercised by scripts/gpu-check.sh on GPU machines
     }
-    let out = Command::new(bin("cvp-server"))
-        .args([
-            "--bundle",
-            random_bundle("cosmos").to_str().unwrap(),
-            "--device",
-            "cuda:0",
-            "--listen",
-            "127.0.0.1:0",
-            "--metrics-listen",
-            "off",
-        ])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let bundle = random_bundle("cosmos");
+    let err = start_error(&bundle, &["--device", "cuda:0"]);
     assert!(err.contains("cuda:0") && err.contains("CUDA"), "{err}");
 }
 
@@ -134,14 +121,14 @@ fn broken_bundles_fail_at_start_up_naming_the_file() {
     copy_dir(&good, &dir);
     // Missing file.
     std::fs::remove_file(dir.join("idm.jit")).unwrap();
-    let err = start_error(&dir);
+    let err = start_error(&dir, &[]);
     assert!(
         err.contains("idm.jit") && err.contains("not found"),
         "{err}"
     );
     // Wrong interface: the decoder where the inverse-dynamics model belongs.
     std::fs::copy(dir.join("tokenizer/decoder.jit"), dir.join("idm.jit")).unwrap();
-    let err = start_error(&dir);
+    let err = start_error(&dir, &[]);
     assert!(
         err.contains("idm.jit") && err.contains("inverse dynamics"),
         "{err}"
@@ -152,7 +139,7 @@ fn broken_bundles_fail_at_start_up_naming_the_file() {
         .unwrap()
         .replace("latent_shape = [4, 4, 4]", "latent_shape = [8, 4, 4]");
     std::fs::write(dir.join("bundle.toml"), manifest).unwrap();
-    let err = start_error(&dir);
+    let err = start_error(&dir, &[]);
     assert!(
         err.contains("encoder.jit") && err.contains("expected [1, 8, 4, 4]"),
         "{err}"
@@ -171,7 +158,8 @@ fn copy_dir(from: &PathBuf, to: &PathBuf) {
     }
 }
 
-fn start_error(bundle: &PathBuf) -> String {
+/// Runs cvp-server with `bundle` and `extra` flags, expects a start-up failure, returns stderr.
+fn start_error(bundle: &PathBuf, extra: &[&str]) -> String {
     let out = Command::new(bin("cvp-server"))
         .args([
             "--bundle",
@@ -181,9 +169,10 @@ fn start_error(bundle: &PathBuf) -> String {
             "--metrics-listen",
             "off",
         ])
+        .args(extra)
         .output()
         .unwrap();
-    assert!(!out.status.success(), "a broken bundle must not start");
+    assert!(!out.status.success(), "cvp-server must fail to start");
     String::from_utf8_lossy(&out.stderr).to_string()
 }
 

@@ -119,49 +119,55 @@ impl PlanOpts {
 #[derive(Subcommand)]
 enum Command {
     /// Plan from a start and a goal image; writes actions (JSON, optional CSV) and frames.
-    Plan {
-        #[arg(long)]
-        start: PathBuf,
-        #[arg(long)]
-        goal: PathBuf,
-        #[command(flatten)]
-        opts: PlanOpts,
-        /// Output JSON with actions, stats and the request's resolved options.
-        #[arg(long, default_value = "plan.json")]
-        out: PathBuf,
-        /// Also write the actions as CSV here.
-        #[arg(long)]
-        csv: Option<PathBuf>,
-        /// Directory for decoded frames (frame_000.png …) and contact_sheet.png; none: no frames.
-        #[arg(long)]
-        frames_dir: Option<PathBuf>,
-        /// Frames per contact-sheet row.
-        #[arg(long, default_value_t = 8)]
-        sheet_columns: u32,
-    },
+    Plan(PlanCmd),
     /// Show the loaded bundle, shapes, limits and option defaults.
     Info,
     /// gRPC health of every --server; exit 0 only when all are SERVING.
     Health,
     /// Load test: concurrent plans from one start/goal, latency percentiles and throughput.
-    Bench {
-        #[arg(long)]
-        start: PathBuf,
-        #[arg(long)]
-        goal: PathBuf,
-        #[command(flatten)]
-        opts: PlanOpts,
-        #[arg(long, default_value_t = 4)]
-        concurrency: usize,
-        #[arg(long, default_value_t = 16)]
-        requests: usize,
-        /// Cycle the methods compositional, diffcollage, unguided across requests.
-        #[arg(long)]
-        mix_methods: bool,
-        /// Write the report as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
+    Bench(BenchCmd),
+}
+
+#[derive(Args)]
+struct PlanCmd {
+    #[arg(long)]
+    start: PathBuf,
+    #[arg(long)]
+    goal: PathBuf,
+    #[command(flatten)]
+    opts: PlanOpts,
+    /// Output JSON with actions, stats and the request's resolved options.
+    #[arg(long, default_value = "plan.json")]
+    out: PathBuf,
+    /// Also write the actions as CSV here.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+    /// Directory for decoded frames (frame_000.png …) and contact_sheet.png; none: no frames.
+    #[arg(long)]
+    frames_dir: Option<PathBuf>,
+    /// Frames per contact-sheet row.
+    #[arg(long, default_value_t = 8)]
+    sheet_columns: u32,
+}
+
+#[derive(Args)]
+struct BenchCmd {
+    #[arg(long)]
+    start: PathBuf,
+    #[arg(long)]
+    goal: PathBuf,
+    #[command(flatten)]
+    opts: PlanOpts,
+    #[arg(long, default_value_t = 4)]
+    concurrency: usize,
+    #[arg(long, default_value_t = 16)]
+    requests: usize,
+    /// Cycle the methods compositional, diffcollage, unguided across requests.
+    #[arg(long)]
+    mix_methods: bool,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 fn client(conn: &Conn) -> anyhow::Result<Client> {
@@ -230,16 +236,16 @@ fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serd
     })
 }
 
-async fn run_plan(
-    client: &Client,
-    start: PathBuf,
-    goal: PathBuf,
-    opts: PlanOpts,
-    out: PathBuf,
-    csv: Option<PathBuf>,
-    frames_dir: Option<PathBuf>,
-    sheet_columns: u32,
-) -> anyhow::Result<()> {
+async fn run_plan(client: &Client, cmd: PlanCmd) -> anyhow::Result<()> {
+    let PlanCmd {
+        start,
+        goal,
+        opts,
+        out,
+        csv,
+        frames_dir,
+        sheet_columns,
+    } = cmd;
     let request = plan_request(&start, &goal, opts.to_proto(frames_dir.is_some()))?;
     let bar = ProgressBar::new(0);
     bar.set_style(ProgressStyle::with_template(
@@ -308,16 +314,16 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[idx.min(sorted.len() - 1)]
 }
 
-async fn run_bench(
-    client: Client,
-    start: PathBuf,
-    goal: PathBuf,
-    opts: PlanOpts,
-    concurrency: usize,
-    requests: usize,
-    mix: bool,
-    json: Option<PathBuf>,
-) -> anyhow::Result<()> {
+async fn run_bench(client: Client, cmd: BenchCmd) -> anyhow::Result<()> {
+    let BenchCmd {
+        start,
+        goal,
+        opts,
+        concurrency,
+        requests,
+        mix_methods: mix,
+        json,
+    } = cmd;
     let base = plan_request(&start, &goal, opts.to_proto(false))?;
     let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let t0 = Instant::now();
@@ -380,27 +386,7 @@ async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let client = client(&cli.conn)?;
     match cli.command {
-        Command::Plan {
-            start,
-            goal,
-            opts,
-            out,
-            csv,
-            frames_dir,
-            sheet_columns,
-        } => {
-            run_plan(
-                &client,
-                start,
-                goal,
-                opts,
-                out,
-                csv,
-                frames_dir,
-                sheet_columns,
-            )
-            .await
-        }
+        Command::Plan(cmd) => run_plan(&client, cmd).await,
         Command::Info => {
             let info = client
                 .model_info()
@@ -430,26 +416,6 @@ async fn main() -> anyhow::Result<()> {
                 std::process::exit(1)
             }
         }
-        Command::Bench {
-            start,
-            goal,
-            opts,
-            concurrency,
-            requests,
-            mix_methods,
-            json,
-        } => {
-            run_bench(
-                client,
-                start,
-                goal,
-                opts,
-                concurrency,
-                requests,
-                mix_methods,
-                json,
-            )
-            .await
-        }
+        Command::Bench(cmd) => run_bench(client, cmd).await,
     }
 }

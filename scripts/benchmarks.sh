@@ -12,6 +12,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/build.sh --release >/dev/null
 source scripts/env.sh
+source scripts/lib.sh
 bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
@@ -19,7 +20,6 @@ soak="${CVP_BENCH_SOAK:-1000}"
 threads="${CVP_BENCH_THREADS:-1}"   # libtorch threads, the same for server, cvp-bench and Python
 py="$CVP_VENV/bin/python"
 work=$(mktemp -d)
-free_port() { "$py" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 start_png="${CVP_BENCH_START:-examples/start.png}"; goal_png="${CVP_BENCH_GOAL:-examples/goal.png}"
 
 grpc=$(free_port); mport=$(free_port)
@@ -27,9 +27,7 @@ grpc=$(free_port); mport=$(free_port)
   --max-queue 256 --max-batch-factors 64 --threads "$threads" 2>"$work/server.log" &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$work"' EXIT
-for _ in $(seq 1 600); do
-  ./target/release/cvp-client --server "http://127.0.0.1:$grpc" health >/dev/null 2>&1 && break; sleep 0.2
-done
+wait_serving ./target/release/cvp-client "http://127.0.0.1:$grpc" $server
 client() { ./target/release/cvp-client --server "http://127.0.0.1:$grpc" "$@"; }
 bench() { client bench --start "$start_png" --goal "$goal_png" --factors "$factors" --steps "$steps" --seed 1 "$@"; }
 

@@ -6,16 +6,14 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/build.sh --release
+source scripts/env.sh
+source scripts/lib.sh
 port="${CVP_DEMO_PORT:-50051}"
 mkdir -p out
 ./target/release/cvp-server --listen "127.0.0.1:$port" --metrics-listen "127.0.0.1:${CVP_DEMO_METRICS_PORT:-9400}" &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
-for _ in $(seq 1 600); do
-  ./target/release/cvp-client --server "http://127.0.0.1:$port" health >/dev/null 2>&1 && break
-  kill -0 $server 2>/dev/null || { echo "cvp-server exited during start-up" >&2; exit 1; }
-  sleep 0.2
-done
+wait_serving ./target/release/cvp-client "http://127.0.0.1:$port" $server
 ./target/release/cvp-client --server "http://127.0.0.1:$port" plan \
   --start examples/start.png --goal examples/goal.png "$@" \
   --out out/plan.json --csv out/actions.csv --frames-dir out/frames

@@ -5,17 +5,14 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 source scripts/env.sh
+source scripts/lib.sh
 bundle=target/test-bundles/cosmos
 [ -f "$bundle/bundle.toml" ] || "$CVP_VENV/bin/python" scripts/make-random-bundle.py "$bundle" >/dev/null
-free_port() { "$CVP_VENV/bin/python" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 grpc=$(free_port); mport=$(free_port)
 ./target/debug/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" --threads 1 2>/dev/null &
 server=$!
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
-for _ in $(seq 1 300); do
-  ./target/debug/cvp-client --server "http://127.0.0.1:$grpc" health >/dev/null 2>&1 && break
-  sleep 0.2
-done
+wait_serving ./target/debug/cvp-client "http://127.0.0.1:$grpc" $server
 tmp=$(mktemp -d)
 "$CVP_VENV/bin/python" - "$tmp" <<'PY'
 import sys

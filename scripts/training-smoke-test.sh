@@ -5,21 +5,18 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 source scripts/env.sh
+source scripts/lib.sh
 out="$root/target/smoke-bundle"
 rm -rf "$out"
 t0=$(date +%s)
 (cd training && bash build_bundle.sh --smoke --out "$out" >/dev/null)
 echo "smoke bundle trained and exported in $(( $(date +%s) - t0 )) s: $out"
-port=$("$CVP_VENV/bin/python" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+port=$(free_port)
 ./target/debug/cvp-server --bundle "$out" --listen "127.0.0.1:$port" --metrics-listen off --threads 1 2>/dev/null &
 server=$!
 tmp=$(mktemp -d)
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$tmp"' EXIT
-for _ in $(seq 1 300); do
-  ./target/debug/cvp-client --server "http://127.0.0.1:$port" health >/dev/null 2>&1 && break
-  kill -0 $server 2>/dev/null || { echo "cvp-server could not load the smoke bundle" >&2; exit 1; }
-  sleep 0.2
-done
+wait_serving ./target/debug/cvp-client "http://127.0.0.1:$port" $server
 ./target/debug/cvp-client --server "http://127.0.0.1:$port" plan --start examples/start.png --goal examples/goal.png \
   --factors 2 --steps 5 --out "$tmp/plan.json" --frames-dir "$tmp/frames"
 "$CVP_VENV/bin/python" - "$tmp/plan.json" <<'PY'

@@ -128,14 +128,21 @@ enum Command {
     Bench(BenchCmd),
 }
 
+/// The start/goal images and plan options every planning subcommand takes.
 #[derive(Args)]
-struct PlanCmd {
+struct Task {
     #[arg(long)]
     start: PathBuf,
     #[arg(long)]
     goal: PathBuf,
     #[command(flatten)]
     opts: PlanOpts,
+}
+
+#[derive(Args)]
+struct PlanCmd {
+    #[command(flatten)]
+    task: Task,
     /// Output JSON with actions, stats and the request's resolved options.
     #[arg(long, default_value = "plan.json")]
     out: PathBuf,
@@ -152,12 +159,8 @@ struct PlanCmd {
 
 #[derive(Args)]
 struct BenchCmd {
-    #[arg(long)]
-    start: PathBuf,
-    #[arg(long)]
-    goal: PathBuf,
     #[command(flatten)]
-    opts: PlanOpts,
+    task: Task,
     #[arg(long, default_value_t = 4)]
     concurrency: usize,
     #[arg(long, default_value_t = 16)]
@@ -238,9 +241,7 @@ fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serd
 
 async fn run_plan(client: &Client, cmd: PlanCmd) -> anyhow::Result<()> {
     let PlanCmd {
-        start,
-        goal,
-        opts,
+        task: Task { start, goal, opts },
         out,
         csv,
         frames_dir,
@@ -316,9 +317,7 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 async fn run_bench(client: Client, cmd: BenchCmd) -> anyhow::Result<()> {
     let BenchCmd {
-        start,
-        goal,
-        opts,
+        task: Task { start, goal, opts },
         concurrency,
         requests,
         mix_methods: mix,

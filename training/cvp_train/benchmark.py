@@ -331,7 +331,9 @@ def write_markdown(path, rows, args, backend_desc, cmd, elapsed, env):
     lines.append(f"- options: factors = {args.factors} (T from the bundle), sampling steps = {args.steps}, guidance weight g_r = {args.guidance_weight}, discount γ = {args.discount}")
     lines.append(f"- {len(args.seeds)} seeds × {args.episodes} episodes per task × 9 tasks (3 IND, 6 OOD) per method; success = cube released within {world.SUCCESS_TOL * 100:.0f} cm of the goal pose with no collision; poses randomised within {world.POSE_RADIUS * 100:.0f} cm")
     lines.append(f"- success: mean ± std over seeds of the per-seed success rate (%); other columns: mean ± std over all episodes")
-    lines.append(f"- wall time of the whole run: {elapsed / 60:.1f} min\n")
+    total_req = sum(r["n"] * r["plan_seconds"][0] for r in rows.values() if not math.isnan(r["plan_seconds"][0]))
+    lines.append(f"- request time summed over all episodes: {total_req / 60:.1f} min (wall time of this invocation, "
+                 f"which skips episodes already in --records: {elapsed / 60:.1f} min)\n")
     lines.append("| method | IND success % | OOD success % | boundary residual | plan time (s) | motion smoothness | background consistency | collisions |")
     lines.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for m, r in rows.items():

@@ -45,7 +45,7 @@ def verify_bundle(bundle_dir: str, batch_sizes=(1, 2, 5)) -> dict:
         z = enc(x)
         assert isinstance(z, tuple) and tuple(z[0].shape) == (B, C, h, w), f"encoder shape {z[0].shape}"
         y = dec(z[0])
-        assert tuple(y.shape) == (B, 3, H, W) and float(y.abs().max()) <= 1.0
+        assert tuple(y.shape) == (B, 3, H, W) and float(y.detach().abs().max()) <= 1.0
         # batched == per-sample
         y1 = dec(z[0][:1])
         assert torch.allclose(y[:1], y1, atol=1e-5)
@@ -62,7 +62,7 @@ def verify_bundle(bundle_dir: str, batch_sizes=(1, 2, 5)) -> dict:
                 assert torch.allclose(ema(xt[:1], t[:1]), x0[:1], atol=1e-4)
         za, zb = torch.randn(B, C, h, w, generator=g), torch.randn(B, C, h, w, generator=g)
         a = idm(za, zb)
-        assert tuple(a.shape) == (B, A) and float(a.abs().max()) <= 1.0
+        assert tuple(a.shape) == (B, A) and float(a.detach().abs().max()) <= 1.0
     return {"ok": True, "batch_sizes": list(batch_sizes)}
 
 

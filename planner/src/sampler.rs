@@ -376,15 +376,15 @@ impl Sampler {
             losses.push(loss);
             offset += n;
         }
-        let total = Tensor::stack(&losses, 0).sum(Kind::Float);
+        let losses = Tensor::stack(&losses, 0);
+        let total = losses.sum(Kind::Float);
         let (grad, d) = timed(device, || {
             Tensor::f_run_backward(&[&total], &[&x_in], false, false)
         });
         timings.backward += d;
         let grad = grad?.pop().expect("one input");
         let x0 = x0.detach();
-        let loss_values =
-            Vec::<f64>::try_from(Tensor::stack(&losses, 0).detach().to_kind(Kind::Double))?;
+        let loss_values = Vec::<f64>::try_from(losses.detach().to_kind(Kind::Double))?;
 
         let mut offset = 0;
         let mut out = Vec::with_capacity(states.len());

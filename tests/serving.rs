@@ -30,10 +30,14 @@ fn metrics_port() -> u16 {
 }
 
 async fn server(extra: &[&str]) -> TestServer {
+    server_on(&random_bundle("cosmos"), extra).await
+}
+
+async fn server_on(bundle: &std::path::Path, extra: &[&str]) -> TestServer {
     let addr = format!("127.0.0.1:{}", metrics_port());
     let mut args: Vec<&str> = vec!["--metrics-listen", &addr];
     args.extend_from_slice(extra);
-    TestServer::start(&random_bundle("cosmos"), &args).await
+    TestServer::start(bundle, &args).await
 }
 
 fn long_request(seed: u64) -> proto::PlanRequest {
@@ -176,13 +180,14 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     srv.stop().await.unwrap();
 }
 
-#[tokio::test]
-async fn plans_are_batch_invariant() {
-    let srv = server(&["--max-batch-factors", "64"]).await;
+/// The probe's merged plan alone, then beside four others of other sizes, methods, guidance
+/// weights and step counts that overlap it in the batch.
+async fn alone_and_beside_others(
+    srv: &TestServer,
+    probe: proto::PlanRequest,
+) -> (Vec<f32>, Vec<f32>) {
     let mut client = srv.client().await;
-    let probe = image_request(options(3, 60, 42));
     let alone = client.plan_once(probe.clone()).await.unwrap().into_inner();
-    // The same request beside others of other sizes, methods and step counts.
     let mut others = Vec::new();
     for (i, m) in [
         proto::Method::Compositional,
@@ -206,12 +211,40 @@ async fn plans_are_batch_invariant() {
     for o in others {
         o.await.unwrap().unwrap();
     }
-    let d = max_rel_diff(
-        &alone.latent_plan.unwrap().data,
-        &together.latent_plan.unwrap().data,
-    );
-    assert!(d <= 1e-4, "relative difference {d} alone vs batched");
-    srv.stop().await.unwrap();
+    (
+        alone.latent_plan.unwrap().data,
+        together.latent_plan.unwrap().data,
+    )
+}
+
+/// Batch invariance, on a random-weight bundle and on the trained demo bundle, whose guided
+/// sampler turns a 1e-7 difference in one step into percent-level differences of the plan:
+/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical.
+#[tokio::test]
+async fn plans_are_batch_invariant() {
+    for (bundle, steps) in [
+        (random_bundle("cosmos"), 60),
+        (repo_root().join("bundles/demo"), 50),
+    ] {
+        let srv = server_on(&bundle, &["--max-batch-factors", "64"]).await;
+        let info = model_info(&mut srv.client().await).await;
+        assert!(
+            info.batch_invariant,
+            "start-up check failed for {}",
+            bundle.display()
+        );
+        assert_eq!(info.max_batch_factors, 64);
+        let (alone, together) =
+            alone_and_beside_others(&srv, image_request(options(3, steps, 42))).await;
+        let d = max_rel_diff(&alone, &together);
+        assert_eq!(
+            d,
+            0.0,
+            "{}: relative difference {d} alone vs batched",
+            bundle.display()
+        );
+        srv.stop().await.unwrap();
+    }
 }
 
 #[tokio::test]

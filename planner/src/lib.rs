@@ -3,6 +3,7 @@
 //! plus its DiffCollage/GSC and unguided baselines. Synchronous code only: no tokio, no gRPC.
 //! The exact computation is specified in `docs/sampler.md`.
 
+pub mod batch;
 pub mod bundle;
 pub mod error;
 pub mod guidance;
@@ -17,6 +18,17 @@ pub use sampler::{
     FinishedPlan, MessagePassing, Method, PlanSpec, PlanState, Sampler, StepReport, StepTimings,
 };
 pub use tch::Device;
+
+/// Asks MKL (libtorch's CPU BLAS) for conditional numerical reproducibility in strict mode,
+/// unless `MKL_CBWR` is already set: with it a GEMM row's result does not depend on how many
+/// rows share the call, which keeps plans batch-invariant on the CPU (docs/sampler.md). MKL
+/// reads the variable when it first runs, so call this before any tensor op and before other
+/// threads start.
+pub fn configure_cpu_reproducibility() {
+    if std::env::var_os("MKL_CBWR").is_none() {
+        std::env::set_var("MKL_CBWR", "AUTO,STRICT");
+    }
+}
 
 /// Parses `cpu`, `cuda` or `cuda:N`; fails with a clear message when CUDA is asked for and absent.
 pub fn parse_device(name: &str) -> Result<Device> {

@@ -7,11 +7,12 @@ use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
 
+use crate::batch::FactorBatch;
 use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
-    anchor_residuals, async_loss, boundary_residual, dsg_step, merge_factors, split_factors,
-    sync_loss,
+    anchor_residuals, async_loss, boundary_residual, dsg_step, first_frame, inner_mismatches,
+    inner_squared_sums, last_frame, merge_factors, mismatches, split_factors, sync_loss,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -151,10 +152,6 @@ fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
     let out = f();
     sync(device);
     (out, t0.elapsed())
-}
-
-fn finite(t: &Tensor) -> bool {
-    bool::try_from(t.isfinite().all()).unwrap_or(false)
 }
 
 impl Sampler {
@@ -298,21 +295,31 @@ impl Sampler {
         ))
     }
 
+    /// Checks a request's step and commits it. `inner_squares` is the sum of squared inner-boundary
+    /// mismatches of its Tweedie estimate; `x_sum` the sum of `x_new` (non-finite iff `x_new` is).
     fn advance(
         &self,
         state: &mut PlanState,
         x_new: Tensor,
-        x0: &Tensor,
+        inner_squares: f64,
+        x_sum: f64,
         loss: f64,
     ) -> Result<StepReport> {
+        let n = state.spec.factors;
+        let boundary_numel =
+            (n.saturating_sub(1) * self.frame_shape().iter().product::<i64>() as usize) as f64;
         let report = StepReport {
             step: state.step + 1,
             total_steps: state.timesteps.len(),
             timestep: state.timesteps[state.step],
-            boundary_residual: boundary_residual(x0),
+            boundary_residual: if n < 2 {
+                0.0
+            } else {
+                (inner_squares / boundary_numel).sqrt()
+            },
             loss,
         };
-        if !finite(&x_new) || !loss.is_finite() {
+        if !x_sum.is_finite() || !loss.is_finite() {
             return Err(PlannerError::NonFinite(format!(
                 "non-finite values at step {} (t = {}); the request's inputs or the model diverged",
                 report.step, report.timestep
@@ -329,22 +336,24 @@ impl Sampler {
         self.bundle.schedule.ddim(t, t_prev)
     }
 
-    /// Compositional requests: EMA forward with autograd, online forward without, one backward.
+    /// Compositional requests: EMA forward with autograd, online forward without, one backward,
+    /// then the losses, DSG and checks of all requests as batched tensor ops (`FactorBatch`).
     fn guided_step(
         &self,
         states: &mut [&mut PlanState],
         timings: &mut StepTimings,
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
-        let x_in = Tensor::cat(
-            &states
-                .iter()
-                .map(|s| s.x.shallow_clone())
-                .collect::<Vec<_>>(),
-            0,
-        )
-        .detach()
-        .set_requires_grad(true);
+        let batch = FactorBatch::new(
+            &states.iter().map(|s| s.spec.factors).collect::<Vec<_>>(),
+            device,
+        );
+        let stack = |f: fn(&PlanState) -> &Tensor| {
+            Tensor::stack(&states.iter().map(|s| f(s)).collect::<Vec<_>>(), 0)
+        };
+        let (starts, goals) = (stack(|s| &s.start), stack(|s| &s.goal));
+        let x_t = Tensor::cat(&states.iter().map(|s| &s.x).collect::<Vec<_>>(), 0);
+        let x_in = x_t.detach().set_requires_grad(true);
         let t_in = self.timestep_rows(states);
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
@@ -357,53 +366,72 @@ impl Sampler {
             }
             None => x0.detach(),
         };
-        let mut losses = Vec::with_capacity(states.len());
-        let mut offset = 0;
-        for s in states.iter() {
-            let n = s.spec.factors as i64;
-            let (xi, ti) = (x0.narrow(0, offset, n), x0_target.narrow(0, offset, n));
-            let Method::Compositional(mp) = s.spec.method else {
-                unreachable!()
-            };
-            let loss = match mp {
-                MessagePassing::Sync => sync_loss(&xi, &s.start, &s.goal),
-                MessagePassing::Async => async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount),
-                MessagePassing::SyncAsync => {
-                    sync_loss(&xi, &s.start, &s.goal)
-                        + async_loss(&xi, &ti, &s.start, &s.goal, s.spec.discount)
-                }
-            };
-            losses.push(loss);
-            offset += n;
+        let passing: Vec<MessagePassing> = states
+            .iter()
+            .map(|s| match s.spec.method {
+                Method::Compositional(mp) => mp,
+                _ => unreachable!("guided_step on a baseline request"),
+            })
+            .collect();
+        let uses = |f: fn(MessagePassing) -> bool| -> Vec<f64> {
+            passing.iter().map(|&mp| f(mp) as u8 as f64).collect()
+        };
+        let (with_sync, with_async) = (
+            uses(|mp| mp != MessagePassing::Async),
+            uses(|mp| mp != MessagePassing::Sync),
+        );
+        let m = mismatches(&batch, &x0, &starts, &goals);
+        let mut losses = Tensor::zeros([states.len() as i64], (Kind::Float, device));
+        if with_sync.contains(&1.0) {
+            losses = losses + sync_loss(&batch, &m) * batch.per_request(&with_sync);
         }
-        let losses = Tensor::stack(&losses, 0);
-        let total = losses.sum(Kind::Float);
+        if with_async.contains(&1.0) {
+            let gammas: Vec<f64> = states.iter().map(|s| s.spec.discount).collect();
+            losses = losses
+                + async_loss(&batch, &x0_target, &m, &gammas) * batch.per_request(&with_async);
+        }
         let (grad, d) = timed(device, || {
-            Tensor::f_run_backward(&[&total], &[&x_in], false, false)
+            Tensor::f_run_backward(&[&losses.sum(Kind::Float)], &[&x_in], false, false)
         });
         timings.backward += d;
         let grad = grad?.pop().expect("one input");
-        let x0 = x0.detach();
-        let loss_values = Vec::<f64>::try_from(losses.detach().to_kind(Kind::Double))?;
 
-        let mut offset = 0;
+        let _guard = tch::no_grad_guard();
+        let x0 = x0.detach();
+        let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
+        let mu = crate::schedule::ddim_means(&batch, &coefficients, &x_t, &x0);
+        let eps = Tensor::cat(
+            &states
+                .iter()
+                .map(|s| noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device))
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
+        let weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
+        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &weights);
+        // One device -> host transfer for every request's loss, residual and finiteness.
+        let r = states.len() as i64;
+        let checks = Vec::<f64>::try_from(
+            Tensor::cat(
+                &[
+                    losses.detach(),
+                    inner_squared_sums(&batch, &m.inner),
+                    batch.sums(&x_new),
+                ],
+                0,
+            )
+            .to_kind(Kind::Double),
+        )?;
         let mut out = Vec::with_capacity(states.len());
-        for (s, loss) in states.iter_mut().zip(loss_values) {
-            let n = s.spec.factors as i64;
-            let x0_i = x0.narrow(0, offset, n);
-            let c = self.coefficients(s);
-            let mu = c.mean(&s.x, &x0_i);
-            let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
-            let x_new = dsg_step(
-                &mu,
-                &grad.narrow(0, offset, n),
-                &eps,
-                c.sigma,
-                s.spec.guidance_weight,
+        for (i, s) in states.iter_mut().enumerate() {
+            s.factor_tweedie = Some(batch.slice(&x0, i));
+            let (loss, inner, sum) = (
+                checks[i],
+                checks[r as usize + i],
+                checks[2 * r as usize + i],
             );
-            s.factor_tweedie = Some(x0_i.shallow_clone());
-            out.push(self.advance(s, x_new, &x0_i, loss));
-            offset += n;
+            out.push(self.advance(s, batch.slice(&x_new, i), inner, sum, loss));
         }
         Ok(out)
     }
@@ -427,11 +455,13 @@ impl Sampler {
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
         timings.ema_forward += d;
-        let mut offset = 0;
-        let mut out = Vec::with_capacity(states.len());
-        for s in states.iter_mut() {
-            let n = s.spec.factors as i64;
-            let x0_i = x0.narrow(0, offset, n);
+        let batch = FactorBatch::new(
+            &states.iter().map(|s| s.spec.factors).collect::<Vec<_>>(),
+            device,
+        );
+        let mut x_news = Vec::with_capacity(states.len());
+        for (i, s) in states.iter_mut().enumerate() {
+            let x0_i = batch.slice(&x0, i);
             let c = self.coefficients(s);
             let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
             let x_new = if s.spec.method == Method::DiffCollage {
@@ -448,16 +478,36 @@ impl Sampler {
                 );
                 let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
                 s.tweedie = Some(inpainted);
-                s.factor_tweedie = Some(x0_i.shallow_clone());
                 x_new
             } else {
-                s.factor_tweedie = Some(x0_i.shallow_clone());
                 c.mean(&s.x, &x0_i) + &eps * c.sigma
             };
-            out.push(self.advance(s, x_new, &x0_i, 0.0));
-            offset += n;
+            s.factor_tweedie = Some(x0_i);
+            x_news.push(x_new);
         }
-        Ok(out)
+        // One device -> host transfer for every request's residual and finiteness.
+        let r = states.len();
+        let inner = inner_mismatches(
+            &batch,
+            &first_frame(&x0).flatten(1, -1),
+            &last_frame(&x0).flatten(1, -1),
+        );
+        let x_sums = Tensor::stack(
+            &x_news
+                .iter()
+                .map(|x| x.sum(Kind::Float))
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let checks = Vec::<f64>::try_from(
+            Tensor::cat(&[inner_squared_sums(&batch, &inner), x_sums], 0).to_kind(Kind::Double),
+        )?;
+        Ok(states
+            .iter_mut()
+            .zip(x_news)
+            .enumerate()
+            .map(|(i, (s, x_new))| self.advance(s, x_new, checks[i], checks[r + i], 0.0))
+            .collect())
     }
 
     /// Merged plan, actions (one batched inverse-dynamics call) and optional decoded frames.
@@ -541,6 +591,35 @@ impl Sampler {
             .iter()
             .map(crate::observation::frame_to_png)
             .collect()
+    }
+
+    /// Whether the EMA denoiser gives bit-identical rows for the first factors at batch sizes 1,
+    /// 2 and `max_factors` on this device: the condition for plans that do not depend on what
+    /// else shares their batch (the rest of a step is per-request by construction).
+    pub fn denoiser_is_batch_invariant(&self, max_factors: usize) -> Result<bool> {
+        let _guard = tch::no_grad_guard();
+        let device = self.device();
+        let mut shape = vec![max_factors as i64, self.bundle.clip_frames() as i64];
+        shape.extend(self.frame_shape());
+        let numel: i64 = shape.iter().product();
+        // Deterministic, varied inputs (no generator state touched).
+        let x = (Tensor::arange(numel, (Kind::Float, device)) * 0.37)
+            .sin()
+            .view(shape.as_slice());
+        let train_steps = self.bundle.schedule.train_steps() as i64;
+        let t = (Tensor::arange(max_factors as i64, (Kind::Int64, device)) * 97 + 13)
+            .remainder(train_steps);
+        let full = self.bundle.ema.run(&[&x, &t])?;
+        for n in [1, 2].into_iter().filter(|&n| n < max_factors as i64) {
+            let part = self
+                .bundle
+                .ema
+                .run(&[&x.narrow(0, 0, n), &t.narrow(0, 0, n)])?;
+            if !part.equal(&full.narrow(0, 0, n)) {
+                return Ok(false);
+            }
+        }
+        Ok(true)
     }
 
     /// Runs one request start to finish in-process (the reference point for serving overhead).

@@ -82,7 +82,7 @@ pub fn start(
     config: EngineConfig,
 ) -> (
     EngineHandle,
-    oneshot::Receiver<anyhow::Result<()>>,
+    oneshot::Receiver<anyhow::Result<WarmUp>>,
     std::thread::JoinHandle<()>,
 ) {
     let (tx, rx) = mpsc::unbounded_channel();
@@ -98,12 +98,12 @@ pub fn start(
             let loaded = Bundle::load(&config.bundle, config.device)
                 .map(Sampler::new)
                 .and_then(|s| {
-                    warm_up(&s, config.max_batch_factors)?;
-                    Ok(s)
+                    let report = warm_up(&s, config.max_batch_factors)?;
+                    Ok((s, report))
                 });
             match loaded {
-                Ok(sampler) => {
-                    let _ = ready_tx.send(Ok(()));
+                Ok((sampler, report)) => {
+                    let _ = ready_tx.send(Ok(report));
                     let memory = DeviceMemory::new(config.device);
                     Engine {
                         memory,
@@ -125,9 +125,15 @@ pub fn start(
     (EngineHandle { tx, queued }, ready_rx, thread)
 }
 
+/// What the warm-up found out about the device.
+#[derive(Debug, Clone, Copy)]
+pub struct WarmUp {
+    pub batch_invariant: bool,
+}
+
 /// One forward/backward of every module at batch sizes 1 and `max_batch_factors`, so the first
-/// real request is not slow (allocator and kernel caches warm).
-fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<()> {
+/// real request is not slow (allocator and kernel caches warm), and the batch-invariance check.
+fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<WarmUp> {
     let numel: i64 = sampler.bundle.latent_shape().iter().product();
     let zero = Observation::Latent(vec![0.0; numel as usize]);
     let mut obs = vec![&zero, &zero];
@@ -166,7 +172,9 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<(
         sampler.step(&mut [&mut b])?;
         sampler.finish(&[&a], &[sampler.bundle.tokenizer.is_some()])?;
     }
-    Ok(())
+    Ok(WarmUp {
+        batch_invariant: sampler.denoiser_is_batch_invariant(max_batch_factors.max(1))?,
+    })
 }
 
 struct Active {
@@ -305,37 +313,35 @@ impl Engine {
         }
         self.dequeued(jobs.len());
         let now = Instant::now();
-        let obs: Vec<&Observation> = jobs
-            .iter()
-            .flat_map(|j| [&j.request.start, &j.request.goal])
-            .collect();
-        let t0 = Instant::now();
-        let latents = self.sampler.encode(&obs);
-        let encode_seconds = t0.elapsed().as_secs_f64() / jobs.len() as f64;
-        match latents {
-            Err(e) => {
-                let e = ServiceError::from(e);
-                for job in &jobs {
-                    job.fail(ServiceError::Internal(e.to_string()));
+        for job in jobs {
+            // One encoder call per request (its start and goal): convolutions are not
+            // batch-invariant, and a request's latents must not depend on what arrived with it.
+            let t0 = Instant::now();
+            let latents = self
+                .sampler
+                .encode(&[&job.request.start, &job.request.goal]);
+            let encode_seconds = t0.elapsed().as_secs_f64();
+            let (s, g) = match latents {
+                Ok(l) => {
+                    let mut l = l.into_iter();
+                    (l.next().unwrap(), l.next().unwrap())
                 }
-            }
-            Ok(latents) => {
-                let mut latents = latents.into_iter();
-                for job in jobs {
-                    let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
-                    metrics::histogram!(m::QUEUE_DURATION)
-                        .record(now.duration_since(job.accepted_at).as_secs_f64());
-                    let _ = job.events.send(EngineEvent::Started);
-                    let state = self.sampler.start(job.request.spec.clone(), s, g);
-                    self.active.push(Active {
-                        job,
-                        state,
-                        admitted_at: now,
-                        encode_seconds,
-                        sent_progress: false,
-                    });
+                Err(e) => {
+                    job.fail(ServiceError::Internal(ServiceError::from(e).to_string()));
+                    continue;
                 }
-            }
+            };
+            metrics::histogram!(m::QUEUE_DURATION)
+                .record(now.duration_since(job.accepted_at).as_secs_f64());
+            let _ = job.events.send(EngineEvent::Started);
+            let state = self.sampler.start(job.request.spec.clone(), s, g);
+            self.active.push(Active {
+                job,
+                state,
+                admitted_at: now,
+                encode_seconds,
+                sent_progress: false,
+            });
         }
     }
 

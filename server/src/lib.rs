@@ -74,6 +74,8 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         option_ranges: limits.option_ranges(),
         max_image_pixels: config.max_image_pixels,
         max_image_bytes: config.max_image_bytes,
+        batch_invariant: false, // filled in after the warm-up check
+        max_batch_factors: config.max_batch_factors as u32,
     };
     Ok((limits, info))
 }
@@ -148,6 +150,7 @@ pub async fn serve(
         admission: Arc::new(Semaphore::new(config.max_queue)),
         max_in_flight: config.max_queue,
         ready: AtomicBool::new(false),
+        batch_invariant: AtomicBool::new(false),
         draining: AtomicBool::new(false),
         in_flight: Arc::new(AtomicUsize::new(0)),
     });
@@ -188,7 +191,17 @@ pub async fn serve(
     tokio::select! {
         r = &mut server => return r.context("gRPC server failed during start-up"),
         r = ready => {
-            r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
+            let warm = r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
+            shared.batch_invariant.store(warm.batch_invariant, Ordering::SeqCst);
+            ::metrics::gauge!(metrics::BATCH_INVARIANT).set(warm.batch_invariant as u8 as f64);
+            ::metrics::gauge!(metrics::MAX_BATCH_FACTORS).set(config.max_batch_factors as f64);
+            ::metrics::gauge!(metrics::MAX_QUEUE).set(config.max_queue as f64);
+            if !warm.batch_invariant {
+                tracing::warn!(
+                    "the denoiser's results depend on the batch size on this device: a plan may \
+                     differ with what shares its batch (on the CPU, MKL_CBWR=AUTO,STRICT fixes it)"
+                );
+            }
             shared.ready.store(true, Ordering::SeqCst);
             set_health(&health, tonic_health::ServingStatus::Serving).await;
             ::metrics::gauge!(metrics::BUNDLE_INFO, "name" => info.bundle_name.clone(), "hash" => info.bundle_hash.clone(), "device" => device_name.clone()).set(1.0);

@@ -11,8 +11,19 @@ async fn shutdown_signal() {
     }
 }
 
-#[tokio::main]
-async fn main() -> std::process::ExitCode {
+fn main() -> std::process::ExitCode {
+    // Before any thread exists: the variable is set in this process's environment.
+    cvp_planner::configure_cpu_reproducibility();
+    match tokio::runtime::Runtime::new() {
+        Ok(runtime) => runtime.block_on(run()),
+        Err(e) => {
+            eprintln!("cvp-server: cannot start the async runtime: {e}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
+
+async fn run() -> std::process::ExitCode {
     let args = ServerArgs::parse();
     let config = match args.resolve() {
         Ok(c) => c,

@@ -20,6 +20,9 @@ pub const ACTIVE_REQUESTS: &str = "cvp_active_requests";
 pub const FINAL_BOUNDARY_RESIDUAL: &str = "cvp_final_boundary_residual";
 pub const BUNDLE_INFO: &str = "cvp_bundle_info";
 pub const DEVICE_MEMORY: &str = "cvp_device_memory_used_bytes";
+pub const BATCH_INVARIANT: &str = "cvp_batch_invariant";
+pub const MAX_BATCH_FACTORS: &str = "cvp_max_batch_factors";
+pub const MAX_QUEUE: &str = "cvp_max_queue";
 
 fn describe() {
     describe_counter!(
@@ -64,6 +67,21 @@ fn describe() {
     );
     describe_gauge!(BUNDLE_INFO, Unit::Count, "Loaded bundle (value 1)");
     describe_gauge!(DEVICE_MEMORY, Unit::Bytes, "CUDA memory in use");
+    describe_gauge!(
+        BATCH_INVARIANT,
+        Unit::Count,
+        "1 when the start-up check found the denoiser batch-invariant on this device"
+    );
+    describe_gauge!(
+        MAX_BATCH_FACTORS,
+        Unit::Count,
+        "Configured factor budget of one batch"
+    );
+    describe_gauge!(
+        MAX_QUEUE,
+        Unit::Count,
+        "Configured limit of requests in flight (queued + running)"
+    );
 }
 
 static INSTALLED: OnceLock<Result<(), String>> = OnceLock::new();

@@ -41,6 +41,8 @@ pub struct Shared {
     pub admission: Arc<Semaphore>,
     pub max_in_flight: usize,
     pub ready: AtomicBool,
+    /// Set from the warm-up check; reported in GetModelInfo.
+    pub batch_invariant: AtomicBool,
     pub draining: AtomicBool,
     pub in_flight: Arc<AtomicUsize>,
 }
@@ -258,6 +260,9 @@ impl Planner for PlannerService {
         &self,
         _: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        Ok(Response::new(self.shared.info.clone()))
+        Ok(Response::new(pb::ModelInfo {
+            batch_invariant: self.shared.batch_invariant.load(Ordering::SeqCst),
+            ..self.shared.info.clone()
+        }))
     }
 }

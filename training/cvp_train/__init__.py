@@ -1,0 +1,1 @@
+"""Training, export and reference toolkit for the cvp demo bundle."""

@@ -30,6 +30,12 @@ import tomllib
 import numpy as np
 import torch
 
+# MKL strict reproducibility, as cvp-server sets it for itself (cvp_planner::
+# configure_cpu_reproducibility): GEMM rows then do not depend on how many rows share a call. MKL
+# reads the variable on its first call, so this holds for processes that import the reference
+# before running any model (training processes are left as they are).
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
 MASK64 = (1 << 64) - 1
 
 METHODS = ("compositional", "diffcollage", "unguided")
@@ -243,51 +249,100 @@ def boundary_rms(x: torch.Tensor) -> float:
     return rms(x[:-1, -1] - x[1:, 0])
 
 
-def sync_loss(x0: torch.Tensor, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """||Sigma^-1 x - eta|| (c_i = 1): the norm of the stacked blocks A_i x_i - B_{i-1} x_{i-1}
-    (B_0 x_0 := s) and B_i x_i - A_{i+1} x_{i+1} (A_{n+1} x_{n+1} := g); A_i^T and B_i^T write
-    distinct frames when T >= 2, so this is the norm of the full residual."""
-    n = x0.shape[0]
-    first, last = x0[:, 0], x0[:, -1]
-    prev = torch.cat([s.unsqueeze(0), last[: n - 1]], 0)
-    nxt = torch.cat([first[1:], g.unsqueeze(0)], 0)
-    return torch.cat([(first - prev).flatten(), (last - nxt).flatten()], 0).norm()
+# The server batches requests along the factor axis and computes every per-request quantity with
+# a fixed set of tensor ops (planner/src/batch.rs, guidance.rs). The sampler is sensitive to
+# rounding over hundreds of steps, so the reference performs the same ops in the same order for
+# its one request: frames selected and flattened once, rows picked with index_select, per-request
+# sums with index_add in row order. docs/sampler.md states the contract.
 
 
-def async_loss(x0: torch.Tensor, x0_hat: torch.Tensor, s: torch.Tensor, g: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Anchors + sum_i gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i - sg(A_{i+1} x^_{i+1})||."""
+def _request_sum(v: torch.Tensor) -> torch.Tensor:
+    """[k] -> [1]: the server's per-request sum (index_add, in row order)."""
+    return torch.zeros(1, dtype=v.dtype).index_add(0, torch.zeros(v.shape[0], dtype=torch.int64), v)
+
+
+def _row_norms(rows: torch.Tensor) -> torch.Tensor:
+    # aten::norm.ScalarOpt_dim: the same op (and backward formula) the Rust sampler calls
+    return torch.ops.aten.norm.ScalarOpt_dim(rows, 2.0, [1], False)
+
+
+def _row_squares(rows: torch.Tensor) -> torch.Tensor:
+    return rows.square().sum(1)
+
+
+@dataclasses.dataclass
+class Mismatches:
+    """Non-zero rows of Sigma^-1 x - eta: A_1 x_1 - s, B_n x_n - g ([1, D]) and B_i x_i - A_{i+1} x_{i+1}
+    ([n-1, D]), with the flattened first/last frames ([n, D]) they came from."""
+
+    first: torch.Tensor
+    last: torch.Tensor
+    start: torch.Tensor
+    goal: torch.Tensor
+    inner: torch.Tensor
+
+
+def mismatches(x0: torch.Tensor, s: torch.Tensor, g: torch.Tensor) -> Mismatches:
     n = x0.shape[0]
-    first, last = x0[:, 0], x0[:, -1]
-    anchors = (s - first[0]).norm() + (last[n - 1] - g).norm()
+    first, last = x0[:, 0].flatten(1), x0[:, -1].flatten(1)
+    left, right = torch.arange(0, n - 1), torch.arange(1, n)
+    return Mismatches(
+        first=first,
+        last=last,
+        start=first.index_select(0, torch.tensor([0])) - s.reshape(1, -1),
+        goal=last.index_select(0, torch.tensor([n - 1])) - g.reshape(1, -1),
+        inner=last.index_select(0, left) - first.index_select(0, right),
+    )
+
+
+def sync_loss(m: Mismatches) -> torch.Tensor:
+    """||Sigma^-1 x - eta|| (c_i = 1), [1]: A_i^T and B_i^T write distinct frames when T >= 2 and
+    every inner mismatch appears in two blocks, so L^2 = |A_1 x_1 - s|^2 + |B_n x_n - g|^2
+    + 2 sum_i |B_i x_i - A_{i+1} x_{i+1}|^2."""
+    squared = _row_squares(m.start) + _row_squares(m.goal) + _request_sum(_row_squares(m.inner)) * 2.0
+    return squared.clamp_min(1e-30).sqrt()
+
+
+def async_loss(m: Mismatches, x0_hat: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Anchors + sum_i gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i - sg(A_{i+1} x^_{i+1})||, [1]."""
+    n = m.first.shape[0]
+    anchors = _row_norms(m.start) + _row_norms(m.goal)
     if n == 1:
         return anchors
     tgt = x0_hat.detach()
-    # aten::norm.ScalarOpt_dim: the same op (and backward formula) the Rust sampler calls
-    fwd = torch.ops.aten.norm.ScalarOpt_dim((tgt[: n - 1, -1] - first[1:]).flatten(1), 2.0, [1], False)
-    bwd = torch.ops.aten.norm.ScalarOpt_dim((last[: n - 1] - tgt[1:, 0]).flatten(1), 2.0, [1], False)
+    tgt_first, tgt_last = tgt[:, 0].flatten(1), tgt[:, -1].flatten(1)
+    left, right = torch.arange(0, n - 1), torch.arange(1, n)
+    fwd = _row_norms(tgt_last.index_select(0, left) - m.first.index_select(0, right))
+    bwd = _row_norms(m.last.index_select(0, left) - tgt_first.index_select(0, right))
     fw = torch.tensor([gamma**i for i in range(1, n)], dtype=torch.float32)  # gamma^i, i = 1..n-1
     bw = torch.tensor([gamma ** (n - i) for i in range(1, n)], dtype=torch.float32)  # gamma^{n-i}
-    return anchors + (fwd * fw).sum() + (bwd * bw).sum()
+    return anchors + _request_sum(fwd * fw + bwd * bw)
 
 
 def dsg_step(mu: torch.Tensor, grad: torch.Tensor, eps: torch.Tensor, sigma: float, g_r: float) -> torch.Tensor:
     """Diffusion Sphere Guidance: d* = -r grad/||grad||, d_m = d_s + g_r (d* - d_s), x = mu + r d_m/||d_m||."""
     if sigma == 0.0:
         return mu
-    r = math.sqrt(mu.numel()) * sigma
-    d_star = grad * (-r) / grad.norm().clamp_min(1e-12)
+    r = torch.tensor([math.sqrt(mu.numel()) * sigma], dtype=torch.float32)
+
+    def norm(v: torch.Tensor) -> torch.Tensor:
+        return _request_sum(v.square().flatten(1).sum(1)).sqrt().clamp_min(1e-12)
+
+    per_factor = (1,) * mu.dim()
+    d_star = grad * (-r / norm(grad)).reshape(per_factor)
     d_sample = eps * sigma
     d_m = d_sample + (d_star - d_sample) * g_r
-    return mu + d_m * r / d_m.norm().clamp_min(1e-12)
+    return mu + d_m * (r / norm(d_m)).reshape(per_factor)
 
 
 def guidance_loss(x0, x0_hat, s, g, mp: str, gamma: float) -> torch.Tensor:
+    m = mismatches(x0, s, g)
     if mp == "sync_async":
-        return sync_loss(x0, s, g) + async_loss(x0, x0_hat, s, g, gamma)
+        return sync_loss(m) + async_loss(m, x0_hat, gamma)
     if mp == "sync":
-        return sync_loss(x0, s, g)
+        return sync_loss(m)
     if mp == "async":
-        return async_loss(x0, x0_hat, s, g, gamma)
+        return async_loss(m, x0_hat, gamma)
     raise ValueError(f"unknown message passing {mp!r}")
 
 
@@ -351,7 +406,7 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                     x0_hat = bundle.online(x.detach(), tt)
                 mu = ddim_mean(x, x0.detach(), c)
                 loss = guidance_loss(x0, x0_hat, s, g, opt.message_passing, gamma)
-                (grad,) = torch.autograd.grad(loss, xg)
+                (grad,) = torch.autograd.grad(loss.sum(), xg)
                 lval = float(loss.detach())
                 x0 = x0.detach()
                 x = dsg_step(mu, grad, eps, c.sigma, g_r).detach()

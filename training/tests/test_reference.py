@@ -59,7 +59,7 @@ def test_sync_loss_matches_dense_system():
             S -= B[i].T @ A[i + 1] + A[i + 1].T @ B[i]
     eta = A[0].T @ s + B[n - 1].T @ g
     dense = torch.linalg.vector_norm(S @ x.reshape(-1) - eta)
-    assert torch.allclose(ref.sync_loss(x, s, g), dense, atol=1e-5)
+    assert torch.allclose(ref.sync_loss(ref.mismatches(x, s, g)), dense, atol=1e-5)
 
 
 def test_split_merge():
@@ -123,13 +123,13 @@ def test_dsg_step_lies_on_sphere(tiny_bundle):
     with torch.no_grad():
         x0h = b.online(x, tt)
     loss = ref.guidance_loss(x0, x0h, s, g, "sync_async", 0.6)
-    (grad,) = torch.autograd.grad(loss, xg)
+    (grad,) = torch.autograd.grad(loss.sum(), xg)
     eps = ref.draw_noise(seed, 1, (n, T, C, h, w))
-    d_star = -r * grad / grad.norm()
-    d_s = coefs[0].sigma * eps
-    d_m = d_s + 0.6 * (d_star - d_s)
-    x1 = mu + r * d_m / d_m.norm()
-    assert abs(float((x1 - mu).norm()) - r) < 1e-3 * r
+    x1 = ref.dsg_step(mu, grad, eps, coefs[0].sigma, 0.6)
+    assert abs(float((x1 - mu).norm()) - r) < 1e-5 * r
+    # g_r = 1: the step is pure steepest descent.
+    d = ref.dsg_step(mu, grad, eps, coefs[0].sigma, 1.0) - mu
+    assert torch.allclose(d / d.norm(), -grad / grad.norm(), atol=1e-5)
     assert out.plan.shape[0] == n * (T - 1) + 1
 
 

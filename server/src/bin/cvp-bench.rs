@@ -1,6 +1,7 @@
 //! In-process measurements for docs/benchmarks.md (scripts/benchmarks.sh runs it):
 //! - the sampler's time for one request vs the "model floor": the same batched EMA forward
-//!   (with autograd), online forward and backward calls, timed alone;
+//!   (with autograd), online forward and backward calls, timed alone, each sampler run followed
+//!   by a floor run (the reported ratio is the median of the pairs' ratios);
 //! - the in-process plan time of a request, the reference point for gRPC overhead.
 //! Prints one JSON object.
 
@@ -36,6 +37,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    cvp_planner::configure_cpu_reproducibility();
     let a = Args::parse();
     if let Some(n) = a.threads {
         tch::set_num_threads(n);
@@ -56,9 +58,31 @@ fn main() -> anyhow::Result<()> {
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
 
-    // Full sampler (encode + steps + inverse dynamics), the in-process plan time.
-    let mut plan_s = Vec::new();
-    let mut steps_s = Vec::new();
+    // Model floor: the same batched calls with nothing around them.
+    let t = sampler.bundle.clip_frames() as i64;
+    let x = Tensor::randn(
+        [a.factors as i64, t, shape[0], shape[1], shape[2]],
+        (Kind::Float, device),
+    );
+    let ts = Tensor::full([a.factors as i64], 250i64, (Kind::Int64, device));
+    let floor_run = || -> anyhow::Result<f64> {
+        let t0 = Instant::now();
+        for _ in 0..a.steps {
+            let xi = x.detach().set_requires_grad(true);
+            let x0 = sampler.bundle.ema.run(&[&xi, &ts])?;
+            if let Some(online) = &sampler.bundle.online {
+                let _ = tch::no_grad(|| online.run(&[&xi, &ts]))?;
+            }
+            let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
+            let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
+        }
+        Ok(t0.elapsed().as_secs_f64())
+    };
+
+    // Full sampler (encode + steps + inverse dynamics), the in-process plan time, each repeat
+    // followed by a floor run so that every ratio compares neighbours in time.
+    let (mut plan_s, mut steps_s, mut floor_s, mut ratios) = (vec![], vec![], vec![], vec![]);
+    let mut alone = None;
     for _ in 0..a.repeats {
         let t0 = Instant::now();
         let mut latents = sampler.encode(&[&start, &goal])?.into_iter();
@@ -71,9 +95,13 @@ fn main() -> anyhow::Result<()> {
         while !state.is_done() {
             sampler.step(&mut [&mut state])?.0.pop().unwrap()?;
         }
-        steps_s.push(ts.elapsed().as_secs_f64());
-        sampler.finish(&[&state], &[false])?;
+        let steps = ts.elapsed().as_secs_f64();
+        alone = sampler.finish(&[&state], &[false])?.pop();
         plan_s.push(t0.elapsed().as_secs_f64());
+        let floor = floor_run()?;
+        steps_s.push(steps);
+        floor_s.push(floor);
+        ratios.push(steps / floor);
     }
 
     // Batched: `batch` requests stepped together (different seeds), in-process.
@@ -94,38 +122,27 @@ fn main() -> anyhow::Result<()> {
             r?;
         }
     }
-    sampler.finish(&states.iter().collect::<Vec<_>>(), &vec![false; a.batch])?;
+    let finished = sampler.finish(&states.iter().collect::<Vec<_>>(), &vec![false; a.batch])?;
     let batched = t0.elapsed().as_secs_f64();
-
-    // Model floor: the same batched calls with nothing around them.
-    let t = sampler.bundle.clip_frames() as i64;
-    let x = Tensor::randn(
-        [a.factors as i64, t, shape[0], shape[1], shape[2]],
-        (Kind::Float, device),
-    );
-    let ts = Tensor::full([a.factors as i64], 250i64, (Kind::Int64, device));
-    let mut floor_s = Vec::new();
-    for _ in 0..a.repeats {
-        let t0 = Instant::now();
-        for _ in 0..a.steps {
-            let xi = x.detach().set_requires_grad(true);
-            let x0 = sampler.bundle.ema.run(&[&xi, &ts])?;
-            if let Some(online) = &sampler.bundle.online {
-                let _ = tch::no_grad(|| online.run(&[&xi, &ts]))?;
-            }
-            let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
-            let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
+    // Batch invariance: the request with the alone run's seed, planned beside the others.
+    let invariance = match (alone, finished.get(spec.seed as usize)) {
+        (Some(alone), Some(beside)) => {
+            let (x, y) = (&alone.latent_plan, &beside.latent_plan);
+            f64::try_from((x - y).norm())? / f64::try_from(x.norm())?.max(1e-12)
         }
-        floor_s.push(t0.elapsed().as_secs_f64());
-    }
+        _ => f64::NAN,
+    };
+
     let (plan, steps, floor) = (median(plan_s), median(steps_s), median(floor_s));
+    let ratio = median(ratios);
     println!(
         "{}",
         serde_json::json!({
             "bundle": a.bundle.display().to_string(), "device": a.device, "factors": a.factors, "steps": a.steps,
             "repeats": a.repeats, "in_process_plan_seconds": plan, "sampler_steps_seconds": steps,
-            "model_floor_seconds": floor, "sampler_over_floor": steps / floor,
+            "model_floor_seconds": floor, "sampler_over_floor": ratio,
             "batch": a.batch, "batched_plans_seconds": batched, "batched_speedup": plan * a.batch as f64 / batched,
+            "batch_invariance_relative_difference": invariance,
         })
     );
     Ok(())

@@ -13,8 +13,9 @@ What it checks:
                Kubernetes JSON schemas (kubernetes-validate, strict, several versions) or, for the
                Prometheus Operator CRDs, against deploy/k8s/schemas; then cross-references:
                selectors, ports, probes, drain timing, config keys, GPU requests, HPA <-> adapter.
-  Prometheus   promtool check rules / check config / test rules, metric names, constants that
-               must equal server.toml, PrometheusRule == deploy/prometheus/rules.
+  Prometheus   promtool check rules / check config / test rules, metric names, the fill rules
+               divide by the limits the server exports (cvp_max_queue, cvp_max_batch_factors),
+               not by constants; PrometheusRule == deploy/prometheus/rules.
   Grafana      the dashboard JSON parses and uses only documented metric names.
 """
 from __future__ import annotations
@@ -42,6 +43,12 @@ PROM = DEPLOY / "prometheus"
 # server.toml: keys every deployment sets explicitly ...
 REQUIRED_TOML_KEYS = {"listen", "metrics_listen", "bundle", "device", "drain_grace_seconds",
                       "max_queue", "max_batch_factors"}
+# ... of which these are limits the server refuses below 1 (server/src/config.rs) and exports as
+# gauges, which the fill recording rules divide by.
+LIMIT_KEYS = {"max_queue": "cvp_max_queue", "max_batch_factors": "cvp_max_batch_factors"}
+FILL_RULES = {"instance:cvp_queue_fill:ratio": "cvp_max_queue",
+              "instance:cvp_batch_fill:ratio_rate5m": "cvp_max_batch_factors",
+              "job:cvp_batch_fill:ratio_rate5m": "cvp_max_batch_factors"}
 
 
 def server_options() -> tuple[set[str], dict[str, str]]:
@@ -378,6 +385,7 @@ def check_dockerfile(hadolint: str | None, site_packages: Path | None) -> None:
             problems.append("deploy/docker/server.toml: metrics port is not 9400 (EXPOSE)")
         if not str(cfg.get("bundle", "")).startswith("/opt/cvp/bundles/"):
             problems.append("deploy/docker/server.toml: bundle is not under /opt/cvp/bundles")
+        problems += limit_problems(cfg, "deploy/docker/server.toml")
     except (OSError, tomllib.TOMLDecodeError) as e:
         problems.append(f"deploy/docker/server.toml: {e}")
     R.check("dockerfile: baked /etc/cvp/server.toml is valid", problems)
@@ -473,14 +481,30 @@ def port_of(addr: str) -> int:
     return int(str(addr).rsplit(":", 1)[-1])
 
 
-def rule_constant(expr: str, metric_re: str) -> int | None:
-    m = re.search(metric_re + r"\s*/\s*(\d+)\s*$", expr.strip())
-    return int(m.group(1)) if m else None
+def limit_problems(cfg: dict, where: str) -> list[str]:
+    """max_queue / max_batch_factors must be integers >= 1, or the server refuses to start."""
+    problems = []
+    for key in LIMIT_KEYS:
+        v = cfg.get(key)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not (isinstance(v, int) or (isinstance(v, str) and v.isdigit())):
+            problems.append(f"{where}: {key} = {v!r} is not an integer")
+        elif int(v) < 1:
+            problems.append(f"{where}: {key} = {v} (the server refuses values below 1)")
+    return problems
+
+
+def promql_numbers(expr: str) -> list[str]:
+    """Numeric literals of an expression, outside strings, label matchers and range selectors."""
+    e = re.sub(r'"(?:[^"\\]|\\.)*"|\'(?:[^\'\\]|\\.)*\'|`[^`]*`', " ", expr)
+    e = re.sub(r"\{[^}]*\}|\[[^\]]*\]", " ", e)
+    e = re.sub(r"\boffset\s+\S+", " ", e)
+    return re.findall(r"(?<![\w:.])(?:0x[0-9a-fA-F]+|\d+(?:\.\d*)?(?:[eE][+-]?\d+)?|\.\d+)(?![\w:.])", e)
 
 
 def check_overlay_semantics(overlay: str, objs: list[dict], adapter_names: set[str],
-                            rule_groups: list[dict], constants: dict[str, int | None],
-                            promtool: str | None) -> None:
+                            rule_groups: list[dict], promtool: str | None) -> None:
     by_kind: dict[str, list[dict]] = {}
     for o in objs:
         by_kind.setdefault(o["kind"], []).append(o)
@@ -642,12 +666,10 @@ def check_overlay_semantics(overlay: str, objs: list[dict], adapter_names: set[s
     R.check(f"k8s[{overlay}]: headless + ClusterIP Services and PDB select the pods", problems,
             f"{len(svcs)} Services, {len(pdbs)} PDB")
 
-    # --- constants in the rules ---------------------------------------------------------------
-    problems = []
-    for key in ("max_queue", "max_batch_factors"):
-        if constants.get(key) is not None and int(eff[key]) != constants[key]:
-            problems.append(f"server.toml {key} = {eff[key]} but the recording rules divide by {constants[key]}")
-    R.check(f"k8s[{overlay}]: max_queue / max_batch_factors equal the recording rules' constants", problems)
+    # --- limits: the fill rules divide by what the server exports, so any valid value works --
+    R.check(f"k8s[{overlay}]: max_queue / max_batch_factors are integers >= 1",
+            limit_problems(eff, "server.toml (with the container's CVP_* env)"),
+            ", ".join(f"{k}={eff[k]}" for k in LIMIT_KEYS))
 
     # --- HPA ---------------------------------------------------------------------------------
     for hpa in by_kind.get("HorizontalPodAutoscaler", []):
@@ -767,10 +789,9 @@ def promtool_has_kubernetes_sd(promtool: str) -> bool:
         return run([promtool, "check", "config", str(cfg)]).returncode == 0
 
 
-def check_prometheus(promtool: str | None, documented: dict[str, str]) -> tuple[list[dict], dict]:
+def check_prometheus(promtool: str | None, documented: dict[str, str]) -> list[dict]:
     groups = load_rule_groups()
     recorded = {r["record"] for g in groups for r in g["rules"] if "record" in r}
-    constants: dict[str, int | None] = {"max_queue": None, "max_batch_factors": None}
     if not promtool:
         R.fail("prometheus: promtool", "promtool not found (scripts/install-deploy-tools.sh installs it)")
     else:
@@ -819,18 +840,30 @@ def check_prometheus(promtool: str | None, documented: dict[str, str]) -> tuple[
                  if n.count(":") != 2]
     R.check("prometheus: rules use only documented metrics and defined recordings", problems)
 
+    # The fills divide by the limits each replica exports; a constant divisor would have to be
+    # kept equal to every server.toml by hand (and is wrong while replicas differ).
     problems = []
-    for g in groups:
-        for r in g["rules"]:
-            if r.get("record") == "instance:cvp_queue_fill:ratio":
-                constants["max_queue"] = rule_constant(r["expr"], r"cvp_queue_depth")
-            if r.get("record") in ("instance:cvp_batch_fill:ratio_rate5m", "job:cvp_batch_fill:ratio_rate5m"):
-                v = rule_constant(r["expr"], r"\)?")
-                if constants["max_batch_factors"] not in (None, v):
-                    problems.append(f"batch fill rules divide by different constants ({constants['max_batch_factors']}, {v})")
-                constants["max_batch_factors"] = v
+    records = {r["record"]: r["expr"] for g in groups for r in g["rules"] if "record" in r}
+    for gauge in sorted(set(FILL_RULES.values())):
+        if documented.get(gauge) != "gauge":
+            problems.append(f"{gauge} is not a gauge in docs/operations.md's metric table")
+    for rec, gauge in FILL_RULES.items():
+        if rec not in records:
+            problems.append(f"no recording rule {rec}")
+            continue
+        expr = records[rec]
+        if gauge not in promql_metric_names(expr):
+            problems.append(f"{rec} does not divide by {gauge}: {expr}")
+        nums = promql_numbers(expr)
+        if nums:
+            problems.append(f"{rec} has hard-coded numbers {nums} (divide by {gauge} instead): {expr}")
+    R.check("prometheus: fill rules divide by cvp_max_queue / cvp_max_batch_factors, no constant divisor",
+            problems, ", ".join(f"{k} / {v}" for k, v in FILL_RULES.items()))
+
+    problems = []
     alerts = {r["alert"]: r for g in groups for r in g["rules"] if "alert" in r}
-    for want in ("CvpReplicaDown", "CvpLatencyP95High", "CvpErrorRatioHigh", "CvpQueueSaturated"):
+    for want in ("CvpReplicaDown", "CvpLatencyP95High", "CvpErrorRatioHigh", "CvpQueueSaturated",
+                 "CvpNotBatchInvariant"):
         if want not in alerts:
             problems.append(f"no alert {want}")
     for a in alerts.values():
@@ -838,22 +871,11 @@ def check_prometheus(promtool: str | None, documented: dict[str, str]) -> tuple[
             problems.append(f"alert {a['alert']} has no severity label")
         if not a.get("annotations", {}).get("summary"):
             problems.append(f"alert {a['alert']} has no summary")
-    for key, v in constants.items():
-        if v is None:
-            problems.append(f"no recording rule carries the {key} constant")
-    try:
-        docker_cfg = tomllib.loads((DEPLOY / "docker/server.toml").read_text())
-        for key, v in constants.items():
-            if v is not None and docker_cfg.get(key) != v:
-                problems.append(f"deploy/docker/server.toml {key} = {docker_cfg.get(key)}, the rules use {v}")
-    except (OSError, tomllib.TOMLDecodeError):
-        pass
     jobs = {sc["job_name"] for sc in yaml.safe_load((PROM / "prometheus.yml").read_text())["scrape_configs"]}
     if JOB not in jobs:
         problems.append(f"prometheus.yml has no job {JOB}")
-    R.check("prometheus: required alerts, severities, constants match server.toml, job names", problems,
-            f"max_queue={constants['max_queue']}, max_batch_factors={constants['max_batch_factors']}")
-    return groups, constants
+    R.check("prometheus: required alerts, severities, job names", problems, f"{len(alerts)} alerts")
+    return groups
 
 
 # ---------------------------------------------------------------------------------------------
@@ -944,7 +966,7 @@ def main() -> int:
     check_dockerfile(shutil.which(a.hadolint), site)
 
     promtool = shutil.which(a.promtool)
-    groups, constants = check_prometheus(promtool, documented)
+    groups = check_prometheus(promtool, documented)
     recorded = {r["record"] for g in groups for r in g["rules"] if "record" in r}
     check_grafana(documented, recorded)
 
@@ -973,7 +995,7 @@ def main() -> int:
         for ov, objs in render_overlays(render, out).items():
             if have_kv:
                 validate_objects(ov, objs, versions, crds)
-            check_overlay_semantics(ov, objs, adapter_names, groups, constants, promtool)
+            check_overlay_semantics(ov, objs, adapter_names, groups, promtool)
 
     line = f"check-deploy: {R.passed} passed, {R.failed} failed"
     if R.skipped:

@@ -43,3 +43,14 @@ groups:
         annotations:
           summary: "cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full"
           description: "cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool."
+      - alert: CvpNotBatchInvariant
+        # Set once, after warm-up (absent before): 0 = the start-up check found the denoiser's
+        # output depends on the batch. Expected on CUDA (cuBLAS picks kernels by shape), hence
+        # info; on the CPU it means MKL's strict reproducibility mode is off.
+        expr: cvp_batch_invariant == 0
+        for: 5m
+        labels:
+          severity: info
+        annotations:
+          summary: "cvp-server {{ $labels.instance }} is not batch-invariant"
+          description: "The start-up check of {{ $labels.namespace }}/{{ $labels.pod }} ({{ $labels.instance }}) found the denoiser batch-dependent (cvp_batch_invariant = 0): a plan run in a batch can differ in the last bits from the same plan run alone. On CUDA this is expected. On the CPU check that MKL_CBWR is unset or AUTO,STRICT in the container environment. See docs/sampler.md, \"Batch invariance on the device\"."

@@ -1,6 +1,8 @@
 # Recording rules for the cvp-server fleet (metric names: docs/operations.md).
 # Naming: level:metric:operations. job="cvp-server" is every replica; per replica the series
-# keep namespace/pod (Kubernetes) and instance (any scrape).
+# keep namespace/pod (Kubernetes) and instance (any scrape). The fills divide by the limits each
+# replica exports (cvp_max_queue, cvp_max_batch_factors), so no constant here has to follow
+# server.toml.
 groups:
   - name: cvp.recording
     rules:
@@ -39,19 +41,31 @@ groups:
         expr: sum by (job) (cvp_queue_depth)
       - record: job:cvp_queue_depth:max
         expr: max by (job) (cvp_queue_depth)
-      # Fraction of the admission queue in use; 64 = max_queue in server.toml
-      # (scripts/check-deploy.sh keeps the two equal).
+      # Fraction of the admission queue in use: depth / the replica's own max_queue, which the
+      # server exports as cvp_max_queue (set after warm-up, no labels of its own). Both series
+      # carry only target labels; matching on the replica's identity (instead of on every label)
+      # keeps working if either side gains a label, and group_left keeps cvp_queue_depth's
+      # labels (service, endpoint, node ...) on the result, as before.
       - record: instance:cvp_queue_fill:ratio
-        expr: cvp_queue_depth / 64
+        expr: cvp_queue_depth / on (job, namespace, pod, instance) group_left cvp_max_queue
 
-      # --- batch fill: factors per batched step / max_batch_factors (32 in server.toml) ----
+      # --- batch fill: factors per batched step / max_batch_factors (cvp_max_batch_factors) --
       - record: instance:cvp_batch_factors:avg_rate5m
         expr: >-
           sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_sum[5m]))
           / sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_count[5m]))
       - record: instance:cvp_batch_fill:ratio_rate5m
-        expr: instance:cvp_batch_factors:avg_rate5m / 32
+        expr: instance:cvp_batch_factors:avg_rate5m / on (job, namespace, pod, instance) cvp_max_batch_factors
+      # Fleet batch fill: the mean over all batched steps of each step's fill, i.e. every
+      # replica's factors/s divided by its own budget, summed, over the fleet's steps/s. With one
+      # budget B on every replica this is exactly (mean factors per step) / B; while replicas
+      # differ (a rollout changing max_batch_factors) each step still counts against the budget it
+      # ran under, where dividing by max by (job) (cvp_max_batch_factors) would understate the
+      # fill of the smaller-budget replicas. A replica without the gauge (a server that predates
+      # it) is left out of both sums.
       - record: job:cvp_batch_fill:ratio_rate5m
         expr: >-
-          sum by (job) (rate(cvp_batch_factors_sum[5m]))
-          / sum by (job) (rate(cvp_batch_factors_count[5m])) / 32
+          sum by (job) (sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_sum[5m]))
+          / on (job, namespace, pod, instance) cvp_max_batch_factors)
+          / sum by (job) (sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_count[5m]))
+          and on (job, namespace, pod, instance) cvp_max_batch_factors)

@@ -31,6 +31,19 @@ tests:
         values: '60x30'
       - series: 'cvp_queue_depth{job="cvp-server", instance="b:9400", pod="cvp-b"}'
         values: '4x30'
+      # The configured limits each replica exports (server.toml: max_queue 64, max_batch_factors 32).
+      - series: 'cvp_max_queue{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '64x30'
+      - series: 'cvp_max_queue{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+        values: '64x30'
+      - series: 'cvp_max_batch_factors{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '32x30'
+      - series: 'cvp_max_batch_factors{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+        values: '32x30'
+      - series: 'cvp_batch_invariant{job="cvp-server", instance="a:9400", pod="cvp-a"}'
+        values: '1x30'
+      - series: 'cvp_batch_invariant{job="cvp-server", instance="b:9400", pod="cvp-b"}'
+        values: '1x30'
       # 10 steps/min with 16 factors each: half of max_batch_factors (32).
       - series: 'cvp_batch_factors_sum{job="cvp-server", instance="a:9400", pod="cvp-a"}'
         values: '0+160x30'
@@ -52,6 +65,11 @@ tests:
         eval_time: 10m
         exp_samples:
           - labels: 'job:cvp_batch_fill:ratio_rate5m{job="cvp-server"}'
+            value: 0.5
+      - expr: instance:cvp_batch_fill:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'instance:cvp_batch_fill:ratio_rate5m{job="cvp-server", instance="a:9400", pod="cvp-a"}'
             value: 0.5
       - expr: instance:cvp_queue_fill:ratio
         eval_time: 10m
@@ -100,6 +118,9 @@ tests:
       - alertname: CvpErrorRatioHigh
         eval_time: 20m
         exp_alerts: []
+      - alertname: CvpNotBatchInvariant
+        eval_time: 20m
+        exp_alerts: []
 
   # A replica failing a third of its plans; then the whole fleet gone.
   - interval: 1m
@@ -146,3 +167,83 @@ tests:
         exp_samples:
           - labels: 'job:cvp_request_errors:ratio_rate5m{job="cvp-server"}'
             value: 0
+
+  # Replicas with different limits (a rollout changing server.toml), as the Prometheus Operator
+  # labels them (namespace, service, endpoint), and one older server without the limit gauges.
+  # Each fill divides by the replica's own limit; the fleet's batch fill weights every step
+  # against the budget it ran under. b is not batch-invariant from the end of its warm-up (2m).
+  - interval: 1m
+    input_series:
+      - series: 'cvp_queue_depth{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '16x30'
+      - series: 'cvp_queue_depth{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '18x30'
+      - series: 'cvp_queue_depth{job="cvp-server", namespace="cvp", pod="cvp-c", instance="10.0.0.3:9400", service="cvp-server", endpoint="metrics"}'
+        values: '60x30'
+      - series: 'cvp_max_queue{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '64x30'
+      - series: 'cvp_max_queue{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '20x30'
+      - series: 'cvp_max_batch_factors{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '32x30'
+      - series: 'cvp_max_batch_factors{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '16x30'
+      - series: 'cvp_batch_invariant{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '1x30'
+      - series: 'cvp_batch_invariant{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '_ _ 0x28'
+      # a: 10 steps/min of 16 factors (16/32 = 0.5); b: 30 steps/min of 12 (12/16 = 0.75);
+      # c: 10 steps/min of 10, no budget exported.
+      - series: 'cvp_batch_factors_sum{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+160x30'
+      - series: 'cvp_batch_factors_count{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+10x30'
+      - series: 'cvp_batch_factors_sum{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+360x30'
+      - series: 'cvp_batch_factors_count{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+30x30'
+      - series: 'cvp_batch_factors_sum{job="cvp-server", namespace="cvp", pod="cvp-c", instance="10.0.0.3:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+100x30'
+      - series: 'cvp_batch_factors_count{job="cvp-server", namespace="cvp", pod="cvp-c", instance="10.0.0.3:9400", service="cvp-server", endpoint="metrics"}'
+        values: '0+10x30'
+    promql_expr_test:
+      # group_left keeps the queue depth's own labels; c has no cvp_max_queue, so no fill.
+      - expr: instance:cvp_queue_fill:ratio
+        eval_time: 10m
+        exp_samples:
+          - labels: 'instance:cvp_queue_fill:ratio{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400", service="cvp-server", endpoint="metrics"}'
+            value: 0.25
+          - labels: 'instance:cvp_queue_fill:ratio{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400", service="cvp-server", endpoint="metrics"}'
+            value: 0.9
+      - expr: instance:cvp_batch_fill:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'instance:cvp_batch_fill:ratio_rate5m{job="cvp-server", namespace="cvp", pod="cvp-a", instance="10.0.0.1:9400"}'
+            value: 0.5
+          - labels: 'instance:cvp_batch_fill:ratio_rate5m{job="cvp-server", namespace="cvp", pod="cvp-b", instance="10.0.0.2:9400"}'
+            value: 0.75
+      # (10 steps x 0.5 + 30 steps x 0.75) / 40 steps; c is in neither sum.
+      - expr: job:cvp_batch_fill:ratio_rate5m
+        eval_time: 10m
+        exp_samples:
+          - labels: 'job:cvp_batch_fill:ratio_rate5m{job="cvp-server"}'
+            value: 0.6875
+    alert_rule_test:
+      # c's queue (60) is not judged against anything: it exports no max_queue.
+      - alertname: CvpQueueSaturated
+        eval_time: 10m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server, namespace: cvp, pod: cvp-b, instance: "10.0.0.2:9400", service: cvp-server, endpoint: metrics}
+            exp_annotations:
+              summary: "cvp-server 10.0.0.2:9400 queue 90% full"
+              description: "cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool."
+      - alertname: CvpNotBatchInvariant
+        eval_time: 6m
+        exp_alerts: []
+      - alertname: CvpNotBatchInvariant
+        eval_time: 10m
+        exp_alerts:
+          - exp_labels: {severity: info, job: cvp-server, namespace: cvp, pod: cvp-b, instance: "10.0.0.2:9400", service: cvp-server, endpoint: metrics}
+            exp_annotations:
+              summary: "cvp-server 10.0.0.2:9400 is not batch-invariant"
+              description: "The start-up check of cvp/cvp-b (10.0.0.2:9400) found the denoiser batch-dependent (cvp_batch_invariant = 0): a plan run in a batch can differ in the last bits from the same plan run alone. On CUDA this is expected. On the CPU check that MKL_CBWR is unset or AUTO,STRICT in the container environment. See docs/sampler.md, \"Batch invariance on the device\"."

@@ -53,6 +53,17 @@ spec:
         summary: cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full
         description: 'cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with
           RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool.'
+    - alert: CvpNotBatchInvariant
+      expr: cvp_batch_invariant == 0
+      for: 5m
+      labels:
+        severity: info
+      annotations:
+        summary: cvp-server {{ $labels.instance }} is not batch-invariant
+        description: 'The start-up check of {{ $labels.namespace }}/{{ $labels.pod }} ({{ $labels.instance }}) found the denoiser
+          batch-dependent (cvp_batch_invariant = 0): a plan run in a batch can differ in the last bits from the same plan
+          run alone. On CUDA this is expected. On the CPU check that MKL_CBWR is unset or AUTO,STRICT in the container environment.
+          See docs/sampler.md, "Batch invariance on the device".'
   - name: cvp.recording
     rules:
     - record: instance:cvp_requests:rate5m
@@ -83,11 +94,13 @@ spec:
     - record: job:cvp_queue_depth:max
       expr: max by (job) (cvp_queue_depth)
     - record: instance:cvp_queue_fill:ratio
-      expr: cvp_queue_depth / 64
+      expr: cvp_queue_depth / on (job, namespace, pod, instance) group_left cvp_max_queue
     - record: instance:cvp_batch_factors:avg_rate5m
       expr: sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_sum[5m])) / sum by (job, namespace, pod, instance)
         (rate(cvp_batch_factors_count[5m]))
     - record: instance:cvp_batch_fill:ratio_rate5m
-      expr: instance:cvp_batch_factors:avg_rate5m / 32
+      expr: instance:cvp_batch_factors:avg_rate5m / on (job, namespace, pod, instance) cvp_max_batch_factors
     - record: job:cvp_batch_fill:ratio_rate5m
-      expr: sum by (job) (rate(cvp_batch_factors_sum[5m])) / sum by (job) (rate(cvp_batch_factors_count[5m])) / 32
+      expr: sum by (job) (sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_sum[5m])) / on (job, namespace, pod,
+        instance) cvp_max_batch_factors) / sum by (job) (sum by (job, namespace, pod, instance) (rate(cvp_batch_factors_count[5m]))
+        and on (job, namespace, pod, instance) cvp_max_batch_factors)

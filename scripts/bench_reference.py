@@ -1,6 +1,7 @@
 """Times the Python reference sampler (training/cvp_train/reference.py) on one request, for
 docs/benchmarks.md: latency of one plan, and the wall time of N plans back to back (it has no
-batching, so 'concurrency N' is N sequential plans). Prints JSON."""
+batching, so 'concurrency N' is N sequential plans). With --start/--goal images a plan loads and
+encodes them first, as the server does for an image request. Prints JSON."""
 import argparse
 import json
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 
 root = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(root / "training"))
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from cvp_train import reference as ref  # noqa: E402
 
@@ -19,25 +21,36 @@ ap.add_argument("--steps", type=int, default=50)
 ap.add_argument("--repeats", type=int, default=3)
 ap.add_argument("--concurrency", type=int, default=8)
 ap.add_argument("--threads", type=int, default=2)
+ap.add_argument("--start", help="start image (PNG/JPEG); with --goal")
+ap.add_argument("--goal", help="goal image")
 a = ap.parse_args()
 torch.set_num_threads(a.threads)
 b = ref.Bundle(a.bundle)
 shape = list(b.latent_shape)
-s = torch.full(shape, -0.5)
-g = torch.full(shape, 0.5)
 opts = ref.Options("compositional", "sync_async", a.factors, a.steps, 0.6, 0.6, 1)
-ref.sample(b, s, g, opts)  # warm-up
+
+
+def plan():
+    if a.start:
+        with torch.no_grad():
+            lat = b.encode_images(np.stack([b.load_image(a.start), b.load_image(a.goal)]))
+        s, g = lat[0], lat[1]
+    else:
+        s, g = torch.full(shape, -0.5), torch.full(shape, 0.5)
+    out = ref.sample(b, s, g, opts)
+    b.actions(out.plan)
+
+
+plan()  # warm-up
 lat = []
 for _ in range(a.repeats):
     t0 = time.perf_counter()
-    out = ref.sample(b, s, g, opts)
-    b.actions(out.plan)
+    plan()
     lat.append(time.perf_counter() - t0)
 lat.sort()
 t0 = time.perf_counter()
 for _ in range(a.concurrency):
-    out = ref.sample(b, s, g, opts)
-    b.actions(out.plan)
+    plan()
 wall = time.perf_counter() - t0
 print(json.dumps({"latency_p50_seconds": lat[len(lat) // 2], "sequential_wall_seconds": wall,
                   "throughput_plans_per_s": a.concurrency / wall, "threads": a.threads}))

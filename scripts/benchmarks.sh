@@ -38,11 +38,13 @@ for c in 1 4 8 16; do
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --threads "$threads" > "$work/inproc.json"
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --threads "$threads" \
+  --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
 # (c) gRPC at concurrency 1 again right after the in-process run (A-B-A with (a)'s c=1 run).
 bench --concurrency 1 --requests 8 --json "$work/conc_1_again.json" >/dev/null
 echo "(d) Python reference" >&2
-"$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 3 --concurrency 8 --threads "$threads" > "$work/python.json"
+"$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
+  --start "$start_png" --goal "$goal_png" > "$work/python.json"
 echo "(e) soak: $soak requests" >&2
 rss() { awk '/VmRSS/ {print $2 * 1024}' "/proc/$server/status"; }
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests 100 >/dev/null

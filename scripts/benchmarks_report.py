@@ -44,7 +44,9 @@ p("| sampler steps (s) | model floor (s) | ratio | target | |")
 p("| --- | --- | --- | --- | --- |")
 p(f"| {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
-  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`, median of 5).\n")
+  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 5 sampler "
+  "runs is followed by a floor run; the ratio is the median of the 5 pairs' ratios, the seconds are "
+  "medians.\n")
 again = load("conc_1_again.json")
 grpc1 = (conc[1]["latency_seconds"]["p50"] + again["latency_seconds"]["p50"]) / 2
 ratio_c = grpc1 / inproc["in_process_plan_seconds"]
@@ -53,8 +55,9 @@ p("| gRPC plan p50, c=1 (s), mean of the runs before and after | in-process plan
 p("| --- | --- | --- | --- | --- |")
 p(f"| {grpc1:.4f} | {inproc['in_process_plan_seconds']:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
 p(f"\ngRPC p50 before: {conc[1]['latency_seconds']['p50']:.4f} s, after: {again['latency_seconds']['p50']:.4f} s. "
-  "gRPC includes PNG decode/resize and tokenizer encode of the two images, streaming of every "
-  "progress event and the result; the in-process plan encodes latents and runs steps + inverse dynamics.\n")
+  "Both sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
+  "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, streaming of every "
+  "progress event and the result, and the client.\n")
 lat_ratio = grpc1 / python["latency_p50_seconds"]
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
@@ -63,7 +66,16 @@ p("| --- | --- | --- | --- | --- | --- |")
 p(f"| latency at concurrency 1 (s) | {grpc1:.4f} | {python['latency_p50_seconds']:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
-  "with no server around it and no batching: 8 requests run back to back.\n")
+  "with no server around it and no batching: 8 requests run back to back. Each of its plans loads and "
+  "encodes the same two PNGs, runs the same TorchScript modules and the inverse dynamics.\n")
+inv = inproc["batch_invariance_relative_difference"]
+p("## Batch invariance (in-process, same run)\n")
+p("| plan alone vs the same request in a batch of "
+  f"{inproc['batch']} (relative difference of the merged latent plan) | target | |")
+p("| --- | --- | --- |")
+p(f"| {inv:.3g} | <= 1e-4 | {verdict(inv <= 1e-4)} |")
+p("\n`cvp-bench` plans seed 1 alone, then steps it beside 7 other seeds; MKL runs in strict "
+  "reproducibility mode (docs/sampler.md, \"Batch invariance on the device\").\n")
 growth = (rss_end - rss_warm) / rss_warm
 p(f"## (e) Memory over a {soak}-request soak\n")
 p("| RSS after 100 warm-up requests (MiB) | RSS after the soak (MiB) | growth | target | errors |")

@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use clap::Parser;
-use cvp_planner::observation::Observation;
+use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
 use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
 use tch::{Kind, Tensor};
 
@@ -29,6 +29,12 @@ struct Args {
     /// Also time this many identical requests stepped together in one batch.
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Start and goal images (PNG/JPEG): the in-process plan then decodes and encodes them, as
+    /// the server does for an image request. Without them, constant latents are used.
+    #[arg(long, requires = "goal")]
+    start: Option<std::path::PathBuf>,
+    #[arg(long, requires = "start")]
+    goal: Option<std::path::PathBuf>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -46,8 +52,34 @@ fn main() -> anyhow::Result<()> {
     let sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
     let shape = sampler.bundle.latent_shape();
     let numel: i64 = shape.iter().product();
-    let start = Observation::Latent(vec![-0.5; numel as usize]);
-    let goal = Observation::Latent(vec![0.5; numel as usize]);
+    let images = match (&a.start, &a.goal) {
+        (Some(s), Some(g)) => Some((std::fs::read(s)?, std::fs::read(g)?)),
+        _ => None,
+    };
+    // The request's observations, decoded from the image bytes each time (part of a plan).
+    let observe = || -> anyhow::Result<(Observation, Observation)> {
+        let Some((s, g)) = &images else {
+            return Ok((
+                Observation::Latent(vec![-0.5; numel as usize]),
+                Observation::Latent(vec![0.5; numel as usize]),
+            ));
+        };
+        let tok = sampler
+            .bundle
+            .tokenizer
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("--start/--goal need a bundle with a tokenizer"))?;
+        let limits = ImageLimits {
+            max_pixels: u64::MAX,
+            max_bytes: u64::MAX,
+        };
+        let pixels = |field, bytes: &[u8]| -> anyhow::Result<Observation> {
+            let img = decode_image(field, bytes, limits)?;
+            Ok(to_pixels(&img, tok.input_height, tok.input_width))
+        };
+        Ok((pixels("start", s)?, pixels("goal", g)?))
+    };
+    let (start, goal) = observe()?;
     let spec = PlanSpec {
         method: Method::Compositional(MessagePassing::SyncAsync),
         factors: a.factors,
@@ -85,6 +117,7 @@ fn main() -> anyhow::Result<()> {
     let mut alone = None;
     for _ in 0..a.repeats {
         let t0 = Instant::now();
+        let (start, goal) = observe()?;
         let mut latents = sampler.encode(&[&start, &goal])?.into_iter();
         let mut state = sampler.start(
             spec.clone(),

@@ -6,7 +6,7 @@
 #  (d) Rust server vs the Python reference sampler (latency at c=1, throughput at c=8)
 #  (e) server RSS growth over a 1,000-request soak
 # Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
-#        CVP_BENCH_SOAK (1000).
+#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -17,7 +17,8 @@ bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
 soak="${CVP_BENCH_SOAK:-1000}"
-threads="${CVP_BENCH_THREADS:-1}"   # libtorch threads, the same for server, cvp-bench and Python
+threads="${CVP_BENCH_THREADS:-$(nproc)}"   # libtorch threads, the same for server, cvp-bench and
+                                             # Python (default: every core, both libraries' default)
 py="$CVP_VENV/bin/python"
 work=$(mktemp -d)
 start_png="${CVP_BENCH_START:-examples/start.png}"; goal_png="${CVP_BENCH_GOAL:-examples/goal.png}"
@@ -38,7 +39,7 @@ for c in 1 4 8 16; do
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --threads "$threads" \
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 9 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
 # (c) gRPC at concurrency 1 again right after the in-process run (A-B-A with (a)'s c=1 run).
 bench --concurrency 1 --requests 8 --json "$work/conc_1_again.json" >/dev/null

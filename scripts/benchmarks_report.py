@@ -44,8 +44,8 @@ p("| sampler steps (s) | model floor (s) | ratio | target | |")
 p("| --- | --- | --- | --- | --- |")
 p(f"| {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
-  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 5 sampler "
-  "runs is followed by a floor run; the ratio is the median of the 5 pairs' ratios, the seconds are "
+  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 9 sampler "
+  "runs is followed by a floor run; the ratio is the median of the 9 pairs' ratios, the seconds are "
   "medians.\n")
 again = load("conc_1_again.json")
 grpc1 = (conc[1]["latency_seconds"]["p50"] + again["latency_seconds"]["p50"]) / 2
@@ -65,9 +65,13 @@ p("| metric | Rust server | Python reference | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
 p(f"| latency at concurrency 1 (s) | {grpc1:.4f} | {python['latency_p50_seconds']:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
+bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
+p(f"| bound: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
   "with no server around it and no batching: 8 requests run back to back. Each of its plans loads and "
-  "encodes the same two PNGs, runs the same TorchScript modules and the inverse dynamics.\n")
+  "encodes the same two PNGs, runs the same TorchScript modules and the inverse dynamics. Both sides "
+  "spend most of a plan in those modules, so at concurrency 1 no server can go below the bound row "
+  "(the model calls alone, with no sampler, serving or image work around them).\n")
 inv = inproc["batch_invariance_relative_difference"]
 p("## Batch invariance (in-process, same run)\n")
 p("| plan alone vs the same request in a batch of "

@@ -77,15 +77,6 @@ impl FactorBatch {
         &self.factors
     }
 
-    /// Offsets of each request's first factor.
-    pub fn offsets(&self) -> impl Iterator<Item = usize> + '_ {
-        self.factors.iter().scan(0, |o, &n| {
-            let start = *o;
-            *o += n;
-            Some(start)
-        })
-    }
-
     pub fn has_boundaries(&self) -> bool {
         !self.boundaries.is_empty()
     }
@@ -107,8 +98,7 @@ impl FactorBatch {
         Tensor::from_slice(&v).to_device(self.device)
     }
 
-    /// Per-request values `[R]` (a slice or a tensor) broadcast over each request's factors:
-    /// `[F, 1, 1, 1, 1]`.
+    /// Per-request values `[R]` broadcast over each request's factors: `[F, 1, 1, 1, 1]`.
     pub fn per_factor(&self, per_request: &Tensor) -> Tensor {
         per_request
             .index_select(0, &self.request_of_factor)
@@ -140,7 +130,7 @@ impl FactorBatch {
 
     /// Request `r`'s factors of a `[F, ...]` tensor (a view).
     pub fn slice(&self, x: &Tensor, r: usize) -> Tensor {
-        let offset = self.factors[..r].iter().sum::<usize>();
+        let offset: usize = self.factors[..r].iter().sum();
         x.narrow(0, offset as i64, self.factors[r] as i64)
     }
 }
@@ -154,7 +144,6 @@ mod tests {
     fn layout_of_three_requests() {
         let b = FactorBatch::new(&[1, 3, 2], Device::Cpu);
         assert_eq!(b.total_factors(), 6);
-        assert_eq!(b.offsets().collect::<Vec<_>>(), vec![0, 1, 4]);
         assert_eq!(
             Vec::<i64>::try_from(&b.request_of_factor).unwrap(),
             vec![0, 1, 1, 1, 2, 2]

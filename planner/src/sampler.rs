@@ -1,7 +1,8 @@
 //! Algorithm 1 (compositional generation) and its baselines, batched across requests: every
 //! step runs the factors of all active requests through the EMA model (with autograd) and the
-//! online model in one call each, one backward for the summed per-request losses, then a
-//! per-request DSG update. See docs/sampler.md for the exact computation.
+//! online model in one call each, one backward for the summed per-request losses, then the DSG
+//! updates of all requests as batched tensor ops whose per-request results do not depend on the
+//! rest of the batch (`FactorBatch`). See docs/sampler.md for the exact computation.
 
 use std::time::{Duration, Instant};
 
@@ -380,6 +381,7 @@ impl Sampler {
             uses(|mp| mp != MessagePassing::Async),
             uses(|mp| mp != MessagePassing::Sync),
         );
+        // 0/1 masks select each request's terms exactly (x * 1 = x, y + x * 0 = y).
         let m = mismatches(&batch, &x0, &starts, &goals);
         let mut losses = Tensor::zeros([states.len() as i64], (Kind::Float, device));
         if with_sync.contains(&1.0) {
@@ -411,7 +413,7 @@ impl Sampler {
         let weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
         let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &weights);
         // One device -> host transfer for every request's loss, residual and finiteness.
-        let r = states.len() as i64;
+        let r = states.len();
         let checks = Vec::<f64>::try_from(
             Tensor::cat(
                 &[
@@ -426,11 +428,7 @@ impl Sampler {
         let mut out = Vec::with_capacity(states.len());
         for (i, s) in states.iter_mut().enumerate() {
             s.factor_tweedie = Some(batch.slice(&x0, i));
-            let (loss, inner, sum) = (
-                checks[i],
-                checks[r as usize + i],
-                checks[2 * r as usize + i],
-            );
+            let (loss, inner, sum) = (checks[i], checks[r + i], checks[2 * r + i]);
             out.push(self.advance(s, batch.slice(&x_new, i), inner, sum, loss));
         }
         Ok(out)

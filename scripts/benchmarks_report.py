@@ -40,13 +40,20 @@ p("\nConcurrency 1 is the sequential baseline (one plan at a time). In-process, 
   f"{inproc['in_process_plan_seconds'] * inproc['batch']:.3f} s one after another ({inproc['batched_speedup']:.2f}x).\n")
 over_floor = inproc["sampler_over_floor"]
 p("## (b) Sampler over the model floor\n")
-p("| sampler steps (s) | model floor (s) | ratio | target | |")
-p("| --- | --- | --- | --- | --- |")
-p(f"| {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
+per_step = inproc["sampler_steps_seconds"] / int(steps)
+outside = inproc["sampler_outside_model_seconds_per_step"]
+in_run = per_step / (per_step - outside)
+p("| measurement | sampler | model calls | ratio | target | |")
+p("| --- | --- | --- | --- | --- | --- |")
+p(f"| separate floor runs: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
+p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | <= 1.05 | {verdict(in_run <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
   f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 9 sampler "
   "runs is followed by a floor run; the ratio is the median of the 9 pairs' ratios, the seconds are "
-  "medians.\n")
+  "medians. The second row splits the sampler's own steps: the model calls as timed inside the "
+  "sampler (the timed backward includes the losses' few backward nodes), "
+  f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses' forward, DDIM "
+  "means, noise, DSG and the per-step checks). It has no run-to-run noise between the two numbers.\n")
 again = load("conc_1_again.json")
 grpc1 = (conc[1]["latency_seconds"]["p50"] + again["latency_seconds"]["p50"]) / 2
 ratio_c = grpc1 / inproc["in_process_plan_seconds"]

@@ -98,6 +98,25 @@ impl FactorBatch {
         Tensor::from_slice(&v).to_device(self.device)
     }
 
+    /// `K` values per request -> `K` tensors `[F, 1, 1, 1, 1]` holding each factor's request
+    /// value (float32), from one host -> device copy.
+    pub fn per_factor_columns<const K: usize>(&self, rows: &[[f64; K]]) -> [Tensor; K] {
+        assert_eq!(rows.len(), self.requests());
+        let f = self.total;
+        let mut table = vec![0f32; K * f];
+        let mut offset = 0;
+        for (row, &n) in rows.iter().zip(&self.factors) {
+            for (k, &v) in row.iter().enumerate() {
+                table[k * f + offset..k * f + offset + n].fill(v as f32);
+            }
+            offset += n;
+        }
+        let table = Tensor::from_slice(&table)
+            .to_device(self.device)
+            .view([K as i64, f as i64]);
+        std::array::from_fn(|k| table.get(k as i64).view([f as i64, 1, 1, 1, 1]))
+    }
+
     /// Per-request values `[R]` broadcast over each request's factors: `[F, 1, 1, 1, 1]`.
     pub fn per_factor(&self, per_request: &Tensor) -> Tensor {
         per_request
@@ -178,5 +197,8 @@ mod tests {
             Vec::<f32>::try_from(pf.flatten(0, -1)).unwrap(),
             vec![1.0, 2.0, 2.0, 2.0, 3.0, 3.0]
         );
+        let [a, c] = b.per_factor_columns(&[[1.0, -1.0], [2.0, -2.0], [3.0, -3.0]]);
+        assert!(a.equal(&pf));
+        assert!(c.equal(&-pf));
     }
 }

@@ -117,19 +117,21 @@ pub fn dsg_step(
     guidance_weights: &[f64],
 ) -> Tensor {
     let per_factor_numel: i64 = mu.size()[1..].iter().product();
-    let radius: Vec<f64> = batch
-        .factors()
-        .iter()
-        .zip(sigmas)
-        .map(|(&n, sigma)| ((n as i64 * per_factor_numel) as f64).sqrt() * sigma)
+    let rows: Vec<[f64; 3]> = (batch.factors().iter().zip(sigmas).zip(guidance_weights))
+        .map(|((&n, &sigma), &g_r)| {
+            [
+                ((n as i64 * per_factor_numel) as f64).sqrt() * sigma,
+                sigma,
+                g_r,
+            ]
+        })
         .collect();
-    let radius = batch.per_request(&radius);
-    let norm = |v: &Tensor| batch.squared_norms(v).sqrt().clamp_min(1e-12);
-    let d_star = grad * batch.per_factor(&(-&radius / norm(grad)));
-    let d_sample = eps * batch.per_factor(&batch.per_request(sigmas));
-    let d_m =
-        &d_sample + (d_star - &d_sample) * batch.per_factor(&batch.per_request(guidance_weights));
-    mu + &d_m * batch.per_factor(&(radius / norm(&d_m)))
+    let [radius, sigma, g_r] = batch.per_factor_columns(&rows);
+    let norm = |v: &Tensor| batch.per_factor(&batch.squared_norms(v).sqrt().clamp_min(1e-12));
+    let d_star = grad * (-&radius / norm(grad));
+    let d_sample = eps * sigma;
+    let d_m = &d_sample + (d_star - &d_sample) * g_r;
+    mu + &d_m * (radius / norm(&d_m))
 }
 
 /// Factors `[n, T, ...]` -> merged plan `[n(T-1)+1, ...]`, each boundary frame the mean of its

@@ -4,6 +4,9 @@
 //! updates of all requests as batched tensor ops whose per-request results do not depend on the
 //! rest of the batch (`FactorBatch`). See docs/sampler.md for the exact computation.
 
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
@@ -140,6 +143,8 @@ pub struct FinishedPlan {
 
 pub struct Sampler {
     pub bundle: Bundle,
+    /// Layouts of recent batch compositions (a batch keeps its composition for many steps).
+    layouts: RefCell<HashMap<Vec<usize>, Rc<FactorBatch>>>,
 }
 
 fn sync(device: Device) {
@@ -157,7 +162,22 @@ fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
 
 impl Sampler {
     pub fn new(bundle: Bundle) -> Self {
-        Self { bundle }
+        Self {
+            bundle,
+            layouts: RefCell::default(),
+        }
+    }
+
+    fn layout(&self, states: &[&mut PlanState]) -> Rc<FactorBatch> {
+        let factors: Vec<usize> = states.iter().map(|s| s.spec.factors).collect();
+        let mut layouts = self.layouts.borrow_mut();
+        if layouts.len() >= 64 && !layouts.contains_key(&factors) {
+            layouts.clear();
+        }
+        layouts
+            .entry(factors)
+            .or_insert_with_key(|f| Rc::new(FactorBatch::new(f, self.bundle.device)))
+            .clone()
     }
 
     fn device(&self) -> Device {
@@ -345,10 +365,7 @@ impl Sampler {
         timings: &mut StepTimings,
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
-        let batch = FactorBatch::new(
-            &states.iter().map(|s| s.spec.factors).collect::<Vec<_>>(),
-            device,
-        );
+        let batch = self.layout(states);
         let stack = |f: fn(&PlanState) -> &Tensor| {
             Tensor::stack(&states.iter().map(|s| f(s)).collect::<Vec<_>>(), 0)
         };
@@ -374,24 +391,33 @@ impl Sampler {
                 _ => unreachable!("guided_step on a baseline request"),
             })
             .collect();
-        let uses = |f: fn(MessagePassing) -> bool| -> Vec<f64> {
-            passing.iter().map(|&mp| f(mp) as u8 as f64).collect()
-        };
-        let (with_sync, with_async) = (
-            uses(|mp| mp != MessagePassing::Async),
-            uses(|mp| mp != MessagePassing::Sync),
-        );
-        // 0/1 masks select each request's terms exactly (x * 1 = x, y + x * 0 = y).
         let m = mismatches(&batch, &x0, &starts, &goals);
-        let mut losses = Tensor::zeros([states.len() as i64], (Kind::Float, device));
-        if with_sync.contains(&1.0) {
-            losses = losses + sync_loss(&batch, &m) * batch.per_request(&with_sync);
-        }
-        if with_async.contains(&1.0) {
-            let gammas: Vec<f64> = states.iter().map(|s| s.spec.discount).collect();
-            losses = losses
-                + async_loss(&batch, &x0_target, &m, &gammas) * batch.per_request(&with_async);
-        }
+        let gammas: Vec<f64> = states.iter().map(|s| s.spec.discount).collect();
+        let async_term = || async_loss(&batch, &x0_target, &m, &gammas);
+        let uniform = passing
+            .iter()
+            .all(|&mp| mp == passing[0])
+            .then_some(passing[0]);
+        let losses = if let Some(mp) = uniform {
+            match mp {
+                MessagePassing::SyncAsync => sync_loss(&batch, &m) + async_term(),
+                MessagePassing::Sync => sync_loss(&batch, &m),
+                MessagePassing::Async => async_term(),
+            }
+        } else {
+            // Mixed methods: 0/1 masks select each request's terms exactly (x * 1 = x,
+            // y + x * 0 = y).
+            let mask = |f: fn(MessagePassing) -> bool| {
+                batch.per_request(
+                    &passing
+                        .iter()
+                        .map(|&mp| f(mp) as u8 as f64)
+                        .collect::<Vec<_>>(),
+                )
+            };
+            sync_loss(&batch, &m) * mask(|mp| mp != MessagePassing::Async)
+                + async_term() * mask(|mp| mp != MessagePassing::Sync)
+        };
         let (grad, d) = timed(device, || {
             Tensor::f_run_backward(&[&losses.sum(Kind::Float)], &[&x_in], false, false)
         });
@@ -453,10 +479,7 @@ impl Sampler {
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
         timings.ema_forward += d;
-        let batch = FactorBatch::new(
-            &states.iter().map(|s| s.spec.factors).collect::<Vec<_>>(),
-            device,
-        );
+        let batch = self.layout(states);
         let mut x_news = Vec::with_capacity(states.len());
         for (i, s) in states.iter_mut().enumerate() {
             let x0_i = batch.slice(&x0, i);

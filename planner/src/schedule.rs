@@ -96,12 +96,21 @@ pub fn ddim_means(
     x_t: &tch::Tensor,
     x0: &tch::Tensor,
 ) -> tch::Tensor {
-    let column = |f: fn(&DdimCoefficients) -> f64| {
-        batch.per_factor(&batch.per_request(&coefficients.iter().map(f).collect::<Vec<_>>()))
-    };
-    let eps_hat =
-        (x_t - x0 * column(|c| c.sqrt_alpha_bar)) / column(|c| c.sqrt_one_minus_alpha_bar);
-    x0 * column(|c| c.sqrt_alpha_bar_prev) + eps_hat * column(|c| c.direction)
+    let rows: Vec<[f64; 4]> = coefficients
+        .iter()
+        .map(|c| {
+            [
+                c.sqrt_alpha_bar,
+                c.sqrt_one_minus_alpha_bar,
+                c.sqrt_alpha_bar_prev,
+                c.direction,
+            ]
+        })
+        .collect();
+    let [sqrt_alpha_bar, sqrt_one_minus_alpha_bar, sqrt_alpha_bar_prev, direction] =
+        batch.per_factor_columns(&rows);
+    let eps_hat = (x_t - x0 * sqrt_alpha_bar) / sqrt_one_minus_alpha_bar;
+    x0 * sqrt_alpha_bar_prev + eps_hat * direction
 }
 
 #[cfg(test)]

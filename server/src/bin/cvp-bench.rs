@@ -115,6 +115,7 @@ fn main() -> anyhow::Result<()> {
     // followed by a floor run so that every ratio compares neighbours in time.
     let (mut plan_s, mut steps_s, mut floor_s, mut ratios) = (vec![], vec![], vec![], vec![]);
     let mut alone = None;
+    let mut outside_model_s = vec![];
     for _ in 0..a.repeats {
         let t0 = Instant::now();
         let (start, goal) = observe()?;
@@ -125,10 +126,14 @@ fn main() -> anyhow::Result<()> {
             latents.next().unwrap(),
         );
         let ts = Instant::now();
+        let mut model = 0.0;
         while !state.is_done() {
-            sampler.step(&mut [&mut state])?.0.pop().unwrap()?;
+            let (mut reports, t) = sampler.step(&mut [&mut state])?;
+            reports.pop().unwrap()?;
+            model += (t.ema_forward + t.online_forward + t.backward).as_secs_f64();
         }
         let steps = ts.elapsed().as_secs_f64();
+        outside_model_s.push((steps - model) / a.steps as f64);
         alone = sampler.finish(&[&state], &[false])?.pop();
         plan_s.push(t0.elapsed().as_secs_f64());
         let floor = floor_run()?;
@@ -168,6 +173,7 @@ fn main() -> anyhow::Result<()> {
 
     let (plan, steps, floor) = (median(plan_s), median(steps_s), median(floor_s));
     let ratio = median(ratios);
+    let outside_model = median(outside_model_s);
     println!(
         "{}",
         serde_json::json!({
@@ -176,6 +182,7 @@ fn main() -> anyhow::Result<()> {
             "model_floor_seconds": floor, "sampler_over_floor": ratio,
             "batch": a.batch, "batched_plans_seconds": batched, "batched_speedup": plan * a.batch as f64 / batched,
             "batch_invariance_relative_difference": invariance,
+            "sampler_outside_model_seconds_per_step": outside_model,
         })
     );
     Ok(())

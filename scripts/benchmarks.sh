@@ -35,7 +35,7 @@ bench() { client bench --start "$start_png" --goal "$goal_png" --factors "$facto
 bench --concurrency 1 --requests 2 >/dev/null   # warm the server's allocator and caches
 echo "(a) concurrency sweep" >&2
 for c in 1 4 8 16; do
-  n=$(( c < 4 ? 8 : 2 * c ))
+  n=$(( c < 4 ? 8 : 4 * c ))
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2

@@ -359,6 +359,9 @@ async fn metrics_endpoint_has_the_named_series_after_plans() {
         "cvp_active_requests",
         "cvp_final_boundary_residual_bucket",
         "cvp_bundle_info{",
+        "cvp_batch_invariant 1",
+        "cvp_max_batch_factors ",
+        "cvp_max_queue ",
     ] {
         assert!(text.contains(name), "missing {name} in /metrics:\n{text}");
     }

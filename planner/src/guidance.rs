@@ -129,9 +129,11 @@ pub fn dsg_step(
     let [radius, sigma, g_r] = batch.per_factor_columns(&rows);
     let norm = |v: &Tensor| batch.per_factor(&batch.squared_norms(v).sqrt().clamp_min(1e-12));
     let d_star = grad * (-&radius / norm(grad));
-    let d_sample = eps * sigma;
+    let d_sample = eps * &sigma;
     let d_m = &d_sample + (d_star - &d_sample) * g_r;
-    mu + &d_m * (radius / norm(&d_m))
+    let x = mu + &d_m * (radius / norm(&d_m));
+    // A request at its last step (sigma = 0) gets exactly mu, whatever its gradient.
+    x.where_self(&sigma.ne(0.0), mu)
 }
 
 /// Factors `[n, T, ...]` -> merged plan `[n(T-1)+1, ...]`, each boundary frame the mean of its

@@ -614,11 +614,11 @@ impl Sampler {
             .collect()
     }
 
-    /// Whether the EMA denoiser gives bit-identical rows for the first factors at batch sizes 1,
-    /// 2 and `max_factors` on this device: the condition for plans that do not depend on what
+    /// Whether the denoisers give bit-identical rows for the first factors at batch sizes 1, 2
+    /// and `max_factors` on this device: the EMA forward and its input gradient (the guidance
+    /// backward), and the online forward. The condition for plans that do not depend on what
     /// else shares their batch (the rest of a step is per-request by construction).
     pub fn denoiser_is_batch_invariant(&self, max_factors: usize) -> Result<bool> {
-        let _guard = tch::no_grad_guard();
         let device = self.device();
         let mut shape = vec![max_factors as i64, self.bundle.clip_frames() as i64];
         shape.extend(self.frame_shape());
@@ -630,14 +630,30 @@ impl Sampler {
         let train_steps = self.bundle.schedule.train_steps() as i64;
         let t = (Tensor::arange(max_factors as i64, (Kind::Int64, device)) * 97 + 13)
             .remainder(train_steps);
-        let full = self.bundle.ema.run(&[&x, &t])?;
+        // Outputs of every checked call on the first `n` factors, flattened.
+        let rows = |n: i64| -> Result<Vec<Tensor>> {
+            let (x, t) = (
+                x.narrow(0, 0, n).detach().set_requires_grad(true),
+                t.narrow(0, 0, n),
+            );
+            let out = self.bundle.ema.run(&[&x, &t])?;
+            let w = (out.sin() * 0.5).detach(); // a fixed, varied vector-Jacobian product
+            let grad =
+                Tensor::f_run_backward(&[&(&out * &w).sum(Kind::Float)], &[&x], false, false)?
+                    .pop()
+                    .expect("one input");
+            let mut v = vec![out.detach(), grad];
+            if let Some(online) = &self.bundle.online {
+                v.push(tch::no_grad(|| online.run(&[&x, &t]))?);
+            }
+            Ok(v)
+        };
+        let full = rows(max_factors as i64)?;
         for n in [1, 2].into_iter().filter(|&n| n < max_factors as i64) {
-            let part = self
-                .bundle
-                .ema
-                .run(&[&x.narrow(0, 0, n), &t.narrow(0, 0, n)])?;
-            if !part.equal(&full.narrow(0, 0, n)) {
-                return Ok(false);
+            for (part, all) in rows(n)?.iter().zip(&full) {
+                if !part.equal(&all.narrow(0, 0, n)) {
+                    return Ok(false);
+                }
             }
         }
         Ok(true)

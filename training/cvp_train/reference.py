@@ -18,23 +18,24 @@ bundle's tokenizer (resized to the input size first, bilinear, if needed).
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
-import math
 import os
-import sys
-import time
-import tomllib
-
-import numpy as np
-import torch
 
 # MKL strict reproducibility, as cvp-server sets it for itself (cvp_planner::
-# configure_cpu_reproducibility): GEMM rows then do not depend on how many rows share a call. MKL
-# reads the variable on its first call, so this holds for processes that import the reference
-# before running any model (training processes are left as they are).
+# configure_cpu_reproducibility): GEMM rows then do not depend on how many rows share a call. Set
+# before torch is imported; MKL reads it on its first call, so it also holds for processes that
+# imported torch earlier but import the reference before running any model.
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import tomllib  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 MASK64 = (1 << 64) - 1
 
@@ -476,8 +477,14 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     b = Bundle(a.bundle)
-    s = load_latent_or_image(b, a.start)
-    g = load_latent_or_image(b, a.goal)
+    image = lambda p: os.path.splitext(p)[1].lower() not in (".npy", ".json")  # noqa: E731
+    if image(a.start) and image(a.goal) and b.has_tokenizer:
+        # one encoder call for both images, as the server encodes a request's start and goal
+        lat = b.encode_images(np.stack([b.load_image(a.start), b.load_image(a.goal)]))
+        s, g = lat[0], lat[1]
+    else:
+        s = load_latent_or_image(b, a.start)
+        g = load_latent_or_image(b, a.goal)
     opt = Options(a.method, a.message_passing, a.factors, a.steps or b.default_steps, a.guidance_weight, a.discount, a.seed)
     out = sample(b, s, g, opt)
     acts = b.actions(out.plan)

@@ -131,23 +131,23 @@ pub struct WarmUp {
     pub batch_invariant: bool,
 }
 
-/// One forward/backward of every module at batch sizes 1 and `max_batch_factors`, so the first
-/// real request is not slow (allocator and kernel caches warm), and the batch-invariance check.
+/// One forward/backward of every module at the batch sizes it will see (the encoder on a
+/// start/goal pair, the denoisers at 1 and `max_batch_factors` factors), so the first real
+/// request is not slow (allocator and kernel caches warm), and the batch-invariance check.
 fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<WarmUp> {
-    let numel: i64 = sampler.bundle.latent_shape().iter().product();
-    let zero = Observation::Latent(vec![0.0; numel as usize]);
-    let mut obs = vec![&zero, &zero];
-    let image;
-    if let Some(tok) = &sampler.bundle.tokenizer {
-        let (h, w) = (tok.input_height, tok.input_width);
-        image = Observation::Pixels {
-            height: h,
-            width: w,
-            chw: vec![0.0; (3 * h * w) as usize],
-        };
-        obs.push(&image);
-    }
-    let latents = sampler.encode(&obs)?;
+    // A start/goal pair, as admission encodes it (one call per request).
+    let observation = match &sampler.bundle.tokenizer {
+        Some(tok) => Observation::Pixels {
+            height: tok.input_height,
+            width: tok.input_width,
+            chw: vec![0.0; (3 * tok.input_height * tok.input_width) as usize],
+        },
+        None => {
+            let numel: i64 = sampler.bundle.latent_shape().iter().product();
+            Observation::Latent(vec![0.0; numel as usize])
+        }
+    };
+    let latents = sampler.encode(&[&observation, &observation])?;
     let spec = |method, factors| PlanSpec {
         method,
         factors,

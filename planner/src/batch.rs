@@ -1,25 +1,35 @@
 //! Requests stacked along the factor axis of one `[F, T, C, h, w]` batch (`F = sum n_r`): request
-//! `r` owns factors `offset_r .. offset_r + n_r`. The index tensors here let the losses, DSG and
-//! residuals of every request in a step run as a fixed number of tensor ops, however many
-//! requests share the batch.
+//! `r` owns factors `offset_r .. offset_r + n_r`. The losses of every request in a step run as a
+//! fixed number of tensor ops on the end-frame rows (`guidance::end_frames`, two rows per factor),
+//! however many requests share the batch; per-request scalars (norms, coefficients) are computed
+//! on the host from per-factor sums, in factor order.
+
+use std::ops::Range;
 
 use tch::{Device, Tensor};
+
+use crate::error::Result;
+
+/// Which end of a factor an end-frame row holds: `A_i x_i` (first frame) or `B_i x_i` (last).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum End {
+    First,
+    Last,
+}
 
 pub struct FactorBatch {
     factors: Vec<usize>,
     total: usize,
     device: Device,
-    /// `[F]`: the request each factor belongs to.
-    pub(crate) request_of_factor: Tensor,
-    /// `[B]` inner boundaries `B_i x_i | A_{i+1} x_{i+1}`: the factor on each side, its request.
-    pub(crate) boundary_left: Tensor,
-    pub(crate) boundary_right: Tensor,
-    pub(crate) request_of_boundary: Tensor,
-    /// `(request, i)` of each inner boundary, `i = 1..n-1` (1-based, as in the paper).
-    boundaries: Vec<(usize, usize)>,
-    /// `[R]`: each request's first and last factor.
-    pub(crate) first_factor: Tensor,
-    pub(crate) last_factor: Tensor,
+    /// `[2F]`: the request of each end-frame row (rows `2j`, `2j + 1` belong to factor `j`).
+    pub(crate) request_of_row: Tensor,
+    /// `[2F]`: the row each end-frame row is compared with, in `cat([end frames [2F], starts [R],
+    /// goals [R]])`: `B_{i-1} x_{i-1}` (or the start) for `A_i x_i`, `A_{i+1} x_{i+1}` (or the
+    /// goal) for `B_i x_i`.
+    pub(crate) neighbour_row: Tensor,
+    /// `[2F, 1]` float32: how often each row's mismatch appears in `L_sync^2`, 1 for the anchor
+    /// rows (`A_1 x_1 - s`, `B_n x_n - g`) and 2 for the inner rows (once from each side).
+    pub(crate) sync_row_weight: Tensor,
 }
 
 fn index_tensor(values: Vec<i64>, device: Device) -> Tensor {
@@ -32,21 +42,23 @@ impl FactorBatch {
             factors.iter().all(|&n| n >= 1),
             "every request has a factor"
         );
-        let total = factors.iter().sum();
-        let mut request_of_factor = Vec::with_capacity(total);
-        let (mut left, mut right, mut request_of_boundary) = (Vec::new(), Vec::new(), Vec::new());
-        let mut boundaries = Vec::new();
-        let (mut first_factor, mut last_factor) = (Vec::new(), Vec::new());
+        let total: usize = factors.iter().sum();
+        let requests = factors.len();
+        let (mut request_of_row, mut neighbour_row) =
+            (Vec::with_capacity(2 * total), Vec::with_capacity(2 * total));
+        let mut sync_row_weight = Vec::with_capacity(2 * total);
         let mut offset = 0;
         for (r, &n) in factors.iter().enumerate() {
-            first_factor.push(offset as i64);
-            last_factor.push((offset + n - 1) as i64);
-            request_of_factor.extend(std::iter::repeat_n(r as i64, n));
-            for i in 1..n {
-                left.push((offset + i - 1) as i64);
-                right.push((offset + i) as i64);
-                request_of_boundary.push(r as i64);
-                boundaries.push((r, i));
+            for j in offset..offset + n {
+                let (start, goal) = (2 * total + r, 2 * total + requests + r);
+                request_of_row.extend([r as i64, r as i64]);
+                // A_j x_j meets the last frame of factor j - 1, B_j x_j the first of j + 1.
+                neighbour_row.push(if j == offset { start } else { 2 * j - 1 } as i64);
+                neighbour_row.push(if j == offset + n - 1 { goal } else { 2 * j + 2 } as i64);
+                sync_row_weight.extend([
+                    if j == offset { 1f32 } else { 2.0 },
+                    if j == offset + n - 1 { 1.0 } else { 2.0 },
+                ]);
             }
             offset += n;
         }
@@ -54,13 +66,11 @@ impl FactorBatch {
             factors: factors.to_vec(),
             total,
             device,
-            request_of_factor: index_tensor(request_of_factor, device),
-            boundary_left: index_tensor(left, device),
-            boundary_right: index_tensor(right, device),
-            request_of_boundary: index_tensor(request_of_boundary, device),
-            boundaries,
-            first_factor: index_tensor(first_factor, device),
-            last_factor: index_tensor(last_factor, device),
+            request_of_row: index_tensor(request_of_row, device),
+            neighbour_row: index_tensor(neighbour_row, device),
+            sync_row_weight: Tensor::from_slice(&sync_row_weight)
+                .to_device(device)
+                .view([2 * total as i64, 1]),
         }
     }
 
@@ -77,17 +87,24 @@ impl FactorBatch {
         &self.factors
     }
 
-    pub fn has_boundaries(&self) -> bool {
-        !self.boundaries.is_empty()
+    /// Each request's factor indices.
+    pub fn ranges(&self) -> impl Iterator<Item = Range<usize>> + '_ {
+        self.factors.iter().scan(0, |offset, &n| {
+            let range = *offset..*offset + n;
+            *offset += n;
+            Some(range)
+        })
     }
 
-    /// `[B]` float32 weights `f(request, i)` of the inner boundaries.
-    pub fn boundary_weights(&self, f: impl Fn(usize, usize) -> f64) -> Tensor {
-        let w: Vec<f32> = self
-            .boundaries
-            .iter()
-            .map(|&(r, i)| f(r, i) as f32)
-            .collect();
+    /// `[2F]` float32 weights `f(request, k, end)` of the end-frame rows, `k` the 0-based factor
+    /// index within its request.
+    pub fn end_row_weights(&self, f: impl Fn(usize, usize, End) -> f64) -> Tensor {
+        let mut w = Vec::with_capacity(2 * self.total);
+        for (r, &n) in self.factors.iter().enumerate() {
+            for k in 0..n {
+                w.extend([f(r, k, End::First) as f32, f(r, k, End::Last) as f32]);
+            }
+        }
         Tensor::from_slice(&w).to_device(self.device)
     }
 
@@ -104,47 +121,34 @@ impl FactorBatch {
         assert_eq!(rows.len(), self.requests());
         let f = self.total;
         let mut table = vec![0f32; K * f];
-        let mut offset = 0;
-        for (row, &n) in rows.iter().zip(&self.factors) {
+        for (row, range) in rows.iter().zip(self.ranges()) {
             for (k, &v) in row.iter().enumerate() {
-                table[k * f + offset..k * f + offset + n].fill(v as f32);
+                table[k * f + range.start..k * f + range.end].fill(v as f32);
             }
-            offset += n;
         }
         let table = Tensor::from_slice(&table)
             .to_device(self.device)
-            .view([K as i64, f as i64]);
-        std::array::from_fn(|k| table.get(k as i64).view([f as i64, 1, 1, 1, 1]))
+            .view([K as i64, f as i64, 1, 1, 1, 1]);
+        std::array::from_fn(|k| table.get(k as i64))
     }
 
-    /// Per-request values `[R]` broadcast over each request's factors: `[F, 1, 1, 1, 1]`.
-    pub fn per_factor(&self, per_request: &Tensor) -> Tensor {
-        per_request
-            .index_select(0, &self.request_of_factor)
-            .view([self.total as i64, 1, 1, 1, 1])
+    /// `[R]` sums over each request's end-frame rows of `[2F]` values, in row order.
+    pub fn sum_rows_per_request(&self, values: &Tensor) -> Tensor {
+        Tensor::zeros([self.requests() as i64], (values.kind(), self.device)).index_add(
+            0,
+            &self.request_of_row,
+            values,
+        )
     }
 
-    /// `[R]` sums over each request of the per-factor (`index = request_of_factor`) or
-    /// per-boundary (`index = request_of_boundary`) values `[F]` / `[B]`.
-    pub fn sum_per_request(&self, index: &Tensor, values: &Tensor) -> Tensor {
-        Tensor::zeros([self.requests() as i64], (values.kind(), self.device))
-            .index_add(0, index, values)
-    }
-
-    /// `[R]` squared L2 norm of each request's slice of a `[F, ...]` tensor.
-    pub fn squared_norms(&self, x: &Tensor) -> Tensor {
-        let per_factor = x
-            .square()
-            .flatten(1, -1)
-            .sum_dim_intlist(1, false, x.kind());
-        self.sum_per_request(&self.request_of_factor, &per_factor)
-    }
-
-    /// `[R]` plain sum of each request's slice (non-finite iff the slice has a NaN or an Inf,
-    /// barring float32 overflow of finite values).
-    pub fn sums(&self, x: &Tensor) -> Tensor {
-        let per_factor = x.flatten(1, -1).sum_dim_intlist(1, false, x.kind());
-        self.sum_per_request(&self.request_of_factor, &per_factor)
+    /// Each request's L2 norm over all of its factors of a `[F, ...]` tensor, on the host: the
+    /// per-factor sums of squares (float32, on the device) added in factor order in float64.
+    pub fn request_norms(&self, x: &Tensor) -> Result<Vec<f64>> {
+        let squares = Vec::<f32>::try_from(per_factor_sums(&x.square()))?;
+        Ok(self
+            .ranges()
+            .map(|range| squares[range].iter().map(|&v| v as f64).sum::<f64>().sqrt())
+            .collect())
     }
 
     /// Request `r`'s factors of a `[F, ...]` tensor (a view).
@@ -152,6 +156,12 @@ impl FactorBatch {
         let offset: usize = self.factors[..r].iter().sum();
         x.narrow(0, offset as i64, self.factors[r] as i64)
     }
+}
+
+/// `[F]` sum of each factor's values of a `[F, ...]` tensor (non-finite iff the factor holds a NaN
+/// or an Inf, barring overflow of finite values).
+pub fn per_factor_sums(x: &Tensor) -> Tensor {
+    x.flatten(1, -1).sum_dim_intlist(1, false, x.kind())
 }
 
 #[cfg(test)]
@@ -163,42 +173,47 @@ mod tests {
     fn layout_of_three_requests() {
         let b = FactorBatch::new(&[1, 3, 2], Device::Cpu);
         assert_eq!(b.total_factors(), 6);
+        assert_eq!(b.ranges().collect::<Vec<_>>(), vec![0..1, 1..4, 4..6]);
         assert_eq!(
-            Vec::<i64>::try_from(&b.request_of_factor).unwrap(),
-            vec![0, 1, 1, 1, 2, 2]
+            Vec::<i64>::try_from(&b.request_of_row).unwrap(),
+            vec![0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2]
+        );
+        // Rows 12.. are the starts (12, 13, 14), then the goals (15, 16, 17).
+        assert_eq!(
+            Vec::<i64>::try_from(&b.neighbour_row).unwrap(),
+            vec![12, 15, 13, 4, 3, 6, 5, 16, 14, 10, 9, 17]
+        );
+        let w = b.end_row_weights(|r, k, end| {
+            (10 * r + k) as f64 + (end == End::Last) as u8 as f64 * 0.5
+        });
+        assert_eq!(
+            Vec::<f32>::try_from(&w).unwrap(),
+            vec![0.0, 0.5, 10.0, 10.5, 11.0, 11.5, 12.0, 12.5, 20.0, 20.5, 21.0, 21.5]
         );
         assert_eq!(
-            Vec::<i64>::try_from(&b.boundary_left).unwrap(),
-            vec![1, 2, 4]
+            Vec::<f32>::try_from(b.sum_rows_per_request(&w)).unwrap(),
+            vec![0.5, 67.5, 83.0]
         );
-        assert_eq!(
-            Vec::<i64>::try_from(&b.boundary_right).unwrap(),
-            vec![2, 3, 5]
-        );
-        assert_eq!(b.boundaries, vec![(1, 1), (1, 2), (2, 1)]);
-        assert_eq!(
-            Vec::<i64>::try_from(&b.first_factor).unwrap(),
-            vec![0, 1, 4]
-        );
-        assert_eq!(Vec::<i64>::try_from(&b.last_factor).unwrap(), vec![0, 3, 5]);
         let x = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([6, 1]);
         assert_eq!(
-            Vec::<f32>::try_from(b.sums(&x)).unwrap(),
-            vec![0.0, 6.0, 9.0]
+            Vec::<f32>::try_from(per_factor_sums(&x)).unwrap(),
+            vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
         );
         assert_eq!(
-            Vec::<f32>::try_from(b.squared_norms(&x)).unwrap(),
-            vec![0.0, 14.0, 41.0]
+            b.request_norms(&x).unwrap(),
+            vec![0.0, 14f64.sqrt(), 41f64.sqrt()]
+        );
+        assert_eq!(
+            Vec::<f32>::try_from(b.sync_row_weight.flatten(0, -1)).unwrap(),
+            vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 1.0]
         );
         assert!(b.slice(&x, 1).equal(&x.narrow(0, 1, 3)));
-        let pf = b.per_factor(&b.per_request(&[1.0, 2.0, 3.0]));
-        assert_eq!(pf.size(), vec![6, 1, 1, 1, 1]);
+        let [a, c] = b.per_factor_columns(&[[1.0, -1.0], [2.0, -2.0], [3.0, -3.0]]);
+        assert_eq!(a.size(), vec![6, 1, 1, 1, 1]);
         assert_eq!(
-            Vec::<f32>::try_from(pf.flatten(0, -1)).unwrap(),
+            Vec::<f32>::try_from(a.flatten(0, -1)).unwrap(),
             vec![1.0, 2.0, 2.0, 2.0, 3.0, 3.0]
         );
-        let [a, c] = b.per_factor_columns(&[[1.0, -1.0], [2.0, -2.0], [3.0, -3.0]]);
-        assert!(a.equal(&pf));
-        assert!(c.equal(&-pf));
+        assert!(c.equal(&-a));
     }
 }

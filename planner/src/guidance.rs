@@ -2,11 +2,13 @@
 //!
 //! Factor tensors are `[n, T, C, h, w]` (or `[F, T, C, h, w]` for a batch of requests, see
 //! `FactorBatch`); `first_frame` / `last_frame` are the selectors `A_i` / `B_i` applied to every
-//! factor at once (`[n, C, h, w]`); `s`, `g` are `[C, h, w]` (`[R, C, h, w]` for a batch).
+//! factor at once (`[n, C, h, w]`); `end_frames` stacks both as rows `[2F, D]`, `D = C*h*w`.
+//! Starts and goals travel as `anchors` `[2R, D]`: every request's start, then every goal.
 
 use tch::Tensor;
 
-use crate::batch::FactorBatch;
+use crate::batch::{End, FactorBatch};
+use crate::error::Result;
 
 /// `A_i x_i` for every factor.
 pub fn first_frame(x: &Tensor) -> Tensor {
@@ -19,95 +21,98 @@ pub fn last_frame(x: &Tensor) -> Tensor {
     x.select(1, t - 1)
 }
 
-/// The rows of `Sigma^-1 x_{0|t} - eta` (c_i = 1) that are not identically zero, for every request
-/// of a batch: `A_1 x_1 - s` and `B_n x_n - g` (`[R, D]`), and `B_i x_i - A_{i+1} x_{i+1}` for
-/// every inner boundary (`[B, D]`), `D = C*h*w`; with the selected frames they came from.
-pub struct Mismatches {
-    /// `A_i x_i`, `B_i x_i` of every factor, flattened: `[F, D]`.
-    pub first: Tensor,
-    pub last: Tensor,
-    pub start: Tensor,
-    pub goal: Tensor,
-    pub inner: Tensor,
+/// `A_i x_i` and `B_i x_i` of every factor as rows `[2F, D]`: row `2j` is factor `j`'s first
+/// frame, row `2j + 1` its last (needs `T >= 2`).
+pub fn end_frames(x: &Tensor) -> Tensor {
+    let t = x.size()[1];
+    assert!(t >= 2, "a clip has a first and a last frame");
+    x.slice(1, 0, t, t - 1).flatten(0, 1).flatten(1, -1)
 }
 
-/// `x0` `[F, T, C, h, w]`, `starts`, `goals` `[R, C, h, w]`.
-pub fn mismatches(batch: &FactorBatch, x0: &Tensor, starts: &Tensor, goals: &Tensor) -> Mismatches {
-    let first = first_frame(x0).flatten(1, -1);
-    let last = last_frame(x0).flatten(1, -1);
-    Mismatches {
-        start: first.index_select(0, &batch.first_factor) - starts.flatten(1, -1),
-        goal: last.index_select(0, &batch.last_factor) - goals.flatten(1, -1),
-        inner: inner_mismatches(batch, &first, &last),
-        first,
-        last,
-    }
+/// The rows of `Sigma^-1 x_{0|t} - eta` (Eq. 11, `c_i = 1`) that are not identically zero, per
+/// factor: `A_i x_i - B_{i-1} x_{i-1}` (`A_1 x_1 - s`) and `B_i x_i - A_{i+1} x_{i+1}` (`B_n x_n -
+/// g`), `[2F, D]`. `ends` are the end frames being differentiated; `neighbours` the end frames the
+/// other side is read from: `ends` again for `L_sync`, the online model's (stop-gradient) for
+/// `L_async`, whose rows are then the messages `sg(B_{i-1} x̂_{i-1}) - A_i x_i` (up to sign) and
+/// `B_i x_i - sg(A_{i+1} x̂_{i+1})`.
+pub fn chain_residuals(
+    batch: &FactorBatch,
+    ends: &Tensor,
+    neighbours: &Tensor,
+    anchors: &Tensor,
+) -> Tensor {
+    ends - Tensor::cat(&[neighbours, anchors], 0).index_select(0, &batch.neighbour_row)
 }
 
-/// `[B, D]`: `B_i x_i - A_{i+1} x_{i+1}` for every inner boundary, from the flattened frames.
-pub fn inner_mismatches(batch: &FactorBatch, first: &Tensor, last: &Tensor) -> Tensor {
-    last.index_select(0, &batch.boundary_left) - first.index_select(0, &batch.boundary_right)
+/// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11) per request `[R]`, without building `Sigma^-1`,
+/// and the gradient of their sum w.r.t. the end frames `[2F, D]`, from `residuals =
+/// chain_residuals(ends, ends)`. `A_i^T` and `B_i^T` write distinct frames, so `L_sync^2` is the
+/// sum of the squared residual rows; an inner mismatch appears in two rows with opposite signs, so
+/// row `p`'s gradient is `w_p S_p / L_sync` with `w_p = 2` for inner rows, 1 for the anchor rows.
+pub fn sync_loss(batch: &FactorBatch, residuals: &Tensor) -> (Tensor, Tensor) {
+    let squared = batch.sum_rows_per_request(&residuals.square().sum_dim_intlist(
+        1,
+        false,
+        residuals.kind(),
+    ));
+    let loss = squared.sqrt();
+    // A request with no mismatch at all has a zero gradient (0 / 1e-15), not 0 / 0.
+    let per_row = loss.clamp_min(1e-15).index_select(0, &batch.request_of_row);
+    let grad = residuals * (&batch.sync_row_weight / per_row.unsqueeze(1));
+    (loss, grad)
 }
 
-fn row_norms(rows: &Tensor) -> Tensor {
-    rows.norm_scalaropt_dim(2.0, [1i64], false)
-}
-
-fn row_squares(rows: &Tensor) -> Tensor {
-    rows.square().sum_dim_intlist(1, false, rows.kind())
-}
-
-/// `[R]` sum of `||B_i x_i - A_{i+1} x_{i+1}||^2` over each request's inner boundaries
-/// (`Mismatches::inner`).
-pub fn inner_squared_sums(batch: &FactorBatch, inner: &Tensor) -> Tensor {
-    batch.sum_per_request(&batch.request_of_boundary, &row_squares(inner))
-}
-
-/// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11) per request, without building `Sigma^-1`:
-/// `A_i^T` and `B_i^T` write distinct frames when T >= 2, and each inner mismatch appears in two
-/// blocks (once per side), so `L_sync^2 = |A_1 x_1 - s|^2 + |B_n x_n - g|^2 + 2 sum_i |B_i x_i -
-/// A_{i+1} x_{i+1}|^2`.
-pub fn sync_loss(batch: &FactorBatch, m: &Mismatches) -> Tensor {
-    let squared =
-        row_squares(&m.start) + row_squares(&m.goal) + inner_squared_sums(batch, &m.inner) * 2.0;
-    // clamp: d sqrt(u)/du at u = 0 would be inf; the loss is then 0 and so is its gradient.
-    squared.clamp_min(1e-30).sqrt()
-}
-
-/// `L_async` (Eq. 12) per request: anchors to start and goal, forward messages `gamma^i
-/// ||sg(B_i x̂_i) - A_{i+1} x_{i+1}||` and backward messages `gamma^{n-i} ||B_i x_i - sg(A_{i+1}
-/// x̂_{i+1})||`, where `x̂` are the online model's estimates (targets, never differentiated) and
-/// `gamma` is each request's discount.
+/// `L_async` (Eq. 12) per request `[R]`, and the gradient of their sum w.r.t. `ends` `[2F, D]`:
+/// anchors `||A_1 x_1 - s||`, `||B_n x_n - g||`, forward messages `gamma^i ||sg(B_i x̂_i) - A_{i+1}
+/// x_{i+1}||` and backward messages `gamma^{n-i} ||B_i x_i - sg(A_{i+1} x̂_{i+1})||`:
+/// `chain_residuals` of `ends` against the end frames of `targets` `[F, T, C, h, w]` (the online
+/// model's estimates, never differentiated), row `p` weighted `w_p`; row `p`'s gradient is `w_p
+/// Y_p / ||Y_p||`. `gamma` is each request's discount.
 pub fn async_loss(
     batch: &FactorBatch,
-    x0_target: &Tensor,
-    m: &Mismatches,
+    ends: &Tensor,
+    targets: &Tensor,
+    anchors: &Tensor,
     gammas: &[f64],
-) -> Tensor {
-    let anchors = row_norms(&m.start) + row_norms(&m.goal);
-    if !batch.has_boundaries() {
-        return anchors;
-    }
-    let (first, last) = (&m.first, &m.last);
-    let target = x0_target.detach();
-    let target_first = first_frame(&target).flatten(1, -1);
-    let target_last = last_frame(&target).flatten(1, -1);
-    let (left, right) = (&batch.boundary_left, &batch.boundary_right);
-    let forward = row_norms(&(target_last.index_select(0, left) - first.index_select(0, right)));
-    let backward = row_norms(&(last.index_select(0, left) - target_first.index_select(0, right)));
-    let forward_w = batch.boundary_weights(|r, i| gammas[r].powf(i as f64));
-    let backward_w = batch.boundary_weights(|r, i| gammas[r].powf((batch.factors()[r] - i) as f64));
-    anchors
-        + batch.sum_per_request(
-            &batch.request_of_boundary,
-            &(forward * forward_w + backward * backward_w),
-        )
+) -> (Tensor, Tensor) {
+    let residuals = chain_residuals(batch, ends, &end_frames(&targets.detach()), anchors);
+    let weights = batch.end_row_weights(|r, k, end| {
+        let n = batch.factors()[r];
+        match end {
+            End::First if k == 0 => 1.0,
+            // The message over 1-based boundary i = k into factor k + 1.
+            End::First => gammas[r].powf(k as f64),
+            End::Last if k == n - 1 => 1.0,
+            // The message over boundary i = k + 1 back into factor k + 1.
+            End::Last => gammas[r].powf((n - k - 1) as f64),
+        }
+    });
+    let norms = residuals.norm_scalaropt_dim(2.0, [1i64], false);
+    let loss = batch.sum_rows_per_request(&(&norms * &weights));
+    // A row with no mismatch has a zero gradient (0 / 1e-30), not 0 / 0.
+    let grad = &residuals * (weights / norms.clamp_min(1e-30)).unsqueeze(1);
+    (loss, grad)
+}
+
+/// `[F, T, C, h, w]` gradient w.r.t. the factors whose end frames have gradient `ends_grad`
+/// `[2F, D]` (zero on the other frames): the vector for the model's vector-Jacobian product.
+pub fn scatter_end_frames(ends_grad: &Tensor, like: &Tensor) -> Tensor {
+    let size = like.size();
+    let (f, t) = (size[0], size[1]);
+    let mut ends_shape = vec![f, 2];
+    ends_shape.extend(&size[2..]);
+    let grad = Tensor::zeros_like(like);
+    grad.slice(1, 0, t, t - 1)
+        .copy_(&ends_grad.view(ends_shape.as_slice()));
+    grad
 }
 
 /// Diffusion Sphere Guidance step (Eq. 13) per request: `d* = -r grad/||grad||`, `d_sample =
 /// sigma eps`, `d_m = d_sample + g_r (d* - d_sample)`, `x_{t-1} = mu + r d_m/||d_m||`,
-/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors). A request
-/// with `sigma = 0` (its last step) gets `mu`.
+/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors). The norms and
+/// the per-request scalars are computed on the host (`FactorBatch::request_norms`), the tensors
+/// combined as `d_m = (1 - g_r) sigma eps + (-g_r r / ||grad||) grad` and `mu + (r / ||d_m||) d_m`.
+/// A request with `sigma = 0` (its last step) has `r = 0` and gets `mu`.
 pub fn dsg_step(
     batch: &FactorBatch,
     mu: &Tensor,
@@ -115,25 +120,29 @@ pub fn dsg_step(
     eps: &Tensor,
     sigmas: &[f64],
     guidance_weights: &[f64],
-) -> Tensor {
+) -> Result<Tensor> {
     let per_factor_numel: i64 = mu.size()[1..].iter().product();
-    let rows: Vec<[f64; 3]> = (batch.factors().iter().zip(sigmas).zip(guidance_weights))
-        .map(|((&n, &sigma), &g_r)| {
+    let radii: Vec<f64> = (batch.factors().iter().zip(sigmas))
+        .map(|(&n, &sigma)| ((n as i64 * per_factor_numel) as f64).sqrt() * sigma)
+        .collect();
+    let grad_norms = batch.request_norms(grad)?;
+    let mix: Vec<[f64; 2]> = (0..batch.requests())
+        .map(|r| {
+            let (sigma, g_r) = (sigmas[r], guidance_weights[r]);
             [
-                ((n as i64 * per_factor_numel) as f64).sqrt() * sigma,
-                sigma,
-                g_r,
+                (1.0 - g_r) * sigma,
+                -g_r * radii[r] / grad_norms[r].max(1e-12),
             ]
         })
         .collect();
-    let [radius, sigma, g_r] = batch.per_factor_columns(&rows);
-    let norm = |v: &Tensor| batch.per_factor(&batch.squared_norms(v).sqrt().clamp_min(1e-12));
-    let d_star = grad * (-&radius / norm(grad));
-    let d_sample = eps * &sigma;
-    let d_m = &d_sample + (d_star - &d_sample) * g_r;
-    let x = mu + &d_m * (radius / norm(&d_m));
-    // A request at its last step (sigma = 0) gets exactly mu, whatever its gradient.
-    x.where_self(&sigma.ne(0.0), mu)
+    let [sample_weight, gradient_weight] = batch.per_factor_columns(&mix);
+    let d_m = (eps * sample_weight).addcmul(grad, &gradient_weight);
+    let d_m_norms = batch.request_norms(&d_m)?;
+    let scale: Vec<[f64; 1]> = (0..batch.requests())
+        .map(|r| [radii[r] / d_m_norms[r].max(1e-12)])
+        .collect();
+    let [scale] = batch.per_factor_columns(&scale);
+    Ok(mu.addcmul(&d_m, &scale))
 }
 
 /// Factors `[n, T, ...]` -> merged plan `[n(T-1)+1, ...]`, each boundary frame the mean of its
@@ -233,6 +242,28 @@ mod tests {
         (big, eta)
     }
 
+    /// `anchors` `[2R, D]` of starts and goals `[R, C, h, w]`.
+    fn anchors(s: &Tensor, g: &Tensor) -> Tensor {
+        Tensor::cat(&[s.flatten(1, -1), g.flatten(1, -1)], 0)
+    }
+
+    /// `L_sync` of factors `x` (the residuals against themselves).
+    fn sync_of(b: &FactorBatch, x: &Tensor, s: &Tensor, g: &Tensor) -> Tensor {
+        let ends = end_frames(x);
+        sync_loss(b, &chain_residuals(b, &ends, &ends, &anchors(s, g))).0
+    }
+
+    fn async_of(
+        b: &FactorBatch,
+        x: &Tensor,
+        target: &Tensor,
+        s: &Tensor,
+        g: &Tensor,
+        gammas: &[f64],
+    ) -> Tensor {
+        async_loss(b, &end_frames(x), target, &anchors(s, g), gammas).0
+    }
+
     /// A batch of requests with `factors[r]` factors each: `x` `[F,T,C,h,w]`, starts, goals.
     fn batch_of(
         factors: &[usize],
@@ -257,7 +288,7 @@ mod tests {
         let d = (c * h * w) as usize;
         let factors = [3usize, 1, 2];
         let (b, x, s, g) = batch_of(&factors, t as i64, [c, h, w]);
-        let ours = sync_loss(&b, &mismatches(&b, &x, &s, &g));
+        let ours = sync_of(&b, &x, &s, &g);
         for (r, &n) in factors.iter().enumerate() {
             let (big, eta) = dense_system(n, t, d, &s.get(r as i64), &g.get(r as i64));
             let dense = (big.matmul(&b.slice(&x, r).flatten(0, -1)) - eta).norm();
@@ -274,7 +305,7 @@ mod tests {
         let gammas = [0.6, 0.9, 0.3];
         let (b, x, s, g) = batch_of(&factors, 4, [2, 2, 1]);
         let target = Tensor::randn(x.size(), OPTS);
-        let ours = async_loss(&b, &target, &mismatches(&b, &x, &s, &g), &gammas);
+        let ours = async_of(&b, &x, &target, &s, &g, &gammas);
         let norm = |t: Tensor| f64::try_from(t.norm()).unwrap();
         for (r, &n) in factors.iter().enumerate() {
             let (xr, tr) = (b.slice(&x, r), b.slice(&target, r));
@@ -306,7 +337,7 @@ mod tests {
             Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let s = Tensor::randn([1, 2, 2, 2], (Kind::Float, Device::Cpu));
         let g = Tensor::randn([1, 2, 2, 2], (Kind::Float, Device::Cpu));
-        let loss = || async_loss(&b, &target, &mismatches(&b, &x, &s, &g), &[0.6]).sum(Kind::Float);
+        let loss = || async_of(&b, &x, &target, &s, &g, &[0.6]).sum(Kind::Float);
         let grads = Tensor::f_run_backward(&[&loss()], &[&x, &target], false, true);
         // Gradient w.r.t. the target is undefined or zero: stop-gradient cut it from the graph.
         match grads {
@@ -326,8 +357,7 @@ mod tests {
         let target = x.copy();
         let zero = Tensor::zeros([1, 1, 1, 1], OPTS);
         let _ = x.get(1).get(1).fill_(0.0); // B_2 x_2 = g = 0
-        let m = mismatches(&b, &x, &zero, &zero);
-        let loss = f64::try_from(async_loss(&b, &target, &m, &[0.5]).get(0)).unwrap();
+        let loss = f64::try_from(async_of(&b, &x, &target, &zero, &zero, &[0.5]).get(0)).unwrap();
         // forward: 0.5 * |0 - 1|, backward: 0.5 * |0 - 1|, anchors 0.
         assert!((loss - 1.0).abs() < 1e-12, "loss {loss}");
     }
@@ -335,13 +365,46 @@ mod tests {
     #[test]
     fn sync_loss_has_a_zero_gradient_at_zero_mismatch() {
         let b = FactorBatch::new(&[2], Device::Cpu);
-        let x = Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let zero = Tensor::zeros([1, 1, 1, 1], (Kind::Float, Device::Cpu));
-        let loss = sync_loss(&b, &mismatches(&b, &x, &zero, &zero)).sum(Kind::Float);
-        let grad = Tensor::run_backward(&[&loss], &[&x], false, false)
-            .pop()
-            .unwrap();
+        let ends = end_frames(&Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu)));
+        let zero = Tensor::zeros([2, 1], (Kind::Float, Device::Cpu));
+        let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &zero));
+        assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
         assert_eq!(max_abs(&grad), 0.0);
+        let target = Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu));
+        let (loss, grad) = async_loss(&b, &ends, &target, &zero, &[0.6]);
+        assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
+        assert_eq!(max_abs(&grad), 0.0);
+    }
+
+    #[test]
+    fn closed_form_gradients_equal_autograd() {
+        let factors = [3usize, 1, 2];
+        let gammas = [0.6, 0.9, 0.3];
+        let (b, x, s, g) = batch_of(&factors, 4, [2, 2, 1]);
+        let target = Tensor::randn(x.size(), OPTS);
+        let a = anchors(&s, &g);
+        let ends = end_frames(&x).set_requires_grad(true);
+        let autograd = |loss: &Tensor| {
+            Tensor::run_backward(&[&loss.sum(Kind::Double)], &[&ends], false, false)
+                .pop()
+                .unwrap()
+        };
+        let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &a));
+        assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
+        let (loss, grad) = async_loss(&b, &ends, &target, &a, &gammas);
+        assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
+        // Back to the factors: only the first and last frames carry gradient.
+        let ends_grad = Tensor::randn(ends.size(), OPTS);
+        let xg = x.detach().set_requires_grad(true);
+        let want = Tensor::run_backward(
+            &[&(end_frames(&xg) * &ends_grad).sum(Kind::Double)],
+            &[&xg],
+            false,
+            false,
+        )
+        .pop()
+        .unwrap();
+        assert!(scatter_end_frames(&ends_grad, &x).equal(&want));
     }
 
     #[test]
@@ -355,7 +418,7 @@ mod tests {
             Tensor::randn(shape, OPTS),
             Tensor::randn(shape, OPTS),
         );
-        let x = dsg_step(&b, &mu, &grad, &eps, &sigmas, &weights);
+        let x = dsg_step(&b, &mu, &grad, &eps, &sigmas, &weights).unwrap();
         for (r, &n) in factors.iter().enumerate() {
             let d = b.slice(&x, r) - b.slice(&mu, r);
             let radius = ((n * 4 * 3 * 2 * 2) as f64).sqrt() * sigmas[r];
@@ -370,7 +433,7 @@ mod tests {
         let g2 = b.slice(&grad, 2);
         assert!(max_abs(&(&d / d.norm() + &g2 / g2.norm())) < 1e-6);
         // sigma = 0 (a request's last step): exactly the mean.
-        let x = dsg_step(&b, &mu, &grad, &eps, &[0.0, 0.5, 0.0], &weights);
+        let x = dsg_step(&b, &mu, &grad, &eps, &[0.0, 0.5, 0.0], &weights).unwrap();
         assert!(b.slice(&x, 0).equal(&b.slice(&mu, 0)));
         assert!(b.slice(&x, 2).equal(&b.slice(&mu, 2)));
     }

@@ -11,12 +11,12 @@ use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::FactorBatch;
+use crate::batch::{per_factor_sums, FactorBatch};
 use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
-    anchor_residuals, async_loss, boundary_residual, dsg_step, first_frame, inner_mismatches,
-    inner_squared_sums, last_frame, merge_factors, mismatches, split_factors, sync_loss,
+    anchor_residuals, async_loss, boundary_residual, chain_residuals, dsg_step, end_frames,
+    merge_factors, scatter_end_frames, split_factors, sync_loss,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -150,6 +150,15 @@ pub struct Sampler {
 fn sync(device: Device) {
     if let Device::Cuda(i) = device {
         tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// Factor tensors of several requests as one `[F, ...]` batch (no copy for a single request).
+fn cat_factors(mut parts: Vec<Tensor>) -> Tensor {
+    if parts.len() == 1 {
+        parts.pop().expect("one part")
+    } else {
+        Tensor::cat(&parts, 0)
     }
 }
 
@@ -317,13 +326,13 @@ impl Sampler {
     }
 
     /// Checks a request's step and commits it. `inner_squares` is the sum of squared inner-boundary
-    /// mismatches of its Tweedie estimate; `x_sum` the sum of `x_new` (non-finite iff `x_new` is).
+    /// mismatches of its Tweedie estimate; `finite` whether `x_new` is finite.
     fn advance(
         &self,
         state: &mut PlanState,
         x_new: Tensor,
         inner_squares: f64,
-        x_sum: f64,
+        finite: bool,
         loss: f64,
     ) -> Result<StepReport> {
         let n = state.spec.factors;
@@ -340,7 +349,7 @@ impl Sampler {
             },
             loss,
         };
-        if !x_sum.is_finite() || !loss.is_finite() {
+        if !finite || !loss.is_finite() {
             return Err(PlannerError::NonFinite(format!(
                 "non-finite values at step {} (t = {}); the request's inputs or the model diverged",
                 report.step, report.timestep
@@ -349,6 +358,36 @@ impl Sampler {
         state.x = x_new;
         state.step += 1;
         Ok(report)
+    }
+
+    /// Per request, from one device -> host copy of `[R]` losses, `[2F]` squared chain residuals of
+    /// the Tweedie estimate and `[F]` sums of `x_new`: (loss, sum of squared inner-boundary
+    /// mismatches, whether `x_new` is finite).
+    fn step_checks(
+        batch: &FactorBatch,
+        losses: &Tensor,
+        squared_residuals: &Tensor,
+        x_new: &Tensor,
+    ) -> Result<Vec<(f64, f64, bool)>> {
+        let (r, f) = (batch.requests(), batch.total_factors());
+        let host = Vec::<f32>::try_from(Tensor::cat(
+            &[losses, squared_residuals, &per_factor_sums(x_new)],
+            0,
+        ))?;
+        let (losses, rest) = host.split_at(r);
+        let (squares, sums) = rest.split_at(2 * f);
+        Ok(batch
+            .ranges()
+            .enumerate()
+            .map(|(i, range)| {
+                // `B_j x_j - A_{j+1} x_{j+1}` is the last-frame row of every factor but the last.
+                let inner = (range.start..range.end - 1)
+                    .map(|j| squares[2 * j + 1] as f64)
+                    .sum();
+                let finite = sums[range].iter().all(|v| v.is_finite());
+                (losses[i] as f64, inner, finite)
+            })
+            .collect())
     }
 
     fn coefficients(&self, state: &PlanState) -> crate::schedule::DdimCoefficients {
@@ -366,11 +405,14 @@ impl Sampler {
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let batch = self.layout(states);
-        let stack = |f: fn(&PlanState) -> &Tensor| {
-            Tensor::stack(&states.iter().map(|s| f(s)).collect::<Vec<_>>(), 0)
-        };
-        let (starts, goals) = (stack(|s| &s.start), stack(|s| &s.goal));
-        let x_t = Tensor::cat(&states.iter().map(|s| &s.x).collect::<Vec<_>>(), 0);
+        let anchors = Tensor::stack(
+            &(states.iter().map(|s| &s.start))
+                .chain(states.iter().map(|s| &s.goal))
+                .collect::<Vec<_>>(),
+            0,
+        )
+        .flatten(1, -1);
+        let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
         let x_in = x_t.detach().set_requires_grad(true);
         let t_in = self.timestep_rows(states);
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
@@ -391,71 +433,77 @@ impl Sampler {
                 _ => unreachable!("guided_step on a baseline request"),
             })
             .collect();
-        let m = mismatches(&batch, &x0, &starts, &goals);
+        let _guard = tch::no_grad_guard();
+        // The losses' values and their gradient w.r.t. the Tweedie estimates in closed form
+        // (guidance.rs); the model's vector-Jacobian product takes it back to `x_t`.
+        let x0_value = x0.detach();
+        let ends = end_frames(&x0_value);
+        let residuals = chain_residuals(&batch, &ends, &ends, &anchors);
         let gammas: Vec<f64> = states.iter().map(|s| s.spec.discount).collect();
-        let async_term = || async_loss(&batch, &x0_target, &m, &gammas);
+        let async_term = || async_loss(&batch, &ends, &x0_target, &anchors, &gammas);
         let uniform = passing
             .iter()
             .all(|&mp| mp == passing[0])
             .then_some(passing[0]);
-        let losses = if let Some(mp) = uniform {
-            match mp {
-                MessagePassing::SyncAsync => sync_loss(&batch, &m) + async_term(),
-                MessagePassing::Sync => sync_loss(&batch, &m),
-                MessagePassing::Async => async_term(),
+        let (losses, ends_grad) = match uniform {
+            Some(MessagePassing::SyncAsync) => {
+                let ((sync, sync_grad), (asynchronous, async_grad)) =
+                    (sync_loss(&batch, &residuals), async_term());
+                (sync + asynchronous, sync_grad + async_grad)
             }
-        } else {
-            // Mixed methods: 0/1 masks select each request's terms exactly (x * 1 = x,
-            // y + x * 0 = y).
-            let mask = |f: fn(MessagePassing) -> bool| {
-                batch.per_request(
-                    &passing
-                        .iter()
-                        .map(|&mp| f(mp) as u8 as f64)
-                        .collect::<Vec<_>>(),
+            Some(MessagePassing::Sync) => sync_loss(&batch, &residuals),
+            Some(MessagePassing::Async) => async_term(),
+            None => {
+                // Mixed methods: 0/1 masks select each request's terms exactly (x * 1 = x,
+                // y + x * 0 = y), per request for the losses and per row for the gradients.
+                let ((sync, sync_grad), (asynchronous, async_grad)) =
+                    (sync_loss(&batch, &residuals), async_term());
+                let masks = |f: fn(MessagePassing) -> bool| {
+                    let per_request: Vec<f64> =
+                        passing.iter().map(|&mp| f(mp) as u8 as f64).collect();
+                    (
+                        batch.per_request(&per_request),
+                        batch.end_row_weights(|r, _, _| per_request[r]).unsqueeze(1),
+                    )
+                };
+                let (sync_mask, sync_rows) = masks(|mp| mp != MessagePassing::Async);
+                let (async_mask, async_rows) = masks(|mp| mp != MessagePassing::Sync);
+                (
+                    sync * sync_mask + asynchronous * async_mask,
+                    sync_grad * sync_rows + async_grad * async_rows,
                 )
-            };
-            sync_loss(&batch, &m) * mask(|mp| mp != MessagePassing::Async)
-                + async_term() * mask(|mp| mp != MessagePassing::Sync)
+            }
         };
+        let vjp = scatter_end_frames(&ends_grad, &x0_value);
         let (grad, d) = timed(device, || {
-            Tensor::f_run_backward(&[&losses.sum(Kind::Float)], &[&x_in], false, false)
+            let objective = tch::with_grad(|| (&x0 * &vjp).sum(Kind::Float));
+            Tensor::f_run_backward(&[&objective], &[&x_in], false, false)
         });
         timings.backward += d;
         let grad = grad?.pop().expect("one input");
 
-        let _guard = tch::no_grad_guard();
-        let x0 = x0.detach();
+        let x0 = x0_value;
         let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
         let mu = crate::schedule::ddim_means(&batch, &coefficients, &x_t, &x0);
-        let eps = Tensor::cat(
-            &states
+        let eps = cat_factors(
+            states
                 .iter()
                 .map(|s| noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device))
-                .collect::<Vec<_>>(),
-            0,
+                .collect(),
         );
         let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
         let weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
-        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &weights);
-        // One device -> host transfer for every request's loss, residual and finiteness.
-        let r = states.len();
-        let checks = Vec::<f64>::try_from(
-            Tensor::cat(
-                &[
-                    losses.detach(),
-                    inner_squared_sums(&batch, &m.inner),
-                    batch.sums(&x_new),
-                ],
-                0,
-            )
-            .to_kind(Kind::Double),
+        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &weights)?;
+        let checks = Self::step_checks(
+            &batch,
+            &losses,
+            &residuals.square().sum_dim_intlist(1, false, Kind::Float),
+            &x_new,
         )?;
         let mut out = Vec::with_capacity(states.len());
-        for (i, s) in states.iter_mut().enumerate() {
+        for (i, (s, (loss, inner, finite))) in states.iter_mut().zip(checks).enumerate() {
             s.factor_tweedie = Some(batch.slice(&x0, i));
-            let (loss, inner, sum) = (checks[i], checks[r + i], checks[2 * r + i]);
-            out.push(self.advance(s, batch.slice(&x_new, i), inner, sum, loss));
+            out.push(self.advance(s, batch.slice(&x_new, i), inner, finite, loss));
         }
         Ok(out)
     }
@@ -468,13 +516,7 @@ impl Sampler {
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let _guard = tch::no_grad_guard();
-        let x_in = Tensor::cat(
-            &states
-                .iter()
-                .map(|s| self.factor_view(s))
-                .collect::<Vec<_>>(),
-            0,
-        );
+        let x_in = cat_factors(states.iter().map(|s| self.factor_view(s)).collect());
         let t_in = self.timestep_rows(states);
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
@@ -506,28 +548,32 @@ impl Sampler {
             s.factor_tweedie = Some(x0_i);
             x_news.push(x_new);
         }
-        // One device -> host transfer for every request's residual and finiteness.
-        let r = states.len();
-        let inner = inner_mismatches(
-            &batch,
-            &first_frame(&x0).flatten(1, -1),
-            &last_frame(&x0).flatten(1, -1),
+        // Residuals and finiteness as for guided requests (zeros stand in for the anchors, which
+        // do not enter the inner-boundary residual), with a loss of 0.
+        let ends = end_frames(&x0);
+        let anchors = Tensor::zeros(
+            [2 * states.len() as i64, ends.size()[1]],
+            (Kind::Float, device),
         );
-        let x_sums = Tensor::stack(
-            &x_news
-                .iter()
-                .map(|x| x.sum(Kind::Float))
-                .collect::<Vec<_>>(),
-            0,
+        let squared_residuals = chain_residuals(&batch, &ends, &ends, &anchors)
+            .square()
+            .sum_dim_intlist(1, false, Kind::Float);
+        let clip_frames = self.bundle.clip_frames() as i64;
+        let x_factors = cat_factors(
+            (states.iter().zip(&x_news))
+                .map(|(s, x)| match s.spec.method {
+                    Method::DiffCollage => split_factors(x, s.spec.factors as i64, clip_frames),
+                    _ => x.shallow_clone(),
+                })
+                .collect(),
         );
-        let checks = Vec::<f64>::try_from(
-            Tensor::cat(&[inner_squared_sums(&batch, &inner), x_sums], 0).to_kind(Kind::Double),
-        )?;
+        let losses = Tensor::zeros([states.len() as i64], (Kind::Float, device));
+        let checks = Self::step_checks(&batch, &losses, &squared_residuals, &x_factors)?;
         Ok(states
             .iter_mut()
             .zip(x_news)
-            .enumerate()
-            .map(|(i, (s, x_new))| self.advance(s, x_new, checks[i], checks[r + i], 0.0))
+            .zip(checks)
+            .map(|((s, x_new), (loss, inner, finite))| self.advance(s, x_new, inner, finite, loss))
             .collect())
     }
 

@@ -59,19 +59,27 @@ impl CosineSchedule {
         let a_t = self.alpha_bar(t);
         let a_prev = self.alpha_bar(t_prev);
         let sigma = ((1.0 - a_prev) / (1.0 - a_t)).sqrt() * (1.0 - a_t / a_prev).max(0.0).sqrt();
+        let (sqrt_alpha_bar, sqrt_one_minus_alpha_bar) = (a_t.sqrt(), (1.0 - a_t).sqrt());
+        let (sqrt_alpha_bar_prev, direction) = (
+            a_prev.sqrt(),
+            (1.0 - a_prev - sigma * sigma).max(0.0).sqrt(),
+        );
         DdimCoefficients {
-            sqrt_alpha_bar: a_t.sqrt(),
-            sqrt_one_minus_alpha_bar: (1.0 - a_t).sqrt(),
-            sqrt_alpha_bar_prev: a_prev.sqrt(),
-            direction: (1.0 - a_prev - sigma * sigma).max(0.0).sqrt(),
+            sqrt_alpha_bar,
+            sqrt_one_minus_alpha_bar,
+            sqrt_alpha_bar_prev,
+            direction,
             sigma,
+            x0_weight: sqrt_alpha_bar_prev - direction * sqrt_alpha_bar / sqrt_one_minus_alpha_bar,
+            x_t_weight: direction / sqrt_one_minus_alpha_bar,
         }
     }
 }
 
 /// `mu = sqrt_alpha_bar_prev * x0 + direction * eps_hat`, `eps_hat = (x_t - sqrt_alpha_bar x0) /
 /// sqrt_one_minus_alpha_bar`, `x_{t-1} = mu + sigma * noise` (NOTES §1; the paper's Eq. 5 writes
-/// `abar_t` where `abar_prev` belongs).
+/// `abar_t` where `abar_prev` belongs). The mean is computed as `x0_weight * x0 + x_t_weight * x_t`,
+/// the same expression with its scalars folded in float64.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DdimCoefficients {
     pub sqrt_alpha_bar: f64,
@@ -79,13 +87,16 @@ pub struct DdimCoefficients {
     pub sqrt_alpha_bar_prev: f64,
     pub direction: f64,
     pub sigma: f64,
+    /// `sqrt_alpha_bar_prev - direction * sqrt_alpha_bar / sqrt_one_minus_alpha_bar`.
+    pub x0_weight: f64,
+    /// `direction / sqrt_one_minus_alpha_bar`.
+    pub x_t_weight: f64,
 }
 
 impl DdimCoefficients {
     /// The DDIM mean `mu_{t-1}` given the Tweedie estimate `x0` of `x_t`.
     pub fn mean(&self, x_t: &tch::Tensor, x0: &tch::Tensor) -> tch::Tensor {
-        let eps_hat = (x_t - x0 * self.sqrt_alpha_bar) / self.sqrt_one_minus_alpha_bar;
-        x0 * self.sqrt_alpha_bar_prev + eps_hat * self.direction
+        x0 * self.x0_weight + x_t * self.x_t_weight
     }
 }
 
@@ -96,21 +107,12 @@ pub fn ddim_means(
     x_t: &tch::Tensor,
     x0: &tch::Tensor,
 ) -> tch::Tensor {
-    let rows: Vec<[f64; 4]> = coefficients
+    let rows: Vec<[f64; 2]> = coefficients
         .iter()
-        .map(|c| {
-            [
-                c.sqrt_alpha_bar,
-                c.sqrt_one_minus_alpha_bar,
-                c.sqrt_alpha_bar_prev,
-                c.direction,
-            ]
-        })
+        .map(|c| [c.x0_weight, c.x_t_weight])
         .collect();
-    let [sqrt_alpha_bar, sqrt_one_minus_alpha_bar, sqrt_alpha_bar_prev, direction] =
-        batch.per_factor_columns(&rows);
-    let eps_hat = (x_t - x0 * sqrt_alpha_bar) / sqrt_one_minus_alpha_bar;
-    x0 * sqrt_alpha_bar_prev + eps_hat * direction
+    let [x0_weight, x_t_weight] = batch.per_factor_columns(&rows);
+    (x0 * x0_weight).addcmul(x_t, &x_t_weight)
 }
 
 #[cfg(test)]

@@ -28,6 +28,12 @@ pub use config::{ServerArgs, ServerConfig};
 use service::{PlannerService, Shared};
 use validation::Limits;
 
+/// jemalloc for every process that links the server (the binary, `cvp-bench`, the integration
+/// tests), libtorch's CPU tensors included (its `malloc`/`free` are exported unprefixed): glibc's
+/// allocator spent ~8 % of the engine thread (docs/benchmarks.md).
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 const PLANNER_SERVICE: &str = "cvp.planner.v1.Planner";
 
 fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limits, pb::ModelInfo)> {

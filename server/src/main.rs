@@ -1,9 +1,5 @@
 use clap::Parser;
 
-/// jemalloc for the whole process, libtorch's CPU tensors included (its `malloc`/`free` are
-/// exported unprefixed): glibc's allocator spent ~8 % of the engine thread (docs/benchmarks.md).
-#[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 use cvp_server::{serve, ServerArgs};
 
 async fn shutdown_signal() {

@@ -111,7 +111,17 @@ class StepCoefs:
 
     @property
     def dir_coef(self) -> float:
-        return math.sqrt(max(1.0 - self.abar_prev - self.sigma**2, 0.0))
+        return math.sqrt(max(1.0 - self.abar_prev - self.sigma * self.sigma, 0.0))
+
+    # mu = x0_weight * x0 + x_t_weight * x_t: the DDIM mean with its scalars folded in float64
+    # (planner/src/schedule.rs, DdimCoefficients).
+    @property
+    def x0_weight(self) -> float:
+        return self.sqrt_abar_prev - self.dir_coef * self.sqrt_abar_t / self.sqrt_1m_abar_t
+
+    @property
+    def x_t_weight(self) -> float:
+        return self.dir_coef / self.sqrt_1m_abar_t
 
 
 def step_coefs(ac: list[float], ts: list[int]) -> list[StepCoefs]:
@@ -125,8 +135,8 @@ def step_coefs(ac: list[float], ts: list[int]) -> list[StepCoefs]:
 
 
 def ddim_mean(x_t: torch.Tensor, x0: torch.Tensor, c: StepCoefs) -> torch.Tensor:
-    eps_hat = (x_t - x0 * c.sqrt_abar_t) / c.sqrt_1m_abar_t
-    return x0 * c.sqrt_abar_prev + eps_hat * c.dir_coef
+    """DDIM mean (eta = 1) of x_t given the Tweedie estimate x0, scalar weights."""
+    return x0 * c.x0_weight + x_t * c.x_t_weight
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,7 +177,8 @@ class Bundle:
     @torch.no_grad()
     def encode_images(self, images_u8: np.ndarray) -> torch.Tensor:
         """uint8 [B,H,W,3] -> diffusion latents [B,C,h,w]."""
-        x = torch.from_numpy(np.ascontiguousarray(images_u8.transpose(0, 3, 1, 2))).float() * (2.0 / 255.0) - 1.0
+        # the server's float32 arithmetic (planner/src/observation.rs, to_pixels): v / 255 * 2 - 1
+        x = torch.from_numpy(np.ascontiguousarray(images_u8.transpose(0, 3, 1, 2))).float() / 255.0 * 2.0 - 1.0
         out = self.encoder(x)
         z = out[0] if isinstance(out, (tuple, list)) else out
         return z * self.latent_scale
@@ -253,8 +264,10 @@ def boundary_rms(x: torch.Tensor) -> float:
 # The server batches requests along the factor axis and computes every per-request quantity with
 # a fixed set of tensor ops (planner/src/batch.rs, guidance.rs). The sampler is sensitive to
 # rounding over hundreds of steps, so the reference performs the same ops in the same order for
-# its one request: frames selected and flattened once, rows picked with index_select, per-request
-# sums with index_add in row order. docs/sampler.md states the contract.
+# its one request: end frames as rows [2n, D], neighbours picked with index_select, per-request
+# row sums with index_add in row order, the losses' gradients in closed form, per-factor sums of
+# squares added on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1].
+# docs/sampler.md states the contract.
 
 
 def _request_sum(v: torch.Tensor) -> torch.Tensor:
@@ -262,89 +275,110 @@ def _request_sum(v: torch.Tensor) -> torch.Tensor:
     return torch.zeros(1, dtype=v.dtype).index_add(0, torch.zeros(v.shape[0], dtype=torch.int64), v)
 
 
-def _row_norms(rows: torch.Tensor) -> torch.Tensor:
-    # aten::norm.ScalarOpt_dim: the same op (and backward formula) the Rust sampler calls
-    return torch.ops.aten.norm.ScalarOpt_dim(rows, 2.0, [1], False)
+def _column(value: float, n: int) -> torch.Tensor:
+    """A per-request scalar as the server's float32 column [n, 1, 1, 1, 1]."""
+    return torch.tensor([value] * n, dtype=torch.float32).reshape(n, 1, 1, 1, 1)
 
 
-def _row_squares(rows: torch.Tensor) -> torch.Tensor:
-    return rows.square().sum(1)
+def _host_norm(x: torch.Tensor) -> float:
+    """The server's request norm: per-factor float32 sums of squares, added in order in float64
+    (a plain loop: Python's sum() compensates, the server does not)."""
+    acc = 0.0
+    for v in x.square().flatten(1).sum(1).tolist():
+        acc += v
+    return math.sqrt(acc)
 
 
-@dataclasses.dataclass
-class Mismatches:
-    """Non-zero rows of Sigma^-1 x - eta: A_1 x_1 - s, B_n x_n - g ([1, D]) and B_i x_i - A_{i+1} x_{i+1}
-    ([n-1, D]), with the flattened first/last frames ([n, D]) they came from."""
-
-    first: torch.Tensor
-    last: torch.Tensor
-    start: torch.Tensor
-    goal: torch.Tensor
-    inner: torch.Tensor
+def end_frames(x: torch.Tensor) -> torch.Tensor:
+    """[n, T, C, h, w] -> [2n, D]: row 2j = A_j x_j (first frame), row 2j+1 = B_j x_j (last)."""
+    T = x.shape[1]
+    return x[:, 0 :: T - 1].flatten(0, 1).flatten(1)
 
 
-def mismatches(x0: torch.Tensor, s: torch.Tensor, g: torch.Tensor) -> Mismatches:
-    n = x0.shape[0]
-    first, last = x0[:, 0].flatten(1), x0[:, -1].flatten(1)
-    left, right = torch.arange(0, n - 1), torch.arange(1, n)
-    return Mismatches(
-        first=first,
-        last=last,
-        start=first.index_select(0, torch.tensor([0])) - s.reshape(1, -1),
-        goal=last.index_select(0, torch.tensor([n - 1])) - g.reshape(1, -1),
-        inner=last.index_select(0, left) - first.index_select(0, right),
-    )
+def neighbour_rows(n: int) -> torch.Tensor:
+    """For each end-frame row, its row in cat([end frames [2n], start, goal])."""
+    rows = []
+    for j in range(n):
+        rows.append(2 * n if j == 0 else 2 * j - 1)  # A_j x_j meets B_{j-1} x_{j-1} (or s)
+        rows.append(2 * n + 1 if j == n - 1 else 2 * j + 2)  # B_j x_j meets A_{j+1} x_{j+1} (or g)
+    return torch.tensor(rows, dtype=torch.int64)
 
 
-def sync_loss(m: Mismatches) -> torch.Tensor:
-    """||Sigma^-1 x - eta|| (c_i = 1), [1]: A_i^T and B_i^T write distinct frames when T >= 2 and
-    every inner mismatch appears in two blocks, so L^2 = |A_1 x_1 - s|^2 + |B_n x_n - g|^2
-    + 2 sum_i |B_i x_i - A_{i+1} x_{i+1}|^2."""
-    squared = _row_squares(m.start) + _row_squares(m.goal) + _request_sum(_row_squares(m.inner)) * 2.0
-    return squared.clamp_min(1e-30).sqrt()
+def chain_residuals(ends: torch.Tensor, neighbours: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+    """Rows of Sigma^-1 x - eta (c_i = 1): A_i x_i - B_{i-1} x_{i-1} (A_1 x_1 - s), B_i x_i -
+    A_{i+1} x_{i+1} (B_n x_n - g), [2n, D]; the other side read from `neighbours`."""
+    n = ends.shape[0] // 2
+    return ends - torch.cat([neighbours, anchors]).index_select(0, neighbour_rows(n))
 
 
-def async_loss(m: Mismatches, x0_hat: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Anchors + sum_i gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i - sg(A_{i+1} x^_{i+1})||, [1]."""
-    n = m.first.shape[0]
-    anchors = _row_norms(m.start) + _row_norms(m.goal)
-    if n == 1:
-        return anchors
-    tgt = x0_hat.detach()
-    tgt_first, tgt_last = tgt[:, 0].flatten(1), tgt[:, -1].flatten(1)
-    left, right = torch.arange(0, n - 1), torch.arange(1, n)
-    fwd = _row_norms(tgt_last.index_select(0, left) - m.first.index_select(0, right))
-    bwd = _row_norms(m.last.index_select(0, left) - tgt_first.index_select(0, right))
-    fw = torch.tensor([gamma**i for i in range(1, n)], dtype=torch.float32)  # gamma^i, i = 1..n-1
-    bw = torch.tensor([gamma ** (n - i) for i in range(1, n)], dtype=torch.float32)  # gamma^{n-i}
-    return anchors + _request_sum(fwd * fw + bwd * bw)
+def sync_loss(residuals: torch.Tensor):
+    """L_sync = ||Sigma^-1 x - eta|| [1] and its gradient w.r.t. the end frames: w S / L, w = 2 for
+    inner rows (each inner mismatch appears once from each side), 1 for the anchor rows."""
+    n = residuals.shape[0] // 2
+    loss = _request_sum(residuals.square().sum(1)).sqrt()
+    w = torch.tensor(
+        [v for j in range(n) for v in (1.0 if j == 0 else 2.0, 1.0 if j == n - 1 else 2.0)],
+        dtype=torch.float32,
+    ).reshape(2 * n, 1)
+    per_row = loss.clamp_min(1e-15).index_select(0, torch.zeros(2 * n, dtype=torch.int64))
+    return loss, residuals * (w / per_row.unsqueeze(1))
+
+
+def async_loss(ends: torch.Tensor, x0_hat: torch.Tensor, anchors: torch.Tensor, gamma: float):
+    """L_async [1] (anchors + gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i -
+    sg(A_{i+1} x^_{i+1})||) and its gradient w.r.t. the end frames: w Y / ||Y|| per row."""
+    n = ends.shape[0] // 2
+    residuals = chain_residuals(ends, end_frames(x0_hat.detach()), anchors)
+    w = []
+    for k in range(n):
+        w.append(1.0 if k == 0 else gamma ** float(k))  # into factor k+1 over boundary i = k
+        w.append(1.0 if k == n - 1 else gamma ** float(n - k - 1))  # back over boundary i = k+1
+    weights = torch.tensor(w, dtype=torch.float32)
+    # aten::norm.ScalarOpt_dim: the same op the Rust sampler calls
+    norms = torch.ops.aten.norm.ScalarOpt_dim(residuals, 2.0, [1], False)
+    loss = _request_sum(norms * weights)
+    return loss, residuals * (weights / norms.clamp_min(1e-30)).unsqueeze(1)
+
+
+def scatter_end_frames(ends_grad: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """[2n, D] end-frame gradient -> [n, T, C, h, w], zero on the other frames."""
+    n, T = like.shape[0], like.shape[1]
+    grad = torch.zeros_like(like)
+    grad[:, 0 :: T - 1].copy_(ends_grad.view(n, 2, *like.shape[2:]))
+    return grad
+
+
+def guidance_loss(x0: torch.Tensor, x0_hat: torch.Tensor, s, g, mp: str, gamma: float):
+    """Per-request loss [1] and its gradient w.r.t. the factors x0 [n, T, C, h, w]."""
+    ends = end_frames(x0)
+    anchors = torch.stack([s, g]).flatten(1)
+    residuals = chain_residuals(ends, ends, anchors)
+    if mp == "sync_async":
+        (ls, gs), (la, ga) = sync_loss(residuals), async_loss(ends, x0_hat, anchors, gamma)
+        loss, grad = ls + la, gs + ga
+    elif mp == "sync":
+        loss, grad = sync_loss(residuals)
+    elif mp == "async":
+        loss, grad = async_loss(ends, x0_hat, anchors, gamma)
+    else:
+        raise ValueError(f"unknown message passing {mp!r}")
+    return loss, scatter_end_frames(grad, x0)
+
+
+def guided_mean(x_t: torch.Tensor, x0: torch.Tensor, c: StepCoefs) -> torch.Tensor:
+    """The DDIM mean as the server's batched step computes it (float32 columns)."""
+    n = x_t.shape[0]
+    return (x0 * _column(c.x0_weight, n)).addcmul(x_t, _column(c.x_t_weight, n))
 
 
 def dsg_step(mu: torch.Tensor, grad: torch.Tensor, eps: torch.Tensor, sigma: float, g_r: float) -> torch.Tensor:
-    """Diffusion Sphere Guidance: d* = -r grad/||grad||, d_m = d_s + g_r (d* - d_s), x = mu + r d_m/||d_m||."""
-    if sigma == 0.0:
-        return mu
-    r = torch.tensor([math.sqrt(mu.numel()) * sigma], dtype=torch.float32)
-
-    def norm(v: torch.Tensor) -> torch.Tensor:
-        return _request_sum(v.square().flatten(1).sum(1)).sqrt().clamp_min(1e-12)
-
-    per_factor = (1,) * mu.dim()
-    d_star = grad * (-r / norm(grad)).reshape(per_factor)
-    d_sample = eps * sigma
-    d_m = d_sample + (d_star - d_sample) * g_r
-    return mu + d_m * (r / norm(d_m)).reshape(per_factor)
-
-
-def guidance_loss(x0, x0_hat, s, g, mp: str, gamma: float) -> torch.Tensor:
-    m = mismatches(x0, s, g)
-    if mp == "sync_async":
-        return sync_loss(m) + async_loss(m, x0_hat, gamma)
-    if mp == "sync":
-        return sync_loss(m)
-    if mp == "async":
-        return async_loss(m, x0_hat, gamma)
-    raise ValueError(f"unknown message passing {mp!r}")
+    """Diffusion Sphere Guidance: d* = -r grad/||grad||, d_m = d_s + g_r (d* - d_s), x = mu + r
+    d_m/||d_m||, as d_m = (1 - g_r) sigma eps + (-g_r r/||grad||) grad and mu + (r/||d_m||) d_m."""
+    n = mu.shape[0]
+    radius = math.sqrt(mu.numel()) * sigma
+    grad_norm = _host_norm(grad)
+    d_m = (eps * _column((1.0 - g_r) * sigma, n)).addcmul(grad, _column(-g_r * radius / max(grad_norm, 1e-12), n))
+    return mu.addcmul(d_m, _column(radius / max(_host_norm(d_m), 1e-12), n))
 
 
 def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progress_cb=None) -> PlanOut:
@@ -405,12 +439,12 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                 x0 = bundle.ema(xg, tt)
                 with torch.no_grad():
                     x0_hat = bundle.online(x.detach(), tt)
-                mu = ddim_mean(x, x0.detach(), c)
-                loss = guidance_loss(x0, x0_hat, s, g, opt.message_passing, gamma)
-                (grad,) = torch.autograd.grad(loss.sum(), xg)
-                lval = float(loss.detach())
+                    loss, vjp = guidance_loss(x0.detach(), x0_hat, s, g, opt.message_passing, gamma)
+                (grad,) = torch.autograd.grad((x0 * vjp).sum(), xg)
+                lval = float(loss)
                 x0 = x0.detach()
-                x = dsg_step(mu, grad, eps, c.sigma, g_r).detach()
+                with torch.no_grad():
+                    x = dsg_step(guided_mean(x, x0, c), grad, eps, c.sigma, g_r)
             rec = {"step": k + 1, "timestep": c.t, "boundary_residual": boundary_rms(x0), "loss": lval}
             progress.append(rec)
             if progress_cb:

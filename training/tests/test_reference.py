@@ -58,8 +58,14 @@ def test_sync_loss_matches_dense_system():
         if i + 1 < n:
             S -= B[i].T @ A[i + 1] + A[i + 1].T @ B[i]
     eta = A[0].T @ s + B[n - 1].T @ g
-    dense = torch.linalg.vector_norm(S @ x.reshape(-1) - eta)
-    assert torch.allclose(ref.sync_loss(ref.mismatches(x, s, g)), dense, atol=1e-5)
+    xg = x.clone().requires_grad_(True)
+    dense = torch.linalg.vector_norm(S @ xg.reshape(-1) - eta)
+    (dense_grad,) = torch.autograd.grad(dense, xg)
+    ends = ref.end_frames(x)
+    loss, ends_grad = ref.sync_loss(ref.chain_residuals(ends, ends, torch.stack([s, g]).flatten(1)))
+    assert torch.allclose(loss, dense.detach(), atol=1e-5)
+    # the closed-form gradient, back on the factors, is the dense system's
+    assert torch.allclose(ref.scatter_end_frames(ends_grad, x), dense_grad, atol=1e-5)
 
 
 def test_split_merge():
@@ -122,8 +128,8 @@ def test_dsg_step_lies_on_sphere(tiny_bundle):
     x0 = b.ema(xg, tt)
     with torch.no_grad():
         x0h = b.online(x, tt)
-    loss = ref.guidance_loss(x0, x0h, s, g, "sync_async", 0.6)
-    (grad,) = torch.autograd.grad(loss.sum(), xg)
+    _, vjp = ref.guidance_loss(x0.detach(), x0h, s, g, "sync_async", 0.6)
+    (grad,) = torch.autograd.grad((x0 * vjp).sum(), xg)
     eps = ref.draw_noise(seed, 1, (n, T, C, h, w))
     x1 = ref.dsg_step(mu, grad, eps, coefs[0].sigma, 0.6)
     assert abs(float((x1 - mu).norm()) - r) < 1e-5 * r

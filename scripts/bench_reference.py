@@ -19,7 +19,7 @@ ap.add_argument("--bundle", required=True)
 ap.add_argument("--factors", type=int, default=3)
 ap.add_argument("--steps", type=int, default=50)
 ap.add_argument("--repeats", type=int, default=3)
-ap.add_argument("--concurrency", type=int, default=8)
+ap.add_argument("--concurrency", type=int, default=8, help="0: latency only")
 ap.add_argument("--threads", type=int, default=2)
 ap.add_argument("--start", help="start image (PNG/JPEG); with --goal")
 ap.add_argument("--goal", help="goal image")
@@ -53,4 +53,5 @@ for _ in range(a.concurrency):
     plan()
 wall = time.perf_counter() - t0
 print(json.dumps({"latency_p50_seconds": lat[len(lat) // 2], "sequential_wall_seconds": wall,
-                  "throughput_plans_per_s": a.concurrency / wall, "threads": a.threads}))
+                  "throughput_plans_per_s": a.concurrency / wall if a.concurrency else None,
+                  "threads": a.threads}))

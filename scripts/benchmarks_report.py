@@ -51,34 +51,48 @@ p("\nFloor: the same batched EMA forward with autograd, online forward and backw
   f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 9 sampler "
   "runs is followed by a floor run; the ratio is the median of the 9 pairs' ratios, the seconds are "
   "medians. The second row splits the sampler's own steps: the model calls as timed inside the "
-  "sampler (the timed backward includes the losses' few backward nodes), "
-  f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses' forward, DDIM "
-  "means, noise, DSG and the per-step checks). It has no run-to-run noise between the two numbers.\n")
-again = load("conc_1_again.json")
-grpc1 = (conc[1]["latency_seconds"]["p50"] + again["latency_seconds"]["p50"]) / 2
-ratio_c = grpc1 / inproc["in_process_plan_seconds"]
+  "sampler (the timed backward is the model's vector-Jacobian product), "
+  f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "
+  "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
+  "noise between the two numbers.\n")
+rounds = [
+    (load(f"round_grpc_{r}.json")["latency_seconds"]["p50"], load(f"round_inproc_{r}.json")["in_process_plan_seconds"],
+     load(f"round_python_{r}.json")["latency_p50_seconds"])
+    for r in (1, 2, 3, 4, 5)
+]
+median = lambda v: sorted(v)[len(v) // 2]
+ratio_c = median([g / i for g, i, _ in rounds])
+lat_ratio = median([g / py for g, _, py in rounds])
+grpc1, inproc1, python1 = (median([r[k] for r in rounds]) for k in range(3))
 p("## (c) End-to-end gRPC over the in-process sampler\n")
-p("| gRPC plan p50, c=1 (s), mean of the runs before and after | in-process plan (s) | ratio | target | |")
+p("| gRPC plan p50, c=1 (s) | in-process plan (s) | ratio | target | |")
 p("| --- | --- | --- | --- | --- |")
-p(f"| {grpc1:.4f} | {inproc['in_process_plan_seconds']:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
-p(f"\ngRPC p50 before: {conc[1]['latency_seconds']['p50']:.4f} s, after: {again['latency_seconds']['p50']:.4f} s. "
-  "Both sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
+p(f"| {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
+p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
   "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, streaming of every "
-  "progress event and the result, and the client.\n")
-lat_ratio = grpc1 / python["latency_p50_seconds"]
+  "progress event and the result, and the client (on the same cores). Five rounds, each of 8 gRPC "
+  "plans, 5 in-process plans (`cvp-bench --plans-only`) and 5 Python plans, back to back; the ratios "
+  "here and in (d) are the medians of the rounds' ratios, the seconds the medians of the rounds' "
+  "medians:\n")
+p("| round | gRPC p50 (s) | in-process (s) | Python (s) | (c) gRPC / in-process | (d) gRPC / Python |")
+p("| --- | --- | --- | --- | --- | --- |")
+for k, (g, i, py) in enumerate(rounds, 1):
+    p(f"| {k} | {g:.4f} | {i:.4f} | {py:.4f} | {g / i:.3f} | {g / py:.3f} |")
+p("")
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
 p("| metric | Rust server | Python reference | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
-p(f"| latency at concurrency 1 (s) | {grpc1:.4f} | {python['latency_p50_seconds']:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
+p(f"| latency at concurrency 1 (s), rounds as in (c) | {grpc1:.4f} | {python1:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
 p(f"| bound: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
-  "with no server around it and no batching: 8 requests run back to back. Each of its plans loads and "
-  "encodes the same two PNGs, runs the same TorchScript modules and the inverse dynamics. Both sides "
-  "spend most of a plan in those modules, so at concurrency 1 no server can go below the bound row "
-  "(the model calls alone, with no sampler, serving or image work around them).\n")
+  "with no server around it and no batching: for throughput, 8 requests run back to back. Each of its "
+  "plans loads and encodes the same two PNGs, runs the same TorchScript modules and the inverse "
+  "dynamics. Both sides spend most of a plan in those modules, so at concurrency 1 no server can go "
+  "below the bound row (the model calls alone, with no sampler, serving or image work around them; "
+  "measured with the throughput run).\n")
 inv = inproc["batch_invariance_relative_difference"]
 p("## Batch invariance (in-process, same run)\n")
 p("| plan alone vs the same request in a batch of "

@@ -8,24 +8,15 @@ use std::ops::Range;
 
 use tch::{Device, Tensor};
 
-use crate::error::Result;
-
-/// Which end of a factor an end-frame row holds: `A_i x_i` (first frame) or `B_i x_i` (last).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum End {
-    First,
-    Last,
-}
-
 pub struct FactorBatch {
     factors: Vec<usize>,
     total: usize,
     device: Device,
     /// `[2F]`: the request of each end-frame row (rows `2j`, `2j + 1` belong to factor `j`).
     pub(crate) request_of_row: Tensor,
-    /// `[2F]`: the row each end-frame row is compared with, in `cat([end frames [2F], starts [R],
-    /// goals [R]])`: `B_{i-1} x_{i-1}` (or the start) for `A_i x_i`, `A_{i+1} x_{i+1}` (or the
-    /// goal) for `B_i x_i`.
+    /// `[2F]`: the row each end-frame row is compared with, in `cat([end frames [2F], anchors
+    /// [2R]])` (the anchors: request by request, its start then its goal): `B_{i-1} x_{i-1}` (or
+    /// the start) for `A_i x_i`, `A_{i+1} x_{i+1}` (or the goal) for `B_i x_i`.
     pub(crate) neighbour_row: Tensor,
     /// `[2F, 1]` float32: how often each row's mismatch appears in `L_sync^2`, 1 for the anchor
     /// rows (`A_1 x_1 - s`, `B_n x_n - g`) and 2 for the inner rows (once from each side).
@@ -43,14 +34,13 @@ impl FactorBatch {
             "every request has a factor"
         );
         let total: usize = factors.iter().sum();
-        let requests = factors.len();
         let (mut request_of_row, mut neighbour_row) =
             (Vec::with_capacity(2 * total), Vec::with_capacity(2 * total));
         let mut sync_row_weight = Vec::with_capacity(2 * total);
         let mut offset = 0;
         for (r, &n) in factors.iter().enumerate() {
             for j in offset..offset + n {
-                let (start, goal) = (2 * total + r, 2 * total + requests + r);
+                let (start, goal) = (2 * total + 2 * r, 2 * total + 2 * r + 1);
                 request_of_row.extend([r as i64, r as i64]);
                 // A_j x_j meets the last frame of factor j - 1, B_j x_j the first of j + 1.
                 neighbour_row.push(if j == offset { start } else { 2 * j - 1 } as i64);
@@ -96,15 +86,12 @@ impl FactorBatch {
         })
     }
 
-    /// `[2F]` float32 weights `f(request, k, end)` of the end-frame rows, `k` the 0-based factor
-    /// index within its request.
-    pub fn end_row_weights(&self, f: impl Fn(usize, usize, End) -> f64) -> Tensor {
-        let mut w = Vec::with_capacity(2 * self.total);
-        for (r, &n) in self.factors.iter().enumerate() {
-            for k in 0..n {
-                w.extend([f(r, k, End::First) as f32, f(r, k, End::Last) as f32]);
-            }
-        }
+    /// Per-request values broadcast over each request's end-frame rows: `[2F]` float32.
+    pub fn per_row(&self, per_request: &[f64]) -> Tensor {
+        assert_eq!(per_request.len(), self.requests());
+        let w: Vec<f32> = (self.factors.iter().zip(per_request))
+            .flat_map(|(&n, &v)| std::iter::repeat_n(v as f32, 2 * n))
+            .collect();
         Tensor::from_slice(&w).to_device(self.device)
     }
 
@@ -141,14 +128,12 @@ impl FactorBatch {
         )
     }
 
-    /// Each request's L2 norm over all of its factors of a `[F, ...]` tensor, on the host: the
-    /// per-factor sums of squares (float32, on the device) added in factor order in float64.
-    pub fn request_norms(&self, x: &Tensor) -> Result<Vec<f64>> {
-        let squares = Vec::<f32>::try_from(per_factor_sums(&x.square()))?;
-        Ok(self
-            .ranges()
-            .map(|range| squares[range].iter().map(|&v| v as f64).sum::<f64>().sqrt())
-            .collect())
+    /// Per-request sums of per-factor values `[F]` (on the host, float64, in factor order).
+    pub fn request_sums(&self, per_factor: &[f32]) -> Vec<f64> {
+        assert_eq!(per_factor.len(), self.total);
+        self.ranges()
+            .map(|range| per_factor[range].iter().map(|&v| v as f64).sum())
+            .collect()
     }
 
     /// Request `r`'s factors of a `[F, ...]` tensor (a view).
@@ -178,21 +163,20 @@ mod tests {
             Vec::<i64>::try_from(&b.request_of_row).unwrap(),
             vec![0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2]
         );
-        // Rows 12.. are the starts (12, 13, 14), then the goals (15, 16, 17).
+        // Rows 12.. are the anchors: start 0, goal 0, start 1, goal 1, start 2, goal 2.
         assert_eq!(
             Vec::<i64>::try_from(&b.neighbour_row).unwrap(),
-            vec![12, 15, 13, 4, 3, 6, 5, 16, 14, 10, 9, 17]
+            vec![12, 13, 14, 4, 3, 6, 5, 15, 16, 10, 9, 17]
         );
-        let w = b.end_row_weights(|r, k, end| {
-            (10 * r + k) as f64 + (end == End::Last) as u8 as f64 * 0.5
-        });
+        let w = b.per_row(&[1.0, 2.0, 3.0]);
         assert_eq!(
             Vec::<f32>::try_from(&w).unwrap(),
-            vec![0.0, 0.5, 10.0, 10.5, 11.0, 11.5, 12.0, 12.5, 20.0, 20.5, 21.0, 21.5]
+            vec![1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0, 3.0]
         );
+        let rows = Tensor::arange(12, (Kind::Float, Device::Cpu));
         assert_eq!(
-            Vec::<f32>::try_from(b.sum_rows_per_request(&w)).unwrap(),
-            vec![0.5, 67.5, 83.0]
+            Vec::<f32>::try_from(b.sum_rows_per_request(&rows)).unwrap(),
+            vec![1.0, 27.0, 38.0]
         );
         let x = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([6, 1]);
         assert_eq!(
@@ -200,8 +184,8 @@ mod tests {
             vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
         );
         assert_eq!(
-            b.request_norms(&x).unwrap(),
-            vec![0.0, 14f64.sqrt(), 41f64.sqrt()]
+            b.request_sums(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]),
+            vec![0.0, 6.0, 9.0]
         );
         assert_eq!(
             Vec::<f32>::try_from(b.sync_row_weight.flatten(0, -1)).unwrap(),

@@ -3,11 +3,11 @@
 //! Factor tensors are `[n, T, C, h, w]` (or `[F, T, C, h, w]` for a batch of requests, see
 //! `FactorBatch`); `first_frame` / `last_frame` are the selectors `A_i` / `B_i` applied to every
 //! factor at once (`[n, C, h, w]`); `end_frames` stacks both as rows `[2F, D]`, `D = C*h*w`.
-//! Starts and goals travel as `anchors` `[2R, D]`: every request's start, then every goal.
+//! Starts and goals travel as `anchors` `[2R, D]`: request by request, its start then its goal.
 
 use tch::Tensor;
 
-use crate::batch::{End, FactorBatch};
+use crate::batch::FactorBatch;
 use crate::error::Result;
 
 /// `A_i x_i` for every factor.
@@ -62,33 +62,41 @@ pub fn sync_loss(batch: &FactorBatch, residuals: &Tensor) -> (Tensor, Tensor) {
     (loss, grad)
 }
 
+/// The weights of one request's `2n` end-frame rows in `L_async` (Eq. 12), in row order: 1 for the
+/// anchors (`A_1 x_1`, `B_n x_n`), `gamma^i` for the forward message over 1-based boundary `i` into
+/// factor `i + 1` (its `A` row), `gamma^{n-i}` for the backward message over boundary `i` into
+/// factor `i` (its `B` row); computed in float64 and rounded to float32.
+pub fn async_weights(factors: usize, gamma: f64) -> Vec<f32> {
+    let n = factors;
+    (0..n)
+        .flat_map(|k| {
+            let into_first = if k == 0 { 1.0 } else { gamma.powf(k as f64) };
+            let into_last = if k == n - 1 {
+                1.0
+            } else {
+                gamma.powf((n - k - 1) as f64)
+            };
+            [into_first as f32, into_last as f32]
+        })
+        .collect()
+}
+
 /// `L_async` (Eq. 12) per request `[R]`, and the gradient of their sum w.r.t. `ends` `[2F, D]`:
 /// anchors `||A_1 x_1 - s||`, `||B_n x_n - g||`, forward messages `gamma^i ||sg(B_i x̂_i) - A_{i+1}
 /// x_{i+1}||` and backward messages `gamma^{n-i} ||B_i x_i - sg(A_{i+1} x̂_{i+1})||`:
 /// `chain_residuals` of `ends` against the end frames of `targets` `[F, T, C, h, w]` (the online
-/// model's estimates, never differentiated), row `p` weighted `w_p`; row `p`'s gradient is `w_p
-/// Y_p / ||Y_p||`. `gamma` is each request's discount.
+/// model's estimates, never differentiated), row `p` weighted `w_p` (`weights` `[2F]`, each
+/// request's `async_weights`); row `p`'s gradient is `w_p Y_p / ||Y_p||`.
 pub fn async_loss(
     batch: &FactorBatch,
     ends: &Tensor,
     targets: &Tensor,
     anchors: &Tensor,
-    gammas: &[f64],
+    weights: &Tensor,
 ) -> (Tensor, Tensor) {
     let residuals = chain_residuals(batch, ends, &end_frames(&targets.detach()), anchors);
-    let weights = batch.end_row_weights(|r, k, end| {
-        let n = batch.factors()[r];
-        match end {
-            End::First if k == 0 => 1.0,
-            // The message over 1-based boundary i = k into factor k + 1.
-            End::First => gammas[r].powf(k as f64),
-            End::Last if k == n - 1 => 1.0,
-            // The message over boundary i = k + 1 back into factor k + 1.
-            End::Last => gammas[r].powf((n - k - 1) as f64),
-        }
-    });
     let norms = residuals.norm_scalaropt_dim(2.0, [1i64], false);
-    let loss = batch.sum_rows_per_request(&(&norms * &weights));
+    let loss = batch.sum_rows_per_request(&(&norms * weights));
     // A row with no mismatch has a zero gradient (0 / 1e-30), not 0 / 0.
     let grad = &residuals * (weights / norms.clamp_min(1e-30)).unsqueeze(1);
     (loss, grad)
@@ -109,10 +117,14 @@ pub fn scatter_end_frames(ends_grad: &Tensor, like: &Tensor) -> Tensor {
 
 /// Diffusion Sphere Guidance step (Eq. 13) per request: `d* = -r grad/||grad||`, `d_sample =
 /// sigma eps`, `d_m = d_sample + g_r (d* - d_sample)`, `x_{t-1} = mu + r d_m/||d_m||`,
-/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors). The norms and
-/// the per-request scalars are computed on the host (`FactorBatch::request_norms`), the tensors
-/// combined as `d_m = (1 - g_r) sigma eps + (-g_r r / ||grad||) grad` and `mu + (r / ||d_m||) d_m`.
-/// A request with `sigma = 0` (its last step) has `r = 0` and gets `mu`.
+/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors).
+///
+/// With `c = (1 - g_r) sigma` and `k = -g_r r / ||grad||`, `d_m = c eps + k grad`, so `||d_m||^2 =
+/// c^2 <eps, eps> + 2 c k <eps, grad> + k^2 <grad, grad>` and `x_{t-1} = mu + (r c / ||d_m||) eps +
+/// (r k / ||d_m||) grad`: the three inner products are summed per factor on the device and per
+/// request on the host (float64, factor order, `FactorBatch::request_sums`), the scalars computed
+/// in float64 and applied as float32 columns. A request with `sigma = 0` (its last step) has
+/// `r = 0` and gets `mu`.
 pub fn dsg_step(
     batch: &FactorBatch,
     mu: &Tensor,
@@ -122,27 +134,28 @@ pub fn dsg_step(
     guidance_weights: &[f64],
 ) -> Result<Tensor> {
     let per_factor_numel: i64 = mu.size()[1..].iter().product();
-    let radii: Vec<f64> = (batch.factors().iter().zip(sigmas))
-        .map(|(&n, &sigma)| ((n as i64 * per_factor_numel) as f64).sqrt() * sigma)
-        .collect();
-    let grad_norms = batch.request_norms(grad)?;
-    let mix: Vec<[f64; 2]> = (0..batch.requests())
+    let products = Tensor::stack(&[eps * eps, eps * grad, grad * grad], 0).flatten(2, -1);
+    let f = batch.total_factors();
+    let products = Vec::<f32>::try_from(
+        products
+            .sum_dim_intlist(2, false, products.kind())
+            .flatten(0, -1),
+    )?;
+    let [eps_eps, eps_grad, grad_grad] =
+        [0, 1, 2].map(|i| batch.request_sums(&products[i * f..(i + 1) * f]));
+    let columns: Vec<[f64; 2]> = (0..batch.requests())
         .map(|r| {
             let (sigma, g_r) = (sigmas[r], guidance_weights[r]);
-            [
-                (1.0 - g_r) * sigma,
-                -g_r * radii[r] / grad_norms[r].max(1e-12),
-            ]
+            let radius = ((batch.factors()[r] as i64 * per_factor_numel) as f64).sqrt() * sigma;
+            let c = (1.0 - g_r) * sigma;
+            let k = -g_r * radius / grad_grad[r].sqrt().max(1e-12);
+            let d_m_squared = c * c * eps_eps[r] + 2.0 * c * k * eps_grad[r] + k * k * grad_grad[r];
+            let scale = radius / d_m_squared.max(0.0).sqrt().max(1e-12);
+            [scale * c, scale * k]
         })
         .collect();
-    let [sample_weight, gradient_weight] = batch.per_factor_columns(&mix);
-    let d_m = (eps * sample_weight).addcmul(grad, &gradient_weight);
-    let d_m_norms = batch.request_norms(&d_m)?;
-    let scale: Vec<[f64; 1]> = (0..batch.requests())
-        .map(|r| [radii[r] / d_m_norms[r].max(1e-12)])
-        .collect();
-    let [scale] = batch.per_factor_columns(&scale);
-    Ok(mu.addcmul(&d_m, &scale))
+    let [eps_weight, grad_weight] = batch.per_factor_columns(&columns);
+    Ok(mu.addcmul(eps, &eps_weight).addcmul(grad, &grad_weight))
 }
 
 /// Factors `[n, T, ...]` -> merged plan `[n(T-1)+1, ...]`, each boundary frame the mean of its
@@ -242,9 +255,17 @@ mod tests {
         (big, eta)
     }
 
-    /// `anchors` `[2R, D]` of starts and goals `[R, C, h, w]`.
+    /// `anchors` `[2R, D]` of starts and goals `[R, C, h, w]` (start, goal, request by request).
     fn anchors(s: &Tensor, g: &Tensor) -> Tensor {
-        Tensor::cat(&[s.flatten(1, -1), g.flatten(1, -1)], 0)
+        Tensor::stack(&[s, g], 1).flatten(0, 1).flatten(1, -1)
+    }
+
+    /// `[2F]` async weights of a batch.
+    fn weights(b: &FactorBatch, gammas: &[f64]) -> Tensor {
+        let w: Vec<f32> = (b.factors().iter().zip(gammas))
+            .flat_map(|(&n, &gamma)| async_weights(n, gamma))
+            .collect();
+        Tensor::from_slice(&w)
     }
 
     /// `L_sync` of factors `x` (the residuals against themselves).
@@ -261,7 +282,14 @@ mod tests {
         g: &Tensor,
         gammas: &[f64],
     ) -> Tensor {
-        async_loss(b, &end_frames(x), target, &anchors(s, g), gammas).0
+        async_loss(
+            b,
+            &end_frames(x),
+            target,
+            &anchors(s, g),
+            &weights(b, gammas),
+        )
+        .0
     }
 
     /// A batch of requests with `factors[r]` factors each: `x` `[F,T,C,h,w]`, starts, goals.
@@ -371,7 +399,7 @@ mod tests {
         assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
         assert_eq!(max_abs(&grad), 0.0);
         let target = Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu));
-        let (loss, grad) = async_loss(&b, &ends, &target, &zero, &[0.6]);
+        let (loss, grad) = async_loss(&b, &ends, &target, &zero, &weights(&b, &[0.6]));
         assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
         assert_eq!(max_abs(&grad), 0.0);
     }
@@ -391,7 +419,7 @@ mod tests {
         };
         let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &a));
         assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
-        let (loss, grad) = async_loss(&b, &ends, &target, &a, &gammas);
+        let (loss, grad) = async_loss(&b, &ends, &target, &a, &weights(&b, &gammas));
         assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
         // Back to the factors: only the first and last frames carry gradient.
         let ends_grad = Tensor::randn(ends.size(), OPTS);

@@ -15,8 +15,8 @@ use crate::batch::{per_factor_sums, FactorBatch};
 use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
-    anchor_residuals, async_loss, boundary_residual, chain_residuals, dsg_step, end_frames,
-    merge_factors, scatter_end_frames, split_factors, sync_loss,
+    anchor_residuals, async_loss, async_weights, boundary_residual, chain_residuals, dsg_step,
+    end_frames, merge_factors, scatter_end_frames, split_factors, sync_loss,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -75,6 +75,10 @@ pub struct PlanState {
     pub spec: PlanSpec,
     start: Tensor,
     goal: Tensor,
+    /// `[2, D]`: the start and goal rows the chain residuals are anchored to.
+    anchors: Tensor,
+    /// `[2n]`: the rows' weights in `L_async` (`guidance::async_weights`).
+    async_weights: Tensor,
     /// Factors `[n,T,C,h,w]`, or the merged chain `[L,C,h,w]` for DiffCollage.
     x: Tensor,
     timesteps: Vec<i64>,
@@ -247,10 +251,15 @@ impl Sampler {
             split_factors(&z, n, t)
         };
         let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
+        let anchors = Tensor::stack(&[&start, &goal], 0).flatten(1, -1);
+        let async_weights = Tensor::from_slice(&async_weights(spec.factors, spec.discount))
+            .to_device(self.device());
         PlanState {
             spec,
             start,
             goal,
+            anchors,
+            async_weights,
             x,
             timesteps,
             step: 0,
@@ -405,13 +414,7 @@ impl Sampler {
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let batch = self.layout(states);
-        let anchors = Tensor::stack(
-            &(states.iter().map(|s| &s.start))
-                .chain(states.iter().map(|s| &s.goal))
-                .collect::<Vec<_>>(),
-            0,
-        )
-        .flatten(1, -1);
+        let anchors = cat_factors(states.iter().map(|s| s.anchors.shallow_clone()).collect());
         let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
         let x_in = x_t.detach().set_requires_grad(true);
         let t_in = self.timestep_rows(states);
@@ -439,8 +442,13 @@ impl Sampler {
         let x0_value = x0.detach();
         let ends = end_frames(&x0_value);
         let residuals = chain_residuals(&batch, &ends, &ends, &anchors);
-        let gammas: Vec<f64> = states.iter().map(|s| s.spec.discount).collect();
-        let async_term = || async_loss(&batch, &ends, &x0_target, &anchors, &gammas);
+        let row_weights = cat_factors(
+            states
+                .iter()
+                .map(|s| s.async_weights.shallow_clone())
+                .collect(),
+        );
+        let async_term = || async_loss(&batch, &ends, &x0_target, &anchors, &row_weights);
         let uniform = passing
             .iter()
             .all(|&mp| mp == passing[0])
@@ -463,7 +471,7 @@ impl Sampler {
                         passing.iter().map(|&mp| f(mp) as u8 as f64).collect();
                     (
                         batch.per_request(&per_request),
-                        batch.end_row_weights(|r, _, _| per_request[r]).unsqueeze(1),
+                        batch.per_row(&per_request).unsqueeze(1),
                     )
                 };
                 let (sync_mask, sync_rows) = masks(|mp| mp != MessagePassing::Async);
@@ -492,8 +500,8 @@ impl Sampler {
                 .collect(),
         );
         let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
-        let weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
-        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &weights)?;
+        let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
+        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &guidance_weights)?;
         let checks = Self::step_checks(
             &batch,
             &losses,

@@ -265,8 +265,8 @@ def boundary_rms(x: torch.Tensor) -> float:
 # a fixed set of tensor ops (planner/src/batch.rs, guidance.rs). The sampler is sensitive to
 # rounding over hundreds of steps, so the reference performs the same ops in the same order for
 # its one request: end frames as rows [2n, D], neighbours picked with index_select, per-request
-# row sums with index_add in row order, the losses' gradients in closed form, per-factor sums of
-# squares added on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1].
+# row sums with index_add in row order, the losses' gradients in closed form, per-factor inner
+# products added on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1].
 # docs/sampler.md states the contract.
 
 
@@ -280,13 +280,13 @@ def _column(value: float, n: int) -> torch.Tensor:
     return torch.tensor([value] * n, dtype=torch.float32).reshape(n, 1, 1, 1, 1)
 
 
-def _host_norm(x: torch.Tensor) -> float:
-    """The server's request norm: per-factor float32 sums of squares, added in order in float64
-    (a plain loop: Python's sum() compensates, the server does not)."""
+def _host_sum(values) -> float:
+    """The server's per-request host sum: float64, in factor order (a plain loop: Python's sum()
+    compensates, the server does not)."""
     acc = 0.0
-    for v in x.square().flatten(1).sum(1).tolist():
+    for v in values:
         acc += v
-    return math.sqrt(acc)
+    return acc
 
 
 def end_frames(x: torch.Tensor) -> torch.Tensor:
@@ -373,12 +373,18 @@ def guided_mean(x_t: torch.Tensor, x0: torch.Tensor, c: StepCoefs) -> torch.Tens
 
 def dsg_step(mu: torch.Tensor, grad: torch.Tensor, eps: torch.Tensor, sigma: float, g_r: float) -> torch.Tensor:
     """Diffusion Sphere Guidance: d* = -r grad/||grad||, d_m = d_s + g_r (d* - d_s), x = mu + r
-    d_m/||d_m||, as d_m = (1 - g_r) sigma eps + (-g_r r/||grad||) grad and mu + (r/||d_m||) d_m."""
+    d_m/||d_m||, as the server computes it: with c = (1 - g_r) sigma and k = -g_r r / ||grad||,
+    ||d_m||^2 from the inner products <eps, eps>, <eps, grad>, <grad, grad> and x = mu + (r c /
+    ||d_m||) eps + (r k / ||d_m||) grad."""
     n = mu.shape[0]
     radius = math.sqrt(mu.numel()) * sigma
-    grad_norm = _host_norm(grad)
-    d_m = (eps * _column((1.0 - g_r) * sigma, n)).addcmul(grad, _column(-g_r * radius / max(grad_norm, 1e-12), n))
-    return mu.addcmul(d_m, _column(radius / max(_host_norm(d_m), 1e-12), n))
+    products = torch.stack([eps * eps, eps * grad, grad * grad]).flatten(2).sum(2).tolist()
+    eps_eps, eps_grad, grad_grad = (_host_sum(row) for row in products)
+    c = (1.0 - g_r) * sigma
+    k = -g_r * radius / max(math.sqrt(grad_grad), 1e-12)
+    d_m_squared = c * c * eps_eps + 2.0 * c * k * eps_grad + k * k * grad_grad
+    scale = radius / max(math.sqrt(max(d_m_squared, 0.0)), 1e-12)
+    return mu.addcmul(eps, _column(scale * c, n)).addcmul(grad, _column(scale * k, n))
 
 
 def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progress_cb=None) -> PlanOut:

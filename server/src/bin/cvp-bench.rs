@@ -2,7 +2,8 @@
 //! - the sampler's time for one request vs the "model floor": the same batched EMA forward
 //!   (with autograd), online forward and backward calls, timed alone, each sampler run followed
 //!   by a floor run (the reported ratio is the median of the pairs' ratios);
-//! - the in-process plan time of a request, the reference point for gRPC overhead.
+//! - the in-process plan time of a request, the reference point for gRPC overhead (alone with
+//!   `--plans-only`, for rounds interleaved with gRPC and Python runs).
 //! Prints one JSON object.
 
 use std::time::Instant;
@@ -35,6 +36,9 @@ struct Args {
     start: Option<std::path::PathBuf>,
     #[arg(long, requires = "start")]
     goal: Option<std::path::PathBuf>,
+    /// Only time `repeats` in-process plans (no floor, batch or invariance runs).
+    #[arg(long)]
+    plans_only: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -89,6 +93,23 @@ fn main() -> anyhow::Result<()> {
         seed: 1,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+    if a.plans_only {
+        // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
+        let timed_plan = || -> anyhow::Result<f64> {
+            let t0 = Instant::now();
+            let (start, goal) = observe()?;
+            sampler.plan(spec.clone(), &start, &goal, false)?;
+            Ok(t0.elapsed().as_secs_f64())
+        };
+        let times = (0..a.repeats)
+            .map(|_| timed_plan())
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        println!(
+            "{}",
+            serde_json::json!({"repeats": a.repeats, "in_process_plan_seconds": median(times)})
+        );
+        return Ok(());
+    }
 
     // Model floor: the same batched calls with nothing around them.
     let t = sampler.bundle.clip_frames() as i64;

@@ -134,15 +134,15 @@ pub fn dsg_step(
     guidance_weights: &[f64],
 ) -> Result<Tensor> {
     let per_factor_numel: i64 = mu.size()[1..].iter().product();
-    let products = Tensor::stack(&[eps * eps, eps * grad, grad * grad], 0).flatten(2, -1);
     let f = batch.total_factors();
-    let products = Vec::<f32>::try_from(
-        products
-            .sum_dim_intlist(2, false, products.kind())
+    let elementwise = Tensor::stack(&[eps * eps, eps * grad, grad * grad], 0).flatten(2, -1);
+    let per_factor = Vec::<f32>::try_from(
+        elementwise
+            .sum_dim_intlist(2, false, elementwise.kind())
             .flatten(0, -1),
     )?;
     let [eps_eps, eps_grad, grad_grad] =
-        [0, 1, 2].map(|i| batch.request_sums(&products[i * f..(i + 1) * f]));
+        [0, 1, 2].map(|i| batch.request_sums(&per_factor[i * f..(i + 1) * f]));
     let columns: Vec<[f64; 2]> = (0..batch.requests())
         .map(|r| {
             let (sigma, g_r) = (sigmas[r], guidance_weights[r]);

@@ -310,6 +310,17 @@ mod tests {
         )
     }
 
+    /// Three requests of 3, 1 and 2 factors (`T = 4`) with online-model targets, and their
+    /// discounts.
+    const MIXED: [usize; 3] = [3, 1, 2];
+    const MIXED_GAMMAS: [f64; 3] = [0.6, 0.9, 0.3];
+
+    fn mixed_batch() -> (FactorBatch, Tensor, Tensor, Tensor, Tensor) {
+        let (b, x, s, g) = batch_of(&MIXED, 4, [2, 2, 1]);
+        let target = Tensor::randn(x.size(), OPTS);
+        (b, x, s, g, target)
+    }
+
     #[test]
     fn sync_loss_equals_dense_residual_norm_per_request() {
         let (t, c, h, w) = (4usize, 2i64, 1i64, 3i64);
@@ -329,10 +340,8 @@ mod tests {
 
     #[test]
     fn async_loss_matches_the_formula_per_request() {
-        let factors = [3usize, 1, 2];
-        let gammas = [0.6, 0.9, 0.3];
-        let (b, x, s, g) = batch_of(&factors, 4, [2, 2, 1]);
-        let target = Tensor::randn(x.size(), OPTS);
+        let (factors, gammas) = (MIXED, MIXED_GAMMAS);
+        let (b, x, s, g, target) = mixed_batch();
         let ours = async_of(&b, &x, &target, &s, &g, &gammas);
         let norm = |t: Tensor| f64::try_from(t.norm()).unwrap();
         for (r, &n) in factors.iter().enumerate() {
@@ -406,10 +415,8 @@ mod tests {
 
     #[test]
     fn closed_form_gradients_equal_autograd() {
-        let factors = [3usize, 1, 2];
-        let gammas = [0.6, 0.9, 0.3];
-        let (b, x, s, g) = batch_of(&factors, 4, [2, 2, 1]);
-        let target = Tensor::randn(x.size(), OPTS);
+        let gammas = MIXED_GAMMAS;
+        let (b, x, s, g, target) = mixed_batch();
         let a = anchors(&s, &g);
         let ends = end_frames(&x).set_requires_grad(true);
         let autograd = |loss: &Tensor| {

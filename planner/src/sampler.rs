@@ -1,8 +1,10 @@
 //! Algorithm 1 (compositional generation) and its baselines, batched across requests: every
 //! step runs the factors of all active requests through the EMA model (with autograd) and the
-//! online model in one call each, one backward for the summed per-request losses, then the DSG
-//! updates of all requests as batched tensor ops whose per-request results do not depend on the
-//! rest of the batch (`FactorBatch`). See docs/sampler.md for the exact computation.
+//! online model in one call each, the per-request losses and their gradient w.r.t. the Tweedie
+//! estimates in closed form, one backward (a vector-Jacobian product through the EMA model) for
+//! their sum, then the DSG updates of all requests, as batched tensor ops whose per-request
+//! results do not depend on the rest of the batch (`FactorBatch`). See docs/sampler.md for the
+//! exact computation.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -405,8 +407,9 @@ impl Sampler {
         self.bundle.schedule.ddim(t, t_prev)
     }
 
-    /// Compositional requests: EMA forward with autograd, online forward without, one backward,
-    /// then the losses, DSG and checks of all requests as batched tensor ops (`FactorBatch`).
+    /// Compositional requests: EMA forward with autograd, online forward without, the losses and
+    /// their closed-form gradient, one backward through the EMA model, then DSG and the checks of
+    /// all requests as batched tensor ops (`FactorBatch`).
     fn guided_step(
         &self,
         states: &mut [&mut PlanState],

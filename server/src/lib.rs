@@ -182,7 +182,9 @@ pub async fn serve(
         builder = builder.tls_config(tls_config(files)?)?;
     }
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    // TCP_NODELAY as tonic's own `serve` sets it: small HTTP/2 frames (progress events, the
+    // result, stream resets) must not wait for the peer's delayed ACK (Nagle, up to 40 ms).
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let server = builder
         .add_service(health_service)
         .add_service(reflection)

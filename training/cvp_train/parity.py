@@ -77,8 +77,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--send-images", action="store_true", help="send PNG bytes (start/goal must be images)")
     ap.add_argument("--tol", type=float, default=1e-4)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads for the reference; use the server's --threads (default: torch's "
+                         "default, as cvp-server without --threads). The tokenizer encoder's convolutions "
+                         "round differently with the thread count, so with --send-images the two must match.")
     a = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    if a.threads:
+        torch.set_num_threads(a.threads)
     b = ref.Bundle(a.bundle)
     be = GrpcBackend(a.server)
     images = None

@@ -1,7 +1,7 @@
 //! Requests stacked along the factor axis of one `[F, T, C, h, w]` batch (`F = sum n_r`): request
 //! `r` owns factors `offset_r .. offset_r + n_r`. The losses of every request in a step run as a
 //! fixed number of tensor ops on the end-frame rows (`guidance::end_frames`, two rows per factor),
-//! however many requests share the batch; per-request scalars (norms, coefficients) are computed
+//! however many requests share the batch; per-request scalars (DSG inner products) are added
 //! on the host from per-factor sums, in factor order.
 
 use std::ops::Range;

@@ -180,8 +180,9 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     srv.stop().await.unwrap();
 }
 
-/// The probe's merged plan alone, then beside four others of other sizes, methods, guidance
-/// weights and step counts that overlap it in the batch.
+/// The probe's merged plan alone, then beside four others of other sizes, methods (the last
+/// compositional one with async message passing only, so guided requests mix), guidance weights
+/// and step counts that overlap it in the batch.
 async fn alone_and_beside_others(
     srv: &TestServer,
     probe: proto::PlanRequest,
@@ -202,6 +203,9 @@ async fn alone_and_beside_others(
         let mut o = options(1 + i as u32 * 2, 40 + 10 * i as u32, 100 + i as u64);
         o.method = m as i32;
         o.guidance_weight = Some(0.3 + 0.1 * i as f32);
+        if i == 3 {
+            o.message_passing = proto::MessagePassing::Async as i32;
+        }
         others.push(tokio::spawn(
             async move { c.plan_once(image_request(o)).await },
         ));

@@ -92,14 +92,18 @@ impl FactorBatch {
         let w: Vec<f32> = (self.factors.iter().zip(per_request))
             .flat_map(|(&n, &v)| std::iter::repeat_n(v as f32, 2 * n))
             .collect();
-        Tensor::from_slice(&w).to_device(self.device)
+        self.upload(&w)
     }
 
     /// `[R]` per-request float32 values as a tensor.
     pub fn per_request(&self, values: &[f64]) -> Tensor {
         assert_eq!(values.len(), self.requests());
         let v: Vec<f32> = values.iter().map(|&x| x as f32).collect();
-        Tensor::from_slice(&v).to_device(self.device)
+        self.upload(&v)
+    }
+
+    fn upload(&self, values: &[f32]) -> Tensor {
+        Tensor::from_slice(values).to_device(self.device)
     }
 
     /// `K` values per request -> `K` tensors `[F, 1, 1, 1, 1]` holding each factor's request
@@ -113,9 +117,7 @@ impl FactorBatch {
                 table[k * f + range.start..k * f + range.end].fill(v as f32);
             }
         }
-        let table = Tensor::from_slice(&table)
-            .to_device(self.device)
-            .view([K as i64, f as i64, 1, 1, 1, 1]);
+        let table = self.upload(&table).view([K as i64, f as i64, 1, 1, 1, 1]);
         std::array::from_fn(|k| table.get(k as i64))
     }
 

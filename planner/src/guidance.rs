@@ -44,18 +44,19 @@ pub fn chain_residuals(
     ends - Tensor::cat(&[neighbours, anchors], 0).index_select(0, &batch.neighbour_row)
 }
 
+/// `[2F]` squared L2 norm of each row of `[2F, D]` rows.
+pub fn squared_rows(rows: &Tensor) -> Tensor {
+    rows.square().sum_dim_intlist(1, false, rows.kind())
+}
+
 /// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11) per request `[R]`, without building `Sigma^-1`,
 /// and the gradient of their sum w.r.t. the end frames `[2F, D]`, from `residuals =
-/// chain_residuals(ends, ends)`. `A_i^T` and `B_i^T` write distinct frames, so `L_sync^2` is the
-/// sum of the squared residual rows; an inner mismatch appears in two rows with opposite signs, so
-/// row `p`'s gradient is `w_p S_p / L_sync` with `w_p = 2` for inner rows, 1 for the anchor rows.
-pub fn sync_loss(batch: &FactorBatch, residuals: &Tensor) -> (Tensor, Tensor) {
-    let squared = batch.sum_rows_per_request(&residuals.square().sum_dim_intlist(
-        1,
-        false,
-        residuals.kind(),
-    ));
-    let loss = squared.sqrt();
+/// chain_residuals(ends, ends)` and their `squared_rows`. `A_i^T` and `B_i^T` write distinct
+/// frames, so `L_sync^2` is the sum of the squared residual rows; an inner mismatch appears in two
+/// rows with opposite signs, so row `p`'s gradient is `w_p S_p / L_sync` with `w_p = 2` for inner
+/// rows, 1 for the anchor rows.
+pub fn sync_loss(batch: &FactorBatch, residuals: &Tensor, squared: &Tensor) -> (Tensor, Tensor) {
+    let loss = batch.sum_rows_per_request(squared).sqrt();
     // A request with no mismatch at all has a zero gradient (0 / 1e-15), not 0 / 0.
     let per_row = loss.clamp_min(1e-15).index_select(0, &batch.request_of_row);
     let grad = residuals * (&batch.sync_row_weight / per_row.unsqueeze(1));
@@ -268,10 +269,14 @@ mod tests {
         Tensor::from_slice(&w)
     }
 
+    fn sync_of_residuals(b: &FactorBatch, residuals: &Tensor) -> (Tensor, Tensor) {
+        sync_loss(b, residuals, &squared_rows(residuals))
+    }
+
     /// `L_sync` of factors `x` (the residuals against themselves).
     fn sync_of(b: &FactorBatch, x: &Tensor, s: &Tensor, g: &Tensor) -> Tensor {
         let ends = end_frames(x);
-        sync_loss(b, &chain_residuals(b, &ends, &ends, &anchors(s, g))).0
+        sync_of_residuals(b, &chain_residuals(b, &ends, &ends, &anchors(s, g))).0
     }
 
     fn async_of(
@@ -404,7 +409,7 @@ mod tests {
         let b = FactorBatch::new(&[2], Device::Cpu);
         let ends = end_frames(&Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu)));
         let zero = Tensor::zeros([2, 1], (Kind::Float, Device::Cpu));
-        let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &zero));
+        let (loss, grad) = sync_of_residuals(&b, &chain_residuals(&b, &ends, &ends, &zero));
         assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
         assert_eq!(max_abs(&grad), 0.0);
         let target = Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu));
@@ -424,7 +429,7 @@ mod tests {
                 .pop()
                 .unwrap()
         };
-        let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &a));
+        let (loss, grad) = sync_of_residuals(&b, &chain_residuals(&b, &ends, &ends, &a));
         assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
         let (loss, grad) = async_loss(&b, &ends, &target, &a, &weights(&b, &gammas));
         assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);

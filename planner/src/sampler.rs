@@ -18,7 +18,7 @@ use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
     anchor_residuals, async_loss, async_weights, boundary_residual, chain_residuals, dsg_step,
-    end_frames, merge_factors, scatter_end_frames, split_factors, sync_loss,
+    end_frames, merge_factors, scatter_end_frames, split_factors, squared_rows, sync_loss,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -371,20 +371,27 @@ impl Sampler {
         Ok(report)
     }
 
-    /// Per request, from one device -> host copy of `[R]` losses, `[2F]` squared chain residuals of
-    /// the Tweedie estimate and `[F]` sums of `x_new`: (loss, sum of squared inner-boundary
-    /// mismatches, whether `x_new` is finite).
+    /// Per request, from one device -> host copy of the `[R]` losses (0 without), `[2F]` squared
+    /// chain residuals of the Tweedie estimate and `[F]` sums of `x_new`: (loss, sum of squared
+    /// inner-boundary mismatches, whether `x_new` is finite).
     fn step_checks(
         batch: &FactorBatch,
-        losses: &Tensor,
+        losses: Option<&Tensor>,
         squared_residuals: &Tensor,
         x_new: &Tensor,
     ) -> Result<Vec<(f64, f64, bool)>> {
-        let (r, f) = (batch.requests(), batch.total_factors());
-        let host = Vec::<f32>::try_from(Tensor::cat(
-            &[losses, squared_residuals, &per_factor_sums(x_new)],
-            0,
-        ))?;
+        let f = batch.total_factors();
+        let sums = per_factor_sums(x_new);
+        let parts: Vec<&Tensor> = losses
+            .into_iter()
+            .chain([squared_residuals, &sums])
+            .collect();
+        let host = Vec::<f32>::try_from(Tensor::cat(&parts, 0))?;
+        let r = if losses.is_some() {
+            batch.requests()
+        } else {
+            0
+        };
         let (losses, rest) = host.split_at(r);
         let (squares, sums) = rest.split_at(2 * f);
         Ok(batch
@@ -396,7 +403,7 @@ impl Sampler {
                     .map(|j| squares[2 * j + 1] as f64)
                     .sum();
                 let finite = sums[range].iter().all(|v| v.is_finite());
-                (losses[i] as f64, inner, finite)
+                (losses.get(i).map_or(0.0, |&l| l as f64), inner, finite)
             })
             .collect())
     }
@@ -445,6 +452,8 @@ impl Sampler {
         let x0_value = x0.detach();
         let ends = end_frames(&x0_value);
         let residuals = chain_residuals(&batch, &ends, &ends, &anchors);
+        let squared = squared_rows(&residuals); // for L_sync and the boundary residual
+        let sync_term = || sync_loss(&batch, &residuals, &squared);
         let row_weights = cat_factors(
             states
                 .iter()
@@ -458,17 +467,15 @@ impl Sampler {
             .then_some(passing[0]);
         let (losses, ends_grad) = match uniform {
             Some(MessagePassing::SyncAsync) => {
-                let ((sync, sync_grad), (asynchronous, async_grad)) =
-                    (sync_loss(&batch, &residuals), async_term());
+                let ((sync, sync_grad), (asynchronous, async_grad)) = (sync_term(), async_term());
                 (sync + asynchronous, sync_grad + async_grad)
             }
-            Some(MessagePassing::Sync) => sync_loss(&batch, &residuals),
+            Some(MessagePassing::Sync) => sync_term(),
             Some(MessagePassing::Async) => async_term(),
             None => {
                 // Mixed methods: 0/1 masks select each request's terms exactly (x * 1 = x,
                 // y + x * 0 = y), per request for the losses and per row for the gradients.
-                let ((sync, sync_grad), (asynchronous, async_grad)) =
-                    (sync_loss(&batch, &residuals), async_term());
+                let ((sync, sync_grad), (asynchronous, async_grad)) = (sync_term(), async_term());
                 let masks = |f: fn(MessagePassing) -> bool| {
                     let per_request: Vec<f64> =
                         passing.iter().map(|&mp| f(mp) as u8 as f64).collect();
@@ -505,12 +512,7 @@ impl Sampler {
         let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
         let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
         let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &guidance_weights)?;
-        let checks = Self::step_checks(
-            &batch,
-            &losses,
-            &residuals.square().sum_dim_intlist(1, false, Kind::Float),
-            &x_new,
-        )?;
+        let checks = Self::step_checks(&batch, Some(&losses), &squared, &x_new)?;
         let mut out = Vec::with_capacity(states.len());
         for (i, (s, (loss, inner, finite))) in states.iter_mut().zip(checks).enumerate() {
             s.factor_tweedie = Some(batch.slice(&x0, i));
@@ -560,15 +562,13 @@ impl Sampler {
             x_news.push(x_new);
         }
         // Residuals and finiteness as for guided requests (zeros stand in for the anchors, which
-        // do not enter the inner-boundary residual), with a loss of 0.
+        // do not enter the inner-boundary residual); no loss.
         let ends = end_frames(&x0);
         let anchors = Tensor::zeros(
             [2 * states.len() as i64, ends.size()[1]],
             (Kind::Float, device),
         );
-        let squared_residuals = chain_residuals(&batch, &ends, &ends, &anchors)
-            .square()
-            .sum_dim_intlist(1, false, Kind::Float);
+        let squared_residuals = squared_rows(&chain_residuals(&batch, &ends, &ends, &anchors));
         let clip_frames = self.bundle.clip_frames() as i64;
         let x_factors = cat_factors(
             (states.iter().zip(&x_news))
@@ -578,8 +578,7 @@ impl Sampler {
                 })
                 .collect(),
         );
-        let losses = Tensor::zeros([states.len() as i64], (Kind::Float, device));
-        let checks = Self::step_checks(&batch, &losses, &squared_residuals, &x_factors)?;
+        let checks = Self::step_checks(&batch, None, &squared_residuals, &x_factors)?;
         Ok(states
             .iter_mut()
             .zip(x_news)

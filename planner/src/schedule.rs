@@ -65,8 +65,6 @@ impl CosineSchedule {
             (1.0 - a_prev - sigma * sigma).max(0.0).sqrt(),
         );
         DdimCoefficients {
-            sqrt_alpha_bar,
-            sqrt_one_minus_alpha_bar,
             sqrt_alpha_bar_prev,
             direction,
             sigma,
@@ -82,8 +80,6 @@ impl CosineSchedule {
 /// the same expression with its scalars folded in float64.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DdimCoefficients {
-    pub sqrt_alpha_bar: f64,
-    pub sqrt_one_minus_alpha_bar: f64,
     pub sqrt_alpha_bar_prev: f64,
     pub direction: f64,
     pub sigma: f64,

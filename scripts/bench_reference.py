@@ -23,6 +23,8 @@ ap.add_argument("--concurrency", type=int, default=8, help="0: latency only")
 ap.add_argument("--threads", type=int, default=2)
 ap.add_argument("--start", help="start image (PNG/JPEG); with --goal")
 ap.add_argument("--goal", help="goal image")
+ap.add_argument("--serve", action="store_true",
+                help="after warm-up print 'ready', then run one plan per line read, printing its seconds")
 a = ap.parse_args()
 torch.set_num_threads(a.threads)
 b = ref.Bundle(a.bundle)
@@ -42,6 +44,13 @@ def plan():
 
 
 plan()  # warm-up
+if a.serve:
+    print("ready", flush=True)
+    for _ in sys.stdin:
+        t0 = time.perf_counter()
+        plan()
+        print(time.perf_counter() - t0, flush=True)
+    sys.exit(0)
 lat = []
 for _ in range(a.repeats):
     t0 = time.perf_counter()

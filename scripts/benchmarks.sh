@@ -4,11 +4,12 @@
 #  (b) sampler time over the model floor (cvp-bench: the same batched calls timed alone)
 #  (c) end-to-end gRPC plan time over the in-process sampler
 #  (d) Rust server vs the Python reference sampler (latency at c=1, throughput at c=8)
-#  (c) and (d) latency come from 5 rounds of gRPC, in-process and Python plans run back to back
-#  (the median of the rounds' ratios), so that the machine's drift over a run cancels.
+#  (c) and (d) latency come from interleaved rounds (cvp-bench --grpc): one in-process plan, one
+#  gRPC plan with per-step progress, one without, and one Python plan each (the median of the
+#  rounds' ratios), so that the machine's drift over a run cancels.
 #  (e) server RSS growth over a 1,000-request soak
 # Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
-#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc).
+#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (25).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -19,6 +20,7 @@ bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
 soak="${CVP_BENCH_SOAK:-1000}"
+rounds="${CVP_BENCH_ROUNDS:-25}"
 threads="${CVP_BENCH_THREADS:-$(nproc)}"   # libtorch threads, the same for server, cvp-bench and
                                              # Python (default: every core, both libraries' default)
 py="$CVP_VENV/bin/python"
@@ -46,14 +48,11 @@ echo "(b, c) in-process sampler and model floor" >&2
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/python.json"
-echo "(c, d) latency at concurrency 1: 5 interleaved rounds" >&2
-for r in 1 2 3 4 5; do
-  bench --concurrency 1 --requests 8 --json "$work/round_grpc_$r.json" >/dev/null
-  ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --threads "$threads" \
-    --start "$start_png" --goal "$goal_png" --plans-only > "$work/round_inproc_$r.json"
-  "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 0 \
-    --threads "$threads" --start "$start_png" --goal "$goal_png" > "$work/round_python_$r.json"
-done
+echo "(c, d) latency at concurrency 1: $rounds interleaved rounds" >&2
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats "$rounds" --threads "$threads" \
+  --start "$start_png" --goal "$goal_png" --grpc "http://127.0.0.1:$grpc" \
+  --reference "$py scripts/bench_reference.py --bundle $bundle --factors $factors --steps $steps --threads $threads --start $start_png --goal $goal_png" \
+  > "$work/rounds.json"
 echo "(e) soak: $soak requests" >&2
 rss() { awk '/VmRSS/ {print $2 * 1024}' "/proc/$server/status"; }
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests 100 >/dev/null

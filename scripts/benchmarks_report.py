@@ -55,35 +55,34 @@ p("\nFloor: the same batched EMA forward with autograd, online forward and backw
   f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
   "noise between the two numbers.\n")
-rounds = [
-    (load(f"round_grpc_{r}.json")["latency_seconds"]["p50"], load(f"round_inproc_{r}.json")["in_process_plan_seconds"],
-     load(f"round_python_{r}.json")["latency_p50_seconds"])
-    for r in (1, 2, 3, 4, 5)
-]
+rounds = load("rounds.json")
 median = lambda v: sorted(v)[len(v) // 2]
-ratio_c = median([g / i for g, i, _ in rounds])
-lat_ratio = median([g / py for g, _, py in rounds])
-grpc1, inproc1, python1 = (median([r[k] for r in rounds]) for k in range(3))
+quartiles = lambda v: sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4]
+ratios = lambda a, b: [r[a] / r[b] for r in rounds["rounds"]]
+ratio_c, ratio_c_quiet = rounds["grpc_over_in_process"], rounds["grpc_no_progress_over_in_process"]
+lat_ratio, lat_ratio_quiet = rounds["grpc_over_python"], rounds["grpc_no_progress_over_python"]
+grpc1, quiet1 = rounds["grpc_plan_seconds"], rounds["grpc_no_progress_plan_seconds"]
+inproc1, python1 = rounds["in_process_plan_seconds"], rounds["python_plan_seconds"]
+n_rounds = len(rounds["rounds"])
+spread = lambda a, b: "%.3f-%.3f" % quartiles(ratios(a, b))
 p("## (c) End-to-end gRPC over the in-process sampler\n")
-p("| gRPC plan p50, c=1 (s) | in-process plan (s) | ratio | target | |")
-p("| --- | --- | --- | --- | --- |")
-p(f"| {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
+p("| request | gRPC plan, c=1 (s) | in-process plan (s) | ratio | middle half of the rounds | target | |")
+p("| --- | --- | --- | --- | --- | --- | --- |")
+p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | {spread('grpc', 'in_process')} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
+p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ratio_c_quiet:.3f} | {spread('grpc_no_progress', 'in_process')} | <= 1.02 | {verdict(ratio_c_quiet <= 1.02)} |")
 p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
-  "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, streaming of every "
-  "progress event and the result, and the client (on the same cores). Five rounds, each of 8 gRPC "
-  "plans, 5 in-process plans (`cvp-bench --plans-only`) and 5 Python plans, back to back; the ratios "
-  "here and in (d) are the medians of the rounds' ratios, the seconds the medians of the rounds' "
-  "medians:\n")
-p("| round | gRPC p50 (s) | in-process (s) | Python (s) | (c) gRPC / in-process | (d) gRPC / Python |")
-p("| --- | --- | --- | --- | --- | --- |")
-for k, (g, i, py) in enumerate(rounds, 1):
-    p(f"| {k} | {g:.4f} | {i:.4f} | {py:.4f} | {g / i:.3f} | {g / py:.3f} |")
-p("")
+  "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, the stream of "
+  "events and the result, and the client (a tonic client in `cvp-bench`, on the same cores, reading "
+  f"every event). {n_rounds} interleaved rounds (`cvp-bench --grpc`), each one in-process plan, one "
+  "gRPC plan of each request and one Python plan, in an order rotated by round; each ratio is the "
+  "median of the rounds' ratios, each time the median of its side, and the quartiles of the "
+  "rounds' ratios show the spread.\n")
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
 p("| metric | Rust server | Python reference | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
-p(f"| latency at concurrency 1 (s), rounds as in (c) | {grpc1:.4f} | {python1:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
+p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step | {grpc1:.4f} | {python1:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
+p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {lat_ratio_quiet:.3f} | <= 0.8 | {verdict(lat_ratio_quiet <= 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
 p(f"| bound: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")

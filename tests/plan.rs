@@ -103,6 +103,43 @@ async fn stream_is_accepted_then_progress_then_exactly_one_result() {
 }
 
 #[tokio::test]
+async fn progress_every_thins_the_progress_events_and_zero_turns_them_off() {
+    let srv = server().await;
+    let mut client = srv.client().await;
+    for (every, want) in [
+        (Some(4), vec![4u32, 8, 10]),
+        (Some(0), vec![]),
+        (None, (1..=10).collect()),
+    ] {
+        let mut opts = options(2, 10, 3);
+        opts.progress_every = every;
+        let (events, err) = collect_plan(&mut client, image_request(opts))
+            .await
+            .unwrap();
+        assert!(err.is_none(), "{err:?}");
+        let Event::Accepted(acc) = &events[0] else {
+            panic!("{:?}", events[0])
+        };
+        assert_eq!(
+            acc.options.as_ref().unwrap().progress_every,
+            every.unwrap_or(1)
+        );
+        let steps: Vec<u32> = events
+            .iter()
+            .filter_map(|e| match e {
+                Event::Progress(p) => Some(p.step),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(steps, want, "progress_every {every:?}");
+        assert!(
+            matches!(events.last(), Some(Event::Result(_))),
+            "a result, progress or not"
+        );
+    }
+}
+
+#[tokio::test]
 async fn every_method_runs_and_same_seed_gives_the_same_actions() {
     let srv = server().await;
     let mut client = srv.client().await;
@@ -256,6 +293,10 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
         ("options.discount", with(&|o| o.discount = Some(0.0))),
         ("options.discount", with(&|o| o.discount = Some(1.01))),
         ("options.preview_every", with(&|o| o.preview_every = 5)),
+        (
+            "options.progress_every",
+            with(&|o| o.progress_every = Some(5)),
+        ),
         ("options.method", with(&|o| o.method = 99)),
         ("options.message_passing", with(&|o| o.message_passing = 42)),
         (

@@ -90,6 +90,9 @@ struct PlanOpts {
     /// Ask for a preview of the merged Tweedie estimate every K steps.
     #[arg(long, default_value_t = 0)]
     preview_every: u32,
+    /// Ask for a Progress event after every K-th step (and the last); 0: none (server default: 1).
+    #[arg(long)]
+    progress_every: Option<u32>,
 }
 
 impl PlanOpts {
@@ -111,6 +114,7 @@ impl PlanOpts {
             discount: self.discount,
             seed: self.seed,
             preview_every: self.preview_every,
+            progress_every: self.progress_every,
             return_frames,
         }
     }
@@ -347,31 +351,44 @@ async fn run_bench(client: Client, cmd: BenchCmd) -> anyhow::Result<()> {
                 }
                 let started = Instant::now();
                 let r = client.plan(req, |_| {}).await;
-                out.push((
-                    started.elapsed().as_secs_f64(),
-                    r.err().map(|s| format!("{:?}", s.code())),
-                ));
+                let latency = started.elapsed().as_secs_f64();
+                out.push(match r {
+                    Ok(result) => Ok((latency, result.stats.unwrap_or_default())),
+                    Err(s) => Err(format!("{:?}", s.code())),
+                });
             }
             out
         }));
     }
     let mut latencies = Vec::new();
+    let (mut server_total, mut server_sampling) = (Vec::new(), Vec::new());
+    let mut samples = Vec::new(); // (latency, server total, server sampling) per plan
     let mut errors: std::collections::BTreeMap<String, usize> = Default::default();
     for t in tasks {
-        for (lat, err) in t.await? {
-            match err {
-                None => latencies.push(lat),
-                Some(code) => *errors.entry(code).or_default() += 1,
+        for r in t.await? {
+            match r {
+                Ok((lat, stats)) => {
+                    latencies.push(lat);
+                    server_total.push(stats.total_seconds);
+                    server_sampling.push(stats.sampling_seconds);
+                    samples.push([lat, stats.total_seconds, stats.sampling_seconds]);
+                }
+                Err(code) => *errors.entry(code).or_default() += 1,
             }
         }
     }
     let wall = t0.elapsed().as_secs_f64();
-    latencies.sort_by(|a, b| a.total_cmp(b));
+    for v in [&mut latencies, &mut server_total, &mut server_sampling] {
+        v.sort_by(|a, b| a.total_cmp(b));
+    }
     let report = serde_json::json!({
         "concurrency": concurrency, "requests": requests, "ok": latencies.len(), "errors": errors,
         "wall_seconds": wall, "throughput_plans_per_s": latencies.len() as f64 / wall,
         "latency_seconds": {"p50": percentile(&latencies, 50.0), "p90": percentile(&latencies, 90.0),
                             "p99": percentile(&latencies, 99.0), "mean": latencies.iter().sum::<f64>() / latencies.len().max(1) as f64},
+        // The server's own account (PlanStats), p50: accepted to result, and the steps alone.
+        "server_seconds": {"total_p50": percentile(&server_total, 50.0), "sampling_p50": percentile(&server_sampling, 50.0)},
+        "samples": {"columns": ["latency_seconds", "server_total_seconds", "server_sampling_seconds"], "rows": samples},
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
     if let Some(p) = json {

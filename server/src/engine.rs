@@ -399,7 +399,10 @@ impl Engine {
                             let _ = a.job.events.send(EngineEvent::Preview(p));
                         }
                     }
-                    let _ = a.job.events.send(EngineEvent::Progress(progress(&r)));
+                    let k = a.job.request.progress_every;
+                    if k > 0 && (r.step % k == 0 || r.step == r.total_steps) {
+                        let _ = a.job.events.send(EngineEvent::Progress(progress(&r)));
+                    }
                     if a.state.is_done() {
                         finished.push(a);
                     } else {
@@ -476,8 +479,10 @@ fn preview(sampler: &Sampler, state: &PlanState, r: &StepReport) -> Option<pb::P
 fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanResult {
     let spec = &a.state.spec;
     let rate = sampler.bundle.inverse_dynamics.control_rate_hz;
-    let sampling_seconds =
-        a.admitted_at.elapsed().as_secs_f64() - plan.decode_seconds - plan.inverse_dynamics_seconds;
+    let sampling_seconds = a.admitted_at.elapsed().as_secs_f64()
+        - a.encode_seconds
+        - plan.decode_seconds
+        - plan.inverse_dynamics_seconds;
     let (method, message_passing) = crate::service::method_to_proto(spec.method);
     pb::PlanResult {
         request_id: a.job.request.request_id.clone(),

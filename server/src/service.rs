@@ -136,6 +136,7 @@ impl PlannerService {
                 discount: spec.discount as f32,
                 seed: spec.seed,
                 preview_every: valid.preview_every as u32,
+                progress_every: valid.progress_every as u32,
                 return_frames: valid.return_frames,
             }),
             bundle_name: s.info.bundle_name.clone(),

@@ -29,6 +29,8 @@ pub struct ValidPlanRequest {
     pub start: Observation,
     pub goal: Observation,
     pub preview_every: usize,
+    /// 0: no Progress events; K: after every K-th step and the last.
+    pub progress_every: usize,
     pub return_frames: bool,
 }
 
@@ -135,6 +137,13 @@ impl Limits {
                 format!("{} is larger than sampling_steps {steps}", o.preview_every),
             ));
         }
+        let progress_every = o.progress_every.unwrap_or(1);
+        if progress_every > steps {
+            return Err(invalid(
+                "options.progress_every",
+                format!("{progress_every} is larger than sampling_steps {steps}"),
+            ));
+        }
         if o.return_frames && self.image_size.is_none() {
             return Err(invalid(
                 "options.return_frames",
@@ -168,6 +177,7 @@ impl Limits {
             start: self.observation("start", req.start)?,
             goal: self.observation("goal", req.goal)?,
             preview_every: o.preview_every as usize,
+            progress_every: progress_every as usize,
             return_frames: o.return_frames,
         })
     }

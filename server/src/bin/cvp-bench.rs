@@ -4,6 +4,12 @@
 //!   by a floor run (the reported ratio is the median of the pairs' ratios);
 //! - the in-process plan time of a request, the reference point for gRPC overhead (alone with
 //!   `--plans-only`, for rounds interleaved with gRPC and Python runs).
+//! - with `--grpc URL`, (c) and (d) at concurrency 1 from interleaved rounds: each round runs one
+//!   in-process plan, two plans through the server over gRPC (a tonic client on loopback TCP,
+//!   reading every streamed event: with the default Progress after every step, and with
+//!   `progress_every = 0`) and, with `--reference`, one plan of the Python reference sampler (a
+//!   child process in `--serve` mode), in a rotating order, so that the machine's drift (seconds
+//!   apart) cancels in each round's ratios.
 //! Prints one JSON object.
 
 use std::time::Instant;
@@ -11,6 +17,7 @@ use std::time::Instant;
 use clap::Parser;
 use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
 use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
+use cvp_proto as pb;
 use tch::{Kind, Tensor};
 
 #[derive(Parser)]
@@ -39,6 +46,14 @@ struct Args {
     /// Only time `repeats` in-process plans (no floor, batch or invariance runs).
     #[arg(long)]
     plans_only: bool,
+    /// A running cvp-server (same bundle): time `repeats` interleaved rounds of in-process,
+    /// gRPC and (with `--reference`) Python plans, and nothing else. Needs --start/--goal.
+    #[arg(long, requires = "start")]
+    grpc: Option<String>,
+    /// The Python reference's command line (whitespace-separated; `--serve` is appended): it
+    /// must print `ready`, then one plan's seconds for each line it reads.
+    #[arg(long, requires = "grpc")]
+    reference: Option<String>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -88,26 +103,57 @@ fn main() -> anyhow::Result<()> {
         method: Method::Compositional(MessagePassing::SyncAsync),
         factors: a.factors,
         sampling_steps: a.steps,
-        guidance_weight: 0.6,
-        discount: 0.6,
+        // As the server resolves a request's float32 options (0.6 is the paper's value).
+        guidance_weight: 0.6f32 as f64,
+        discount: 0.6f32 as f64,
         seed: 1,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+                                                       // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
+    let timed_plan = || -> anyhow::Result<f64> {
+        let t0 = Instant::now();
+        let (start, goal) = observe()?;
+        sampler.plan(spec.clone(), &start, &goal, false)?;
+        Ok(t0.elapsed().as_secs_f64())
+    };
     if a.plans_only {
-        // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
-        let timed_plan = || -> anyhow::Result<f64> {
-            let t0 = Instant::now();
-            let (start, goal) = observe()?;
-            sampler.plan(spec.clone(), &start, &goal, false)?;
-            Ok(t0.elapsed().as_secs_f64())
-        };
         let times = (0..a.repeats)
             .map(|_| timed_plan())
             .collect::<anyhow::Result<Vec<_>>>()?;
         println!(
             "{}",
-            serde_json::json!({"repeats": a.repeats, "in_process_plan_seconds": median(times)})
+            serde_json::json!({"repeats": a.repeats, "in_process_plan_seconds": median(times.clone()), "each_plan_seconds": times})
         );
+        return Ok(());
+    }
+
+    if let Some(url) = &a.grpc {
+        let (s, g) = images.clone().expect("--grpc requires --start/--goal");
+        let request = pb::PlanRequest {
+            start: Some(encoded(s)),
+            goal: Some(encoded(g)),
+            options: Some(pb::PlanOptions {
+                method: pb::Method::Compositional as i32,
+                message_passing: pb::MessagePassing::SyncAsync as i32,
+                factors: Some(spec.factors as u32),
+                sampling_steps: Some(spec.sampling_steps as u32),
+                guidance_weight: Some(spec.guidance_weight as f32),
+                discount: Some(spec.discount as f32),
+                seed: Some(spec.seed),
+                ..Default::default()
+            }),
+            request_id: String::new(),
+        };
+        let mut quiet = request.clone();
+        quiet.options.as_mut().unwrap().progress_every = Some(0);
+        let rounds = interleaved_rounds(
+            url,
+            [request, quiet],
+            a.reference.as_deref(),
+            a.repeats,
+            timed_plan,
+        )?;
+        println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }
 
@@ -207,4 +253,135 @@ fn main() -> anyhow::Result<()> {
         })
     );
     Ok(())
+}
+
+fn encoded(bytes: Vec<u8>) -> pb::Observation {
+    pb::Observation {
+        kind: Some(pb::observation::Kind::EncodedImage(bytes)),
+    }
+}
+
+/// The Python reference sampler as a child process: one plan per line written to it.
+struct Reference {
+    child: std::process::Child,
+    lines: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+}
+
+impl Reference {
+    fn spawn(command: &str) -> anyhow::Result<Self> {
+        use std::io::BufRead;
+        let mut words = command.split_whitespace();
+        let program = words
+            .next()
+            .ok_or_else(|| anyhow::anyhow!("--reference is empty"))?;
+        let mut child = std::process::Command::new(program)
+            .args(words)
+            .arg("--serve")
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .spawn()?;
+        let stdout = child.stdout.take().expect("piped stdout");
+        let mut me = Self {
+            child,
+            lines: std::io::BufReader::new(stdout).lines(),
+        };
+        anyhow::ensure!(
+            me.next_line()? == "ready",
+            "the reference did not print `ready`"
+        );
+        Ok(me)
+    }
+
+    fn next_line(&mut self) -> anyhow::Result<String> {
+        Ok(self
+            .lines
+            .next()
+            .ok_or_else(|| anyhow::anyhow!("the reference exited"))??)
+    }
+
+    fn plan(&mut self) -> anyhow::Result<f64> {
+        use std::io::Write;
+        let stdin = self.child.stdin.as_mut().expect("piped stdin");
+        writeln!(stdin, "plan")?;
+        stdin.flush()?;
+        Ok(self.next_line()?.trim().parse()?)
+    }
+}
+
+impl Drop for Reference {
+    fn drop(&mut self) {
+        drop(self.child.stdin.take()); // EOF: the reference exits
+        let _ = self.child.wait();
+    }
+}
+
+/// One gRPC plan: from sending the request to the result, every streamed event read.
+async fn grpc_plan(
+    client: &mut pb::planner_client::PlannerClient<tonic::transport::Channel>,
+    request: pb::PlanRequest,
+) -> anyhow::Result<f64> {
+    let t0 = Instant::now();
+    let mut events = client.plan(request).await?.into_inner();
+    while let Some(event) = events.message().await? {
+        if let Some(pb::plan_event::Event::Result(_)) = event.event {
+            return Ok(t0.elapsed().as_secs_f64());
+        }
+    }
+    anyhow::bail!("the stream ended without a result")
+}
+
+/// `repeats` rounds, each one in-process, one gRPC plan per request (with and without progress
+/// events) and (optionally) one Python plan, in an order rotated by round; reports every round
+/// and the medians of the rounds' ratios.
+fn interleaved_rounds(
+    url: &str,
+    requests: [pb::PlanRequest; 2],
+    reference: Option<&str>,
+    repeats: usize,
+    in_process: impl Fn() -> anyhow::Result<f64>,
+) -> anyhow::Result<serde_json::Value> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let channel =
+        runtime.block_on(tonic::transport::Endpoint::from_shared(url.to_string())?.connect())?;
+    let mut client =
+        pb::planner_client::PlannerClient::new(channel).max_decoding_message_size(64 << 20);
+    let mut reference = reference.map(Reference::spawn).transpose()?;
+    let sides = if reference.is_some() { 4 } else { 3 };
+    let mut one = |side: usize| -> anyhow::Result<f64> {
+        match side {
+            0 => in_process(),
+            1 | 2 => runtime.block_on(grpc_plan(&mut client, requests[side - 1].clone())),
+            _ => reference
+                .as_mut()
+                .expect("side 3 needs the reference")
+                .plan(),
+        }
+    };
+    for side in 0..sides {
+        one(side)?; // warm-up: connection, caches
+    }
+    let mut rounds = Vec::new();
+    for r in 0..repeats {
+        let mut t = [f64::NAN; 4];
+        for k in 0..sides {
+            let side = (r + k) % sides;
+            t[side] = one(side)?;
+        }
+        rounds.push(t);
+    }
+    let col = |i: usize| median(rounds.iter().map(|t| t[i]).collect());
+    let ratio = |i: usize, j: usize| median(rounds.iter().map(|t| t[i] / t[j]).collect());
+    let python = sides == 4;
+    Ok(serde_json::json!({
+        "rounds": rounds.iter().map(|t| serde_json::json!({
+            "in_process": t[0], "grpc": t[1], "grpc_no_progress": t[2], "python": python.then_some(t[3]),
+        })).collect::<Vec<_>>(),
+        "in_process_plan_seconds": col(0), "grpc_plan_seconds": col(1),
+        "grpc_no_progress_plan_seconds": col(2), "python_plan_seconds": python.then(|| col(3)),
+        "grpc_over_in_process": ratio(1, 0), "grpc_no_progress_over_in_process": ratio(2, 0),
+        "grpc_over_python": python.then(|| ratio(1, 3)),
+        "grpc_no_progress_over_python": python.then(|| ratio(2, 3)),
+    }))
 }

@@ -9,7 +9,8 @@
 #  rounds' ratios), so that the machine's drift over a run cancels.
 #  (e) server RSS growth over a 1,000-request soak
 # Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
-#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (25).
+#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (25),
+#        CVP_BENCH_RAW (a folder to keep the raw JSON measurements in).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -60,3 +61,4 @@ rss > "$work/rss_warm"
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --mix-methods --json "$work/soak.json" >/dev/null
 rss > "$work/rss_end"
 "$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" "$threads" | tee docs/benchmarks.md
+[ -n "${CVP_BENCH_RAW:-}" ] && mkdir -p "$CVP_BENCH_RAW" && cp "$work"/* "$CVP_BENCH_RAW"/

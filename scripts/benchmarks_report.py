@@ -56,8 +56,7 @@ p("\nFloor: the same batched EMA forward with autograd, online forward and backw
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
   "noise between the two numbers.\n")
 rounds = load("rounds.json")
-median = lambda v: sorted(v)[len(v) // 2]
-quartiles = lambda v: sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4]
+quartiles = lambda v: (sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4])
 ratios = lambda a, b: [r[a] / r[b] for r in rounds["rounds"]]
 ratio_c, ratio_c_quiet = rounds["grpc_over_in_process"], rounds["grpc_no_progress_over_in_process"]
 lat_ratio, lat_ratio_quiet = rounds["grpc_over_python"], rounds["grpc_no_progress_over_python"]

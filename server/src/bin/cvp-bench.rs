@@ -3,7 +3,7 @@
 //!   (with autograd), online forward and backward calls, timed alone, each sampler run followed
 //!   by a floor run (the reported ratio is the median of the pairs' ratios);
 //! - the in-process plan time of a request, the reference point for gRPC overhead (alone with
-//!   `--plans-only`, for rounds interleaved with gRPC and Python runs).
+//!   `--plans-only`);
 //! - with `--grpc URL`, (c) and (d) at concurrency 1 from interleaved rounds: each round runs one
 //!   in-process plan, two plans through the server over gRPC (a tonic client on loopback TCP,
 //!   reading every streamed event: with the default Progress after every step, and with
@@ -109,7 +109,8 @@ fn main() -> anyhow::Result<()> {
         seed: 1,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
-                                                       // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
+
+    // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
     let timed_plan = || -> anyhow::Result<f64> {
         let t0 = Instant::now();
         let (start, goal) = observe()?;

@@ -1,7 +1,9 @@
 """Times the Python reference sampler (training/cvp_train/reference.py) on one request, for
 docs/benchmarks.md: latency of one plan, and the wall time of N plans back to back (it has no
 batching, so 'concurrency N' is N sequential plans). With --start/--goal images a plan loads and
-encodes them first, as the server does for an image request. Prints JSON."""
+encodes them first, as the server does for an image request. Prints JSON; with --serve it
+instead plans once per line read from stdin and prints each plan's seconds (cvp-bench --grpc
+interleaves it with in-process and gRPC plans)."""
 import argparse
 import json
 import sys

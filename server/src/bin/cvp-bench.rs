@@ -8,8 +8,11 @@
 //!   in-process plan, two plans through the server over gRPC (a tonic client on loopback TCP,
 //!   reading every streamed event: with the default Progress after every step, and with
 //!   `progress_every = 0`) and, with `--reference`, one plan of the Python reference sampler (a
-//!   child process in `--serve` mode), in a rotating order, so that the machine's drift (seconds
-//!   apart) cancels in each round's ratios.
+//!   child process in `--serve` mode), so that the machine's drift (seconds apart) cancels in each
+//!   round's ratios. Each plan starts 50 ms after the previous one ended, when that process's
+//!   OpenMP threads have stopped spinning (libgomp's idle threads spin a few ms), and
+//!   round r runs the sides in the r-th of all their orders, so that each side follows each other
+//!   one equally often.
 //! Prints one JSON object.
 
 use std::time::Instant;
@@ -18,6 +21,7 @@ use clap::Parser;
 use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
 use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
 use cvp_proto as pb;
+use itertools::Itertools;
 use tch::{Kind, Tensor};
 
 #[derive(Parser)]
@@ -332,8 +336,8 @@ async fn grpc_plan(
 }
 
 /// `repeats` rounds, each one in-process, one gRPC plan per request (with and without progress
-/// events) and (optionally) one Python plan, in an order rotated by round; reports every round
-/// and the medians of the rounds' ratios.
+/// events) and (optionally) one Python plan, round r in the r-th permutation of the sides;
+/// reports every round and the medians of the rounds' ratios.
 fn interleaved_rounds(
     url: &str,
     requests: [pb::PlanRequest; 2],
@@ -351,6 +355,7 @@ fn interleaved_rounds(
     let mut reference = reference.map(Reference::spawn).transpose()?;
     let sides = if reference.is_some() { 4 } else { 3 };
     let mut one = |side: usize| -> anyhow::Result<f64> {
+        std::thread::sleep(std::time::Duration::from_millis(50)); // the last plan's spinning ends
         match side {
             0 => in_process(),
             1 | 2 => runtime.block_on(grpc_plan(&mut client, requests[side - 1].clone())),
@@ -363,11 +368,11 @@ fn interleaved_rounds(
     for side in 0..sides {
         one(side)?; // warm-up: connection, caches
     }
+    let orders: Vec<Vec<usize>> = (0..sides).permutations(sides).collect();
     let mut rounds = Vec::new();
     for r in 0..repeats {
         let mut t = [f64::NAN; 4];
-        for k in 0..sides {
-            let side = (r + k) % sides;
+        for &side in &orders[r % orders.len()] {
             t[side] = one(side)?;
         }
         rounds.push(t);

@@ -44,7 +44,7 @@ for c in 1 4 8 16; do
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 9 --threads "$threads" \
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 15 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \

@@ -48,8 +48,8 @@ p("| --- | --- | --- | --- | --- | --- |")
 p(f"| separate floor runs: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | <= 1.05 | {verdict(in_run <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
-  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of 9 sampler "
-  "runs is followed by a floor run; the ratio is the median of the 9 pairs' ratios, the seconds are "
+  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of {inproc['repeats']} sampler "
+  f"runs is followed by a floor run; the ratio is the median of the {inproc['repeats']} pairs' ratios, the seconds are "
   "medians. The second row splits the sampler's own steps: the model calls as timed inside the "
   "sampler (the timed backward is the model's vector-Jacobian product), "
   f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "

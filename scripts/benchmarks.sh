@@ -9,7 +9,7 @@
 #  rounds' ratios), so that the machine's drift over a run cancels.
 #  (e) server RSS growth over a 1,000-request soak
 # Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
-#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (24),
+#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (72),
 #        CVP_BENCH_RAW (a folder to keep the raw JSON measurements in).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -21,7 +21,7 @@ bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
 soak="${CVP_BENCH_SOAK:-1000}"
-rounds="${CVP_BENCH_ROUNDS:-24}"   # 24: each order of the 4 sides once
+rounds="${CVP_BENCH_ROUNDS:-72}"   # each of the 24 orders of the 4 sides 3 times
 threads="${CVP_BENCH_THREADS:-$(nproc)}"   # libtorch threads, the same for server, cvp-bench and
                                              # Python (default: every core, both libraries' default)
 py="$CVP_VENV/bin/python"

@@ -73,9 +73,12 @@ p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of 
   "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, the stream of "
   "events and the result, and the client (a tonic client in `cvp-bench`, on the same cores, reading "
   f"every event). {n_rounds} interleaved rounds (`cvp-bench --grpc`), each one in-process plan, one "
-  "gRPC plan of each request and one Python plan, each round in another of the 24 orders (so each "
+  "gRPC plan of each request and one Python plan, each of the 24 orders of the four sides equally often (so each "
   "side follows each other equally often); each ratio is the median of the rounds' ratios, each "
-  "time the median of its side, and the quartiles of the rounds' ratios show the spread.\n")
+  "time the median of its side, and the quartiles of the rounds' ratios show the spread. The "
+  "machine's own noise in this run: the middle half of the in-process plans took "
+  "%.3f-%.3f s, %.0f %% apart.\n" % (*quartiles([r["in_process"] for r in rounds["rounds"]]),
+  100 * (lambda q: q[1] / q[0] - 1)(quartiles([r["in_process"] for r in rounds["rounds"]]))))
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
 p("| metric | Rust server | Python reference | ratio | target | |")

@@ -61,4 +61,4 @@ rss > "$work/rss_warm"
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --mix-methods --json "$work/soak.json" >/dev/null
 rss > "$work/rss_end"
 "$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" "$threads" | tee docs/benchmarks.md
-[ -n "${CVP_BENCH_RAW:-}" ] && mkdir -p "$CVP_BENCH_RAW" && cp "$work"/* "$CVP_BENCH_RAW"/
+if [ -n "${CVP_BENCH_RAW:-}" ]; then mkdir -p "$CVP_BENCH_RAW"; cp "$work"/* "$CVP_BENCH_RAW"/; fi

@@ -69,13 +69,17 @@ p("| request | gRPC plan, c=1 (s) | in-process plan (s) | ratio | middle half of
 p("| --- | --- | --- | --- | --- | --- | --- |")
 p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | {spread('grpc', 'in_process')} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
 p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ratio_c_quiet:.3f} | {spread('grpc_no_progress', 'in_process')} | <= 1.02 | {verdict(ratio_c_quiet <= 1.02)} |")
+progress_cost = rounds["grpc_over_grpc_no_progress"]
+p(f"\nThe cost of per-step progress events, per round (gRPC with them over gRPC without): "
+  f"{progress_cost:.3f}, middle half of the rounds {spread('grpc', 'grpc_no_progress')}.")
+orders = (f"each of the 24 orders of the four sides {n_rounds // 24} time(s), so that each side follows "
+          "each other equally often" if n_rounds % 24 == 0 else "the sides in rotating orders")
 p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
   "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, the stream of "
   "events and the result, and the client (a tonic client in `cvp-bench`, on the same cores, reading "
   f"every event). {n_rounds} interleaved rounds (`cvp-bench --grpc`), each one in-process plan, one "
-  "gRPC plan of each request and one Python plan, each of the 24 orders of the four sides equally often (so each "
-  "side follows each other equally often); each ratio is the median of the rounds' ratios, each "
-  "time the median of its side, and the quartiles of the rounds' ratios show the spread. The "
+  f"gRPC plan of each request and one Python plan, 50 ms apart, {orders}; each ratio is the median "
+  "of the rounds' ratios, each time the median of its side, and the quartiles of the rounds' ratios show the spread. The "
   "machine's own noise in this run: the middle half of the in-process plans took "
   "%.3f-%.3f s, %.0f %% apart.\n" % (*quartiles([r["in_process"] for r in rounds["rounds"]]),
   100 * (lambda q: q[1] / q[0] - 1)(quartiles([r["in_process"] for r in rounds["rounds"]]))))
@@ -87,13 +91,16 @@ p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step 
 p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {lat_ratio_quiet:.3f} | <= 0.8 | {verdict(lat_ratio_quiet <= 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
-p(f"| bound: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
+p(f"| guide, back-to-back runs: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
   "with no server around it and no batching: for throughput, 8 requests run back to back. Each of its "
   "plans loads and encodes the same two PNGs, runs the same TorchScript modules and the inverse "
-  "dynamics. Both sides spend most of a plan in those modules, so at concurrency 1 no server can go "
-  "below the bound row (the model calls alone, with no sampler, serving or image work around them; "
-  "measured with the throughput run).\n")
+  "dynamics. Both sides spend most of a plan in those modules; the guide row is the model calls "
+  "alone (no sampler, serving or image work) over the Python plan, both timed back to back (the "
+  "floor in (b), the reference with its throughput run), where the latency rows come from the "
+  "interleaved rounds, whose plans start after another process ran and take longer; it shows "
+  "how far below the Python plan the model calls alone would be, not a limit on the rounds' "
+  "ratio.\n")
 inv = inproc["batch_invariance_relative_difference"]
 p("## Batch invariance (in-process, same run)\n")
 p("| plan alone vs the same request in a batch of "

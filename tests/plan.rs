@@ -122,7 +122,7 @@ async fn progress_every_thins_the_progress_events_and_zero_turns_them_off() {
         };
         assert_eq!(
             acc.options.as_ref().unwrap().progress_every,
-            every.unwrap_or(1)
+            Some(every.unwrap_or(1))
         );
         let steps: Vec<u32> = events
             .iter()

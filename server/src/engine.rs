@@ -312,7 +312,6 @@ impl Engine {
             return;
         }
         self.dequeued(jobs.len());
-        let now = Instant::now();
         for job in jobs {
             // One encoder call per request (its start and goal): convolutions are not
             // batch-invariant, and a request's latents must not depend on what arrived with it.
@@ -332,13 +331,13 @@ impl Engine {
                 }
             };
             metrics::histogram!(m::QUEUE_DURATION)
-                .record(now.duration_since(job.accepted_at).as_secs_f64());
+                .record(t0.duration_since(job.accepted_at).as_secs_f64());
             let _ = job.events.send(EngineEvent::Started);
             let state = self.sampler.start(job.request.spec.clone(), s, g);
             self.active.push(Active {
                 job,
                 state,
-                admitted_at: now,
+                admitted_at: t0,
                 encode_seconds,
                 sent_progress: false,
             });

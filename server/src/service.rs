@@ -83,7 +83,12 @@ struct Accepted {
 }
 
 impl PlannerService {
-    async fn accept(&self, request: Request<pb::PlanRequest>) -> Result<Accepted, ServiceError> {
+    /// `stream`: whether the caller streams events; `PlanOnce` does not, so its plan sends none.
+    async fn accept(
+        &self,
+        request: Request<pb::PlanRequest>,
+        stream: bool,
+    ) -> Result<Accepted, ServiceError> {
         let s = &self.shared;
         if s.draining.load(Ordering::SeqCst) {
             return Err(ServiceError::Unavailable);
@@ -103,9 +108,12 @@ impl PlannerService {
         let limits = s.limits.clone();
         let body = request.into_inner();
         // Image decoding is CPU work: keep it off the async workers.
-        let valid = tokio::task::spawn_blocking(move || limits.validate(body))
+        let mut valid = tokio::task::spawn_blocking(move || limits.validate(body))
             .await
             .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))??;
+        if !stream {
+            (valid.progress_every, valid.preview_every) = (0, 0);
+        }
         let method = valid.spec.method.label();
         let permit = s.admission.clone().try_acquire_owned().map_err(|_| {
             ServiceError::ResourceExhausted(format!(
@@ -136,7 +144,7 @@ impl PlannerService {
                 discount: spec.discount as f32,
                 seed: spec.seed,
                 preview_every: valid.preview_every as u32,
-                progress_every: valid.progress_every as u32,
+                progress_every: Some(valid.progress_every as u32),
                 return_frames: valid.return_frames,
             }),
             bundle_name: s.info.bundle_name.clone(),
@@ -161,8 +169,12 @@ impl PlannerService {
         })
     }
 
-    async fn accept_or_count(&self, request: Request<pb::PlanRequest>) -> Result<Accepted, Status> {
-        self.accept(request).await.map_err(|e| {
+    async fn accept_or_count(
+        &self,
+        request: Request<pb::PlanRequest>,
+        stream: bool,
+    ) -> Result<Accepted, Status> {
+        self.accept(request, stream).await.map_err(|e| {
             count_rejected("unknown", &e);
             tracing::info!(error = %e, "plan request rejected");
             Status::from(e)
@@ -203,7 +215,7 @@ impl Planner for PlannerService {
             accepted,
             events,
             guard,
-        } = self.accept_or_count(request).await?;
+        } = self.accept_or_count(request, true).await?;
         let first = pb::PlanEvent {
             event: Some(pb::plan_event::Event::Accepted(accepted)),
         };
@@ -243,7 +255,7 @@ impl Planner for PlannerService {
             mut events,
             mut guard,
             ..
-        } = self.accept_or_count(request).await?;
+        } = self.accept_or_count(request, false).await?;
         while let Some(e) = events.recv().await {
             match to_event(e, &mut guard) {
                 Some(Ok(pb::PlanEvent {

@@ -34,8 +34,8 @@ struct Args {
     factors: usize,
     #[arg(long, default_value_t = 50)]
     steps: usize,
-    #[arg(long, default_value_t = 3)]
-    repeats: usize,
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    repeats: u64,
     #[arg(long)]
     threads: Option<i32>,
     /// Also time this many identical requests stepped together in one batch.
@@ -52,7 +52,7 @@ struct Args {
     plans_only: bool,
     /// A running cvp-server (same bundle): time `repeats` interleaved rounds of in-process,
     /// gRPC and (with `--reference`) Python plans, and nothing else. Needs --start/--goal.
-    #[arg(long, requires = "start")]
+    #[arg(long, requires_all = ["start", "goal"])]
     grpc: Option<String>,
     /// The Python reference's command line (whitespace-separated; `--serve` is appended): it
     /// must print `ready`, then one plan's seconds for each line it reads.
@@ -62,7 +62,8 @@ struct Args {
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
+    let n = v.len();
+    (v[(n - 1) / 2] + v[n / 2]) / 2.0
 }
 
 fn main() -> anyhow::Result<()> {
@@ -154,8 +155,9 @@ fn main() -> anyhow::Result<()> {
         let rounds = interleaved_rounds(
             url,
             [request, quiet],
+            &sampler.bundle.hash,
             a.reference.as_deref(),
-            a.repeats,
+            a.repeats as usize,
             timed_plan,
         )?;
         println!("{}", serde_json::to_string(&rounds)?);
@@ -316,23 +318,41 @@ impl Reference {
 impl Drop for Reference {
     fn drop(&mut self) {
         drop(self.child.stdin.take()); // EOF: the reference exits
+        for _ in 0..100 {
+            if !matches!(self.child.try_wait(), Ok(None)) {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let _ = self.child.kill(); // still running after 10 s
         let _ = self.child.wait();
     }
 }
 
 /// One gRPC plan: from sending the request to the result, every streamed event read.
+/// Fails if the server runs another bundle than `bundle_hash`, or takes over 10 minutes.
 async fn grpc_plan(
     client: &mut pb::planner_client::PlannerClient<tonic::transport::Channel>,
     request: pb::PlanRequest,
+    bundle_hash: &str,
 ) -> anyhow::Result<f64> {
-    let t0 = Instant::now();
-    let mut events = client.plan(request).await?.into_inner();
-    while let Some(event) = events.message().await? {
-        if let Some(pb::plan_event::Event::Result(_)) = event.event {
-            return Ok(t0.elapsed().as_secs_f64());
+    use pb::plan_event::Event;
+    let plan = async {
+        let t0 = Instant::now();
+        let mut events = client.plan(request).await?.into_inner();
+        while let Some(event) = events.message().await? {
+            match event.event {
+                Some(Event::Accepted(a)) if a.bundle_hash != bundle_hash => anyhow::bail!(
+                    "the server runs bundle {}, the in-process side {bundle_hash}",
+                    a.bundle_hash
+                ),
+                Some(Event::Result(_)) => return Ok(t0.elapsed().as_secs_f64()),
+                _ => {}
+            }
         }
-    }
-    anyhow::bail!("the stream ended without a result")
+        anyhow::bail!("the stream ended without a result")
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(600), plan).await?
 }
 
 /// `repeats` rounds, each one in-process, one gRPC plan per request (with and without progress
@@ -341,6 +361,7 @@ async fn grpc_plan(
 fn interleaved_rounds(
     url: &str,
     requests: [pb::PlanRequest; 2],
+    bundle_hash: &str,
     reference: Option<&str>,
     repeats: usize,
     in_process: impl Fn() -> anyhow::Result<f64>,
@@ -358,7 +379,11 @@ fn interleaved_rounds(
         std::thread::sleep(std::time::Duration::from_millis(50)); // the last plan's spinning ends
         match side {
             0 => in_process(),
-            1 | 2 => runtime.block_on(grpc_plan(&mut client, requests[side - 1].clone())),
+            1 | 2 => runtime.block_on(grpc_plan(
+                &mut client,
+                requests[side - 1].clone(),
+                bundle_hash,
+            )),
             _ => reference
                 .as_mut()
                 .expect("side 3 needs the reference")
@@ -387,6 +412,7 @@ fn interleaved_rounds(
         "in_process_plan_seconds": col(0), "grpc_plan_seconds": col(1),
         "grpc_no_progress_plan_seconds": col(2), "python_plan_seconds": python.then(|| col(3)),
         "grpc_over_in_process": ratio(1, 0), "grpc_no_progress_over_in_process": ratio(2, 0),
+        "grpc_over_grpc_no_progress": ratio(1, 2),
         "grpc_over_python": python.then(|| ratio(1, 3)),
         "grpc_no_progress_over_python": python.then(|| ratio(2, 3)),
     }))

@@ -72,7 +72,7 @@ p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ra
 progress_cost = rounds["grpc_over_grpc_no_progress"]
 p(f"\nThe cost of per-step progress events, per round (gRPC with them over gRPC without): "
   f"{progress_cost:.3f}, middle half of the rounds {spread('grpc', 'grpc_no_progress')}.")
-orders = (f"each of the 24 orders of the four sides {n_rounds // 24} time(s), so that each side follows "
+orders = (f"each of the 24 orders of the four sides {n_rounds // 24}x, so that each side follows "
           "each other equally often" if n_rounds % 24 == 0 else "the sides in rotating orders")
 p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
   "steps and inverse dynamics; gRPC adds validation, admission, the engine loop, the stream of "

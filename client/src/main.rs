@@ -360,27 +360,25 @@ async fn run_bench(client: Client, cmd: BenchCmd) -> anyhow::Result<()> {
             out
         }));
     }
-    let mut latencies = Vec::new();
-    let (mut server_total, mut server_sampling) = (Vec::new(), Vec::new());
-    let mut samples = Vec::new(); // (latency, server total, server sampling) per plan
+    let mut samples = Vec::new(); // [latency, server total, server sampling] per plan
     let mut errors: std::collections::BTreeMap<String, usize> = Default::default();
     for t in tasks {
         for r in t.await? {
             match r {
                 Ok((lat, stats)) => {
-                    latencies.push(lat);
-                    server_total.push(stats.total_seconds);
-                    server_sampling.push(stats.sampling_seconds);
-                    samples.push([lat, stats.total_seconds, stats.sampling_seconds]);
+                    samples.push([lat, stats.total_seconds, stats.sampling_seconds])
                 }
                 Err(code) => *errors.entry(code).or_default() += 1,
             }
         }
     }
     let wall = t0.elapsed().as_secs_f64();
-    for v in [&mut latencies, &mut server_total, &mut server_sampling] {
+    let sorted = |k: usize| {
+        let mut v: Vec<f64> = samples.iter().map(|s| s[k]).collect();
         v.sort_by(|a, b| a.total_cmp(b));
-    }
+        v
+    };
+    let (latencies, server_total, server_sampling) = (sorted(0), sorted(1), sorted(2));
     let report = serde_json::json!({
         "concurrency": concurrency, "requests": requests, "ok": latencies.len(), "errors": errors,
         "wall_seconds": wall, "throughput_plans_per_s": latencies.len() as f64 / wall,

@@ -23,8 +23,8 @@ pub struct FactorBatch {
     pub(crate) sync_row_weight: Tensor,
 }
 
-fn index_tensor(values: Vec<i64>, device: Device) -> Tensor {
-    Tensor::from_slice(&values).to_device(device)
+fn upload<T: tch::kind::Element>(values: &[T], device: Device) -> Tensor {
+    Tensor::from_slice(values).to_device(device)
 }
 
 impl FactorBatch {
@@ -56,11 +56,9 @@ impl FactorBatch {
             factors: factors.to_vec(),
             total,
             device,
-            request_of_row: index_tensor(request_of_row, device),
-            neighbour_row: index_tensor(neighbour_row, device),
-            sync_row_weight: Tensor::from_slice(&sync_row_weight)
-                .to_device(device)
-                .view([2 * total as i64, 1]),
+            request_of_row: upload(&request_of_row, device),
+            neighbour_row: upload(&neighbour_row, device),
+            sync_row_weight: upload(&sync_row_weight, device).view([2 * total as i64, 1]),
         }
     }
 
@@ -92,18 +90,14 @@ impl FactorBatch {
         let w: Vec<f32> = (self.factors.iter().zip(per_request))
             .flat_map(|(&n, &v)| std::iter::repeat_n(v as f32, 2 * n))
             .collect();
-        self.upload(&w)
+        upload(&w, self.device)
     }
 
     /// `[R]` per-request float32 values as a tensor.
     pub fn per_request(&self, values: &[f64]) -> Tensor {
         assert_eq!(values.len(), self.requests());
         let v: Vec<f32> = values.iter().map(|&x| x as f32).collect();
-        self.upload(&v)
-    }
-
-    fn upload(&self, values: &[f32]) -> Tensor {
-        Tensor::from_slice(values).to_device(self.device)
+        upload(&v, self.device)
     }
 
     /// `K` values per request -> `K` tensors `[F, 1, 1, 1, 1]` holding each factor's request
@@ -117,7 +111,7 @@ impl FactorBatch {
                 table[k * f + range.start..k * f + range.end].fill(v as f32);
             }
         }
-        let table = self.upload(&table).view([K as i64, f as i64, 1, 1, 1, 1]);
+        let table = upload(&table, self.device).view([K as i64, f as i64, 1, 1, 1, 1]);
         std::array::from_fn(|k| table.get(k as i64))
     }
 

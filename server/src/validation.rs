@@ -131,19 +131,18 @@ impl Limits {
                 format!("{gamma} is outside (0, 1]"),
             ));
         }
-        if o.preview_every > steps {
-            return Err(invalid(
-                "options.preview_every",
-                format!("{} is larger than sampling_steps {steps}", o.preview_every),
-            ));
-        }
-        let progress_every = o.progress_every.unwrap_or(1);
-        if progress_every > steps {
-            return Err(invalid(
-                "options.progress_every",
-                format!("{progress_every} is larger than sampling_steps {steps}"),
-            ));
-        }
+        // Event periods, in steps: at most the plan's length.
+        let every = |field, k: u32| {
+            if k > steps {
+                return Err(invalid(
+                    field,
+                    format!("{k} is larger than sampling_steps {steps}"),
+                ));
+            }
+            Ok(k as usize)
+        };
+        let preview_every = every("options.preview_every", o.preview_every)?;
+        let progress_every = every("options.progress_every", o.progress_every.unwrap_or(1))?;
         if o.return_frames && self.image_size.is_none() {
             return Err(invalid(
                 "options.return_frames",
@@ -176,8 +175,8 @@ impl Limits {
             },
             start: self.observation("start", req.start)?,
             goal: self.observation("goal", req.goal)?,
-            preview_every: o.preview_every as usize,
-            progress_every: progress_every as usize,
+            preview_every,
+            progress_every,
             return_frames: o.return_frames,
         })
     }

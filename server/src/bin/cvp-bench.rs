@@ -2,8 +2,7 @@
 //! - the sampler's time for one request vs the "model floor": the same batched EMA forward
 //!   (with autograd), online forward and backward calls, timed alone, each sampler run followed
 //!   by a floor run (the reported ratio is the median of the pairs' ratios);
-//! - the in-process plan time of a request, the reference point for gRPC overhead (alone with
-//!   `--plans-only`);
+//! - the in-process plan time of a request, the reference point for gRPC overhead;
 //! - with `--grpc URL`, (c) and (d) at concurrency 1 from interleaved rounds: each round runs one
 //!   in-process plan, two plans through the server over gRPC (a tonic client on loopback TCP,
 //!   reading every streamed event: with the default Progress after every step, and with
@@ -47,9 +46,6 @@ struct Args {
     start: Option<std::path::PathBuf>,
     #[arg(long, requires = "start")]
     goal: Option<std::path::PathBuf>,
-    /// Only time `repeats` in-process plans (no floor, batch or invariance runs).
-    #[arg(long)]
-    plans_only: bool,
     /// A running cvp-server (same bundle): time `repeats` interleaved rounds of in-process,
     /// gRPC and (with `--reference`) Python plans, and nothing else. Needs --start/--goal.
     #[arg(long, requires_all = ["start", "goal"])]
@@ -115,25 +111,14 @@ fn main() -> anyhow::Result<()> {
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
 
-    // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
-    let timed_plan = || -> anyhow::Result<f64> {
-        let t0 = Instant::now();
-        let (start, goal) = observe()?;
-        sampler.plan(spec.clone(), &start, &goal, false)?;
-        Ok(t0.elapsed().as_secs_f64())
-    };
-    if a.plans_only {
-        let times = (0..a.repeats)
-            .map(|_| timed_plan())
-            .collect::<anyhow::Result<Vec<_>>>()?;
-        println!(
-            "{}",
-            serde_json::json!({"repeats": a.repeats, "in_process_plan_seconds": median(times.clone()), "each_plan_seconds": times})
-        );
-        return Ok(());
-    }
-
     if let Some(url) = &a.grpc {
+        // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
+        let timed_plan = || -> anyhow::Result<f64> {
+            let t0 = Instant::now();
+            let (start, goal) = observe()?;
+            sampler.plan(spec.clone(), &start, &goal, false)?;
+            Ok(t0.elapsed().as_secs_f64())
+        };
         let (s, g) = images.clone().expect("--grpc requires --start/--goal");
         let request = pb::PlanRequest {
             start: Some(encoded(s)),

@@ -4,6 +4,17 @@ use cvp_integration_tests::*;
 use proto::plan_event::Event;
 use tonic::Code;
 
+/// The `step` of each Progress event, in stream order.
+fn progress_steps(events: &[Event]) -> Vec<u32> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Progress(p) => Some(p.step),
+            _ => None,
+        })
+        .collect()
+}
+
 async fn server() -> TestServer {
     TestServer::start(&random_bundle("cosmos"), &[]).await
 }
@@ -35,16 +46,7 @@ async fn stream_is_accepted_then_progress_then_exactly_one_result() {
     );
 
     let middle = &events[1..events.len() - 1];
-    let steps_seen: Vec<u32> = middle
-        .iter()
-        .filter_map(|e| {
-            if let Event::Progress(p) = e {
-                Some(p.step)
-            } else {
-                None
-            }
-        })
-        .collect();
+    let steps_seen = progress_steps(middle);
     assert_eq!(
         steps_seen,
         (1..=steps).collect::<Vec<_>>(),
@@ -124,14 +126,7 @@ async fn progress_every_thins_the_progress_events_and_zero_turns_them_off() {
             acc.options.as_ref().unwrap().progress_every,
             Some(every.unwrap_or(1))
         );
-        let steps: Vec<u32> = events
-            .iter()
-            .filter_map(|e| match e {
-                Event::Progress(p) => Some(p.step),
-                _ => None,
-            })
-            .collect();
-        assert_eq!(steps, want, "progress_every {every:?}");
+        assert_eq!(progress_steps(&events), want, "progress_every {every:?}");
         assert!(
             matches!(events.last(), Some(Event::Result(_))),
             "a result, progress or not"

@@ -61,13 +61,10 @@ pub struct TestServer {
 impl TestServer {
     /// Starts `serve` on 127.0.0.1:0 with the given extra flags and waits until it is SERVING.
     pub async fn start(bundle: &Path, extra: &[&str]) -> TestServer {
-        let mut argv = vec![
-            "cvp-server",
-            "--bundle",
-            bundle.to_str().unwrap(),
-            "--threads",
-            "1",
-        ];
+        let mut argv = vec!["cvp-server", "--bundle", bundle.to_str().unwrap()];
+        if !extra.contains(&"--threads") {
+            argv.extend(["--threads", "1"]);
+        }
         if !extra.contains(&"--metrics-listen") {
             argv.extend(["--metrics-listen", "off"]);
         }

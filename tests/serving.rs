@@ -223,28 +223,34 @@ async fn alone_and_beside_others(
 
 /// Batch invariance, on a random-weight bundle and on the trained demo bundle, whose guided
 /// sampler turns a 1e-7 difference in one step into percent-level differences of the plan:
-/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical.
+/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical, also
+/// with the denoisers' forwards overlapped on two threads.
 #[tokio::test]
 async fn plans_are_batch_invariant() {
-    for (bundle, steps) in [
-        (random_bundle("cosmos"), 60),
-        (repo_root().join("bundles/demo"), 50),
+    let overlapped = ["--threads", "2", "--overlap-denoisers", "on"];
+    for (bundle, steps, extra) in [
+        (random_bundle("cosmos"), 60, &[][..]),
+        (repo_root().join("bundles/demo"), 50, &[][..]),
+        (repo_root().join("bundles/demo"), 50, &overlapped[..]),
     ] {
-        let srv = server_on(&bundle, &["--max-batch-factors", "64"]).await;
+        let mut args = vec!["--max-batch-factors", "64"];
+        args.extend_from_slice(extra);
+        let srv = server_on(&bundle, &args).await;
         let info = model_info(&mut srv.client().await).await;
         assert!(
             info.batch_invariant,
-            "start-up check failed for {}",
+            "start-up check failed for {} {extra:?}",
             bundle.display()
         );
         assert_eq!(info.max_batch_factors, 64);
+        assert_eq!(info.denoisers_overlapped, !extra.is_empty());
         let (alone, together) =
             alone_and_beside_others(&srv, image_request(options(3, steps, 42))).await;
         let d = max_rel_diff(&alone, &together);
         assert_eq!(
             d,
             0.0,
-            "{}: relative difference {d} alone vs batched",
+            "{} {extra:?}: relative difference {d} alone vs batched",
             bundle.display()
         );
         srv.stop().await.unwrap();

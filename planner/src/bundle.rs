@@ -1,6 +1,7 @@
 //! Model bundle: a directory with `bundle.toml` and TorchScript modules (docs/bundle-format.md).
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
@@ -253,7 +254,8 @@ pub struct Bundle {
     pub tokenizer: Option<Tokenizer>,
     pub ema: TorchModule,
     /// `None`: the online role is played by the EMA module (a bundle with a single denoiser).
-    pub online: Option<TorchModule>,
+    /// Shared with the sampler's `OnlineThread` when the two forwards overlap.
+    pub online: Option<Arc<TorchModule>>,
     pub inverse_dynamics: InverseDynamics,
     pub schedule: CosineSchedule,
 }
@@ -353,17 +355,17 @@ impl Bundle {
 
         let ema = TorchModule::load("denoiser ema", dir.join(&d.ema), device, d.precision)?;
         let online = match &d.online {
-            Some(p) if *p != d.ema => Some(TorchModule::load(
+            Some(p) if *p != d.ema => Some(Arc::new(TorchModule::load(
                 "denoiser online",
                 dir.join(p),
                 device,
                 d.precision,
-            )?),
+            )?)),
             _ => None,
         };
         let x = Tensor::zeros([2, t, c, h, w], opts);
         let ts = Tensor::from_slice(&[0i64, d.schedule.train_steps as i64 - 1]).to_device(device);
-        for m in std::iter::once(&ema).chain(online.as_ref()) {
+        for m in std::iter::once(&ema).chain(online.as_deref()) {
             m.check(&[&x, &ts], &[2, t, c, h, w])?;
         }
 

@@ -9,6 +9,7 @@ pub mod error;
 pub mod guidance;
 pub mod noise;
 pub mod observation;
+pub mod online_thread;
 pub mod sampler;
 pub mod schedule;
 

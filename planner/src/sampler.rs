@@ -22,6 +22,7 @@ use crate::guidance::{
 };
 use crate::noise;
 use crate::observation::Observation;
+use crate::online_thread::OnlineThread;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessagePassing {
@@ -128,8 +129,11 @@ pub struct StepReport {
 #[derive(Debug, Clone, Default)]
 pub struct StepTimings {
     pub ema_forward: Duration,
+    /// The online forward's own duration (overlapping `ema_forward` on an `OnlineThread`).
     pub online_forward: Duration,
     pub backward: Duration,
+    /// The step's wall time in model calls (overlapped forwards counted once).
+    pub model_calls: Duration,
     pub factors: usize,
     pub requests: usize,
 }
@@ -149,6 +153,8 @@ pub struct FinishedPlan {
 
 pub struct Sampler {
     pub bundle: Bundle,
+    /// Runs the online forward beside the EMA forward (`overlap_online_forward`).
+    online_thread: Option<OnlineThread>,
     /// Layouts of recent batch compositions (a batch keeps its composition for many steps).
     layouts: RefCell<HashMap<Vec<usize>, Rc<FactorBatch>>>,
 }
@@ -168,7 +174,7 @@ fn cat_factors(mut parts: Vec<Tensor>) -> Tensor {
     }
 }
 
-fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
+pub(crate) fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
     let t0 = Instant::now();
     let out = f();
     sync(device);
@@ -179,8 +185,64 @@ impl Sampler {
     pub fn new(bundle: Bundle) -> Self {
         Self {
             bundle,
+            online_thread: None,
             layouts: RefCell::default(),
         }
+    }
+
+    /// With `Some(n)` the online forward runs from now on on its own thread with `n` libtorch
+    /// threads, overlapping the EMA forward (the caller sets its own thread's count, and keeps
+    /// it: kernels at different thread counts differ in the last bits, so a count that changed
+    /// with the batch would break batch invariance); with `None`, on the caller's thread again.
+    /// Whether it overlaps now: never for a bundle without an online module.
+    pub fn overlap_online_forward(&mut self, intra_op_threads: Option<i32>) -> bool {
+        self.online_thread = match (&self.bundle.online, intra_op_threads) {
+            (Some(online), Some(n)) => {
+                Some(OnlineThread::spawn(online.clone(), self.bundle.device, n))
+            }
+            _ => None,
+        };
+        self.online_thread.is_some()
+    }
+
+    pub fn overlaps_online_forward(&self) -> bool {
+        self.online_thread.is_some()
+    }
+
+    /// The two denoiser forwards of a guided step on `x_in` (which requires grad): the EMA
+    /// Tweedie estimate with its autograd graph, and the online one without (the EMA value
+    /// again for a bundle with one denoiser). Adds to `timings`' forward and model-call times.
+    pub fn denoise(
+        &self,
+        x_in: &Tensor,
+        t_in: &Tensor,
+        timings: &mut StepTimings,
+    ) -> Result<(Tensor, Tensor)> {
+        let device = self.device();
+        let t0 = Instant::now();
+        let pending = self.online_thread.as_ref().map(|w| w.submit(x_in, t_in));
+        let (x0, d) = timed(device, || self.bundle.ema.run(&[x_in, t_in]));
+        timings.ema_forward += d;
+        let target = match (pending, &self.bundle.online) {
+            (Some(pending), _) => {
+                let (out, d) = pending.wait();
+                timings.online_forward += d;
+                Some(out)
+            }
+            (None, Some(online)) => {
+                let (out, d) = timed(device, || tch::no_grad(|| online.run(&[x_in, t_in])));
+                timings.online_forward += d;
+                Some(out)
+            }
+            (None, None) => None,
+        };
+        timings.model_calls += t0.elapsed();
+        let x0 = x0?;
+        let target = match target {
+            Some(out) => out?,
+            None => x0.detach(),
+        };
+        Ok((x0, target))
     }
 
     fn layout(&self, states: &[&mut PlanState]) -> Rc<FactorBatch> {
@@ -428,17 +490,7 @@ impl Sampler {
         let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
         let x_in = x_t.detach().set_requires_grad(true);
         let t_in = self.timestep_rows(states);
-        let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
-        let x0 = x0?;
-        timings.ema_forward += d;
-        let x0_target = match &self.bundle.online {
-            Some(online) => {
-                let (out, d) = timed(device, || tch::no_grad(|| online.run(&[&x_in, &t_in])));
-                timings.online_forward += d;
-                out?
-            }
-            None => x0.detach(),
-        };
+        let (x0, x0_target) = self.denoise(&x_in, &t_in, timings)?;
         let passing: Vec<MessagePassing> = states
             .iter()
             .map(|s| match s.spec.method {
@@ -498,6 +550,7 @@ impl Sampler {
             Tensor::f_run_backward(&[&objective], &[&x_in], false, false)
         });
         timings.backward += d;
+        timings.model_calls += d;
         let grad = grad?.pop().expect("one input");
 
         let x0 = x0_value;
@@ -534,6 +587,7 @@ impl Sampler {
         let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
         let x0 = x0?;
         timings.ema_forward += d;
+        timings.model_calls += d;
         let batch = self.layout(states);
         let mut x_news = Vec::with_capacity(states.len());
         for (i, s) in states.iter_mut().enumerate() {
@@ -692,15 +746,16 @@ impl Sampler {
                 x.narrow(0, 0, n).detach().set_requires_grad(true),
                 t.narrow(0, 0, n),
             );
-            let out = self.bundle.ema.run(&[&x, &t])?;
+            // Both forwards as the steps run them (on the online thread when they overlap).
+            let (out, online_out) = self.denoise(&x, &t, &mut StepTimings::default())?;
             let w = (out.sin() * 0.5).detach(); // a fixed, varied vector-Jacobian product
             let grad =
                 Tensor::f_run_backward(&[&(&out * &w).sum(Kind::Float)], &[&x], false, false)?
                     .pop()
                     .expect("one input");
             let mut v = vec![out.detach(), grad];
-            if let Some(online) = &self.bundle.online {
-                v.push(tch::no_grad(|| online.run(&[&x, &t]))?);
+            if self.bundle.online.is_some() {
+                v.push(online_out);
             }
             Ok(v)
         };

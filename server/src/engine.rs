@@ -13,6 +13,7 @@ use cvp_planner::{Bundle, Device, FinishedPlan, Method, PlanSpec, PlanState, Sam
 use cvp_proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot};
 
+use crate::config::Overlap;
 use crate::error::ServiceError;
 use crate::metrics as m;
 use crate::validation::ValidPlanRequest;
@@ -23,8 +24,31 @@ pub struct EngineConfig {
     pub device: Device,
     /// Most factors stepped together; a request larger than this still runs, alone.
     pub max_batch_factors: usize,
-    /// Intra-op threads for libtorch (None: libtorch's default).
+    /// libtorch's CPU threads (None: libtorch's default), see `configure_threads`.
     pub threads: Option<i32>,
+    pub overlap_denoisers: Overlap,
+}
+
+/// Sets the calling thread's libtorch threads and, where `overlap` says so, has `sampler` run
+/// the online forward on a thread of its own beside the EMA forward, each thread with half of
+/// `threads` for the server's lifetime (auto: on the CPU with at least 2 threads). Returns
+/// whether they overlap.
+pub fn configure_threads(sampler: &mut Sampler, threads: Option<i32>, overlap: Overlap) -> bool {
+    // libtorch's own default, read before the first call changes it.
+    static DEFAULT: std::sync::OnceLock<i32> = std::sync::OnceLock::new();
+    let threads = threads
+        .unwrap_or_else(|| *DEFAULT.get_or_init(tch::get_num_threads))
+        .max(1);
+    let wanted = match overlap {
+        Overlap::On => true,
+        Overlap::Off => false,
+        Overlap::Auto => sampler.bundle.device == Device::Cpu && threads >= 2,
+    };
+    let each = (threads / 2).max(1);
+    let overlapped = sampler.overlap_online_forward(wanted.then_some(each));
+    // Halves on both threads: no OpenMP team spins on a core the other thread computes on.
+    tch::set_num_threads(if overlapped { each } else { threads });
+    overlapped
 }
 
 /// What the engine sends back for one request: progress..., then exactly one `Done` or `Failed`.
@@ -92,11 +116,14 @@ pub fn start(
     let thread = std::thread::Builder::new()
         .name("cvp-engine".into())
         .spawn(move || {
-            if let Some(n) = config.threads {
-                tch::set_num_threads(n);
-            }
             let loaded = Bundle::load(&config.bundle, config.device)
                 .map(Sampler::new)
+                .map(|mut s| {
+                    let overlapped =
+                        configure_threads(&mut s, config.threads, config.overlap_denoisers);
+                    tracing::info!(overlapped, "denoiser forwards overlapped");
+                    s
+                })
                 .and_then(|s| {
                     let report = warm_up(&s, config.max_batch_factors)?;
                     Ok((s, report))
@@ -129,6 +156,7 @@ pub fn start(
 #[derive(Debug, Clone, Copy)]
 pub struct WarmUp {
     pub batch_invariant: bool,
+    pub denoisers_overlapped: bool,
 }
 
 /// One forward/backward of every module at the batch sizes it will see (the encoder on a
@@ -174,6 +202,7 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<W
     }
     Ok(WarmUp {
         batch_invariant: sampler.denoiser_is_batch_invariant(max_batch_factors.max(1))?,
+        denoisers_overlapped: sampler.overlaps_online_forward(),
     })
 }
 

@@ -80,7 +80,9 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         option_ranges: limits.option_ranges(),
         max_image_pixels: config.max_image_pixels,
         max_image_bytes: config.max_image_bytes,
-        batch_invariant: false, // filled in after the warm-up check
+        // Both filled in after the warm-up.
+        batch_invariant: false,
+        denoisers_overlapped: false,
         max_batch_factors: config.max_batch_factors as u32,
     };
     Ok((limits, info))
@@ -148,6 +150,7 @@ pub async fn serve(
         device,
         max_batch_factors: config.max_batch_factors,
         threads: config.threads,
+        overlap_denoisers: config.overlap_denoisers,
     });
     let shared = Arc::new(Shared {
         engine,
@@ -156,7 +159,7 @@ pub async fn serve(
         admission: Arc::new(Semaphore::new(config.max_queue)),
         max_in_flight: config.max_queue,
         ready: AtomicBool::new(false),
-        batch_invariant: AtomicBool::new(false),
+        warm_up: std::sync::OnceLock::new(),
         draining: AtomicBool::new(false),
         in_flight: Arc::new(AtomicUsize::new(0)),
     });
@@ -200,7 +203,7 @@ pub async fn serve(
         r = &mut server => return r.context("gRPC server failed during start-up"),
         r = ready => {
             let warm = r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
-            shared.batch_invariant.store(warm.batch_invariant, Ordering::SeqCst);
+            let _ = shared.warm_up.set(warm);
             ::metrics::gauge!(metrics::BATCH_INVARIANT).set(warm.batch_invariant as u8 as f64);
             ::metrics::gauge!(metrics::MAX_BATCH_FACTORS).set(config.max_batch_factors as f64);
             ::metrics::gauge!(metrics::MAX_QUEUE).set(config.max_queue as f64);

@@ -12,7 +12,7 @@ use futures::Stream;
 use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
-use crate::engine::{parse_grpc_timeout, EngineEvent, EngineHandle, Job};
+use crate::engine::{parse_grpc_timeout, EngineEvent, EngineHandle, Job, WarmUp};
 use crate::error::ServiceError;
 use crate::metrics as m;
 use crate::validation::Limits;
@@ -41,8 +41,8 @@ pub struct Shared {
     pub admission: Arc<Semaphore>,
     pub max_in_flight: usize,
     pub ready: AtomicBool,
-    /// Set from the warm-up check; reported in GetModelInfo.
-    pub batch_invariant: AtomicBool,
+    /// What the warm-up found, once it is done; reported in GetModelInfo.
+    pub warm_up: std::sync::OnceLock<WarmUp>,
     pub draining: AtomicBool,
     pub in_flight: Arc<AtomicUsize>,
 }
@@ -273,8 +273,10 @@ impl Planner for PlannerService {
         &self,
         _: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
+        let warm = self.shared.warm_up.get();
         Ok(Response::new(pb::ModelInfo {
-            batch_invariant: self.shared.batch_invariant.load(Ordering::SeqCst),
+            batch_invariant: warm.is_some_and(|w| w.batch_invariant),
+            denoisers_overlapped: warm.is_some_and(|w| w.denoisers_overlapped),
             ..self.shared.info.clone()
         }))
     }

@@ -1,6 +1,7 @@
 //! In-process measurements for docs/benchmarks.md (scripts/benchmarks.sh runs it):
 //! - the sampler's time for one request vs the "model floor": the same batched EMA forward
-//!   (with autograd), online forward and backward calls, timed alone, each sampler run followed
+//!   (with autograd), online forward (overlapped as the sampler runs it) and backward calls,
+//!   timed alone, each sampler run followed
 //!   by a floor run (the reported ratio is the median of the pairs' ratios);
 //! - the in-process plan time of a request, the reference point for gRPC overhead;
 //! - with `--grpc URL`, (c) and (d) at concurrency 1 from interleaved rounds: each round runs one
@@ -20,6 +21,8 @@ use clap::Parser;
 use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
 use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
 use cvp_proto as pb;
+use cvp_server::config::Overlap;
+use cvp_server::engine::configure_threads;
 use itertools::Itertools;
 use tch::{Kind, Tensor};
 
@@ -37,6 +40,9 @@ struct Args {
     repeats: u64,
     #[arg(long)]
     threads: Option<i32>,
+    /// As the server's `--overlap-denoisers`.
+    #[arg(long, value_enum, default_value_t = Overlap::Auto)]
+    overlap_denoisers: Overlap,
     /// Also time this many identical requests stepped together in one batch.
     #[arg(long, default_value_t = 8)]
     batch: usize,
@@ -54,6 +60,109 @@ struct Args {
     /// must print `ready`, then one plan's seconds for each line it reads.
     #[arg(long, requires = "grpc")]
     reference: Option<String>,
+    /// Time `repeats` interleaved rounds of one request and of `batch` requests, each with the
+    /// denoisers overlapped and one after another (`--overlap-denoisers on` / `off`), and
+    /// nothing else.
+    #[arg(long, conflicts_with = "grpc")]
+    compare_overlap: bool,
+}
+
+/// `n` requests (seeds 0..n) encoded, stepped together and finished: seconds and the plans.
+fn batched_plans(
+    sampler: &Sampler,
+    spec: &PlanSpec,
+    start: &Observation,
+    goal: &Observation,
+    n: usize,
+) -> anyhow::Result<(f64, Vec<cvp_planner::FinishedPlan>)> {
+    let t0 = Instant::now();
+    let mut states = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut latents = sampler.encode(&[start, goal])?.into_iter();
+        let spec = PlanSpec {
+            seed: i as u64,
+            ..spec.clone()
+        };
+        states.push(sampler.start(spec, latents.next().unwrap(), latents.next().unwrap()));
+    }
+    while !states[0].is_done() {
+        let mut refs: Vec<_> = states.iter_mut().collect();
+        for r in sampler.step(&mut refs)?.0 {
+            r?;
+        }
+    }
+    let finished = sampler.finish(&states.iter().collect::<Vec<_>>(), &vec![false; n])?;
+    Ok((t0.elapsed().as_secs_f64(), finished))
+}
+
+/// Rounds of {one request, `batch` requests} x {overlapped, sequential denoisers}, the four in
+/// the r-th of their orders; the medians of the rounds' overlapped / sequential ratios.
+fn compare_overlap(
+    sampler: &mut Sampler,
+    threads: Option<i32>,
+    spec: &PlanSpec,
+    start: &Observation,
+    goal: &Observation,
+    a: &Args,
+) -> anyhow::Result<serde_json::Value> {
+    let sides = [
+        (Overlap::On, 1),
+        (Overlap::Off, 1),
+        (Overlap::On, a.batch),
+        (Overlap::Off, a.batch),
+    ];
+    let short = PlanSpec {
+        sampling_steps: 2,
+        ..spec.clone()
+    };
+    let one = |side: usize| -> anyhow::Result<f64> {
+        let (overlap, n) = sides[side];
+        configure_threads(sampler, threads, overlap);
+        batched_plans(sampler, &short, start, goal, n)?; // warm: the new thread teams
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+    };
+    let rounds = interleave(sides.len(), a.repeats as usize, one)?;
+    let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
+    Ok(serde_json::json!({
+        "batch": a.batch,
+        "rounds": rounds.iter().map(|t| serde_json::json!({
+            "overlapped": t[0], "sequential": t[1], "overlapped_batch": t[2], "sequential_batch": t[3],
+        })).collect::<Vec<_>>(),
+        "overlapped_seconds": col(0), "sequential_seconds": col(1),
+        "overlapped_batch_seconds": col(2), "sequential_batch_seconds": col(3),
+        "overlapped_over_sequential": ratio(0, 1),
+        "overlapped_over_sequential_batch": ratio(2, 3),
+    }))
+}
+
+/// `repeats` rounds of `sides` (at most 4) measurements, round r in the r-th of their orders
+/// (so that each side follows each other one equally often); unused slots are NaN.
+fn interleave(
+    sides: usize,
+    repeats: usize,
+    mut one: impl FnMut(usize) -> anyhow::Result<f64>,
+) -> anyhow::Result<Vec<[f64; 4]>> {
+    let orders: Vec<Vec<usize>> = (0..sides).permutations(sides).collect();
+    let mut rounds = Vec::with_capacity(repeats);
+    for r in 0..repeats {
+        let mut t = [f64::NAN; 4];
+        for &side in &orders[r % orders.len()] {
+            t[side] = one(side)?;
+        }
+        rounds.push(t);
+    }
+    Ok(rounds)
+}
+
+/// The median of side i over the rounds.
+fn column_median(rounds: &[[f64; 4]]) -> impl Fn(usize) -> f64 + '_ {
+    |i| median(rounds.iter().map(|t| t[i]).collect())
+}
+
+/// The median of the rounds' ratios of side i over side j.
+fn ratio_median(rounds: &[[f64; 4]]) -> impl Fn(usize, usize) -> f64 + '_ {
+    |i, j| median(rounds.iter().map(|t| t[i] / t[j]).collect())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -65,11 +174,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() -> anyhow::Result<()> {
     cvp_planner::configure_cpu_reproducibility();
     let a = Args::parse();
-    if let Some(n) = a.threads {
-        tch::set_num_threads(n);
-    }
     let device = cvp_planner::parse_device(&a.device)?;
-    let sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
+    let mut sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
+    let overlapped = configure_threads(&mut sampler, a.threads, a.overlap_denoisers);
     let shape = sampler.bundle.latent_shape();
     let numel: i64 = shape.iter().product();
     let images = match (&a.start, &a.goal) {
@@ -110,6 +217,12 @@ fn main() -> anyhow::Result<()> {
         seed: 1,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+
+    if a.compare_overlap {
+        let rounds = compare_overlap(&mut sampler, a.threads, &spec, &start, &goal, &a)?;
+        println!("{}", serde_json::to_string(&rounds)?);
+        return Ok(());
+    }
 
     if let Some(url) = &a.grpc {
         // In-process plans as the server runs them: image decode, encode, steps, inverse dynamics.
@@ -160,10 +273,7 @@ fn main() -> anyhow::Result<()> {
         let t0 = Instant::now();
         for _ in 0..a.steps {
             let xi = x.detach().set_requires_grad(true);
-            let x0 = sampler.bundle.ema.run(&[&xi, &ts])?;
-            if let Some(online) = &sampler.bundle.online {
-                let _ = tch::no_grad(|| online.run(&[&xi, &ts]))?;
-            }
+            let (x0, _) = sampler.denoise(&xi, &ts, &mut Default::default())?;
             let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
             let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
         }
@@ -175,6 +285,8 @@ fn main() -> anyhow::Result<()> {
     let (mut plan_s, mut steps_s, mut floor_s, mut ratios) = (vec![], vec![], vec![], vec![]);
     let mut alone = None;
     let mut outside_model_s = vec![];
+    // Per step: EMA forward, online forward, backward, and the model calls' wall time.
+    let mut parts_s: [Vec<f64>; 4] = Default::default();
     for _ in 0..a.repeats {
         let t0 = Instant::now();
         let (start, goal) = observe()?;
@@ -185,11 +297,21 @@ fn main() -> anyhow::Result<()> {
             latents.next().unwrap(),
         );
         let ts = Instant::now();
-        let mut model = 0.0;
+        let mut parts = [0.0; 4];
         while !state.is_done() {
             let (mut reports, t) = sampler.step(&mut [&mut state])?;
             reports.pop().unwrap()?;
-            model += (t.ema_forward + t.online_forward + t.backward).as_secs_f64();
+            for (p, d) in
+                parts
+                    .iter_mut()
+                    .zip([t.ema_forward, t.online_forward, t.backward, t.model_calls])
+            {
+                *p += d.as_secs_f64() / a.steps as f64;
+            }
+        }
+        let model = parts[3] * a.steps as f64;
+        for (v, p) in parts_s.iter_mut().zip(parts) {
+            v.push(p);
         }
         let steps = ts.elapsed().as_secs_f64();
         outside_model_s.push((steps - model) / a.steps as f64);
@@ -202,25 +324,7 @@ fn main() -> anyhow::Result<()> {
     }
 
     // Batched: `batch` requests stepped together (different seeds), in-process.
-    let t0 = Instant::now();
-    let mut states: Vec<_> = (0..a.batch)
-        .map(|i| {
-            let mut latents = sampler.encode(&[&start, &goal]).unwrap().into_iter();
-            let spec = PlanSpec {
-                seed: i as u64,
-                ..spec.clone()
-            };
-            sampler.start(spec, latents.next().unwrap(), latents.next().unwrap())
-        })
-        .collect();
-    while !states[0].is_done() {
-        let mut refs: Vec<_> = states.iter_mut().collect();
-        for r in sampler.step(&mut refs)?.0 {
-            r?;
-        }
-    }
-    let finished = sampler.finish(&states.iter().collect::<Vec<_>>(), &vec![false; a.batch])?;
-    let batched = t0.elapsed().as_secs_f64();
+    let (batched, finished) = batched_plans(&sampler, &spec, &start, &goal, a.batch)?;
     // Batch invariance: the request with the alone run's seed, planned beside the others.
     let invariance = match (alone, finished.get(spec.seed as usize)) {
         (Some(alone), Some(beside)) => {
@@ -233,6 +337,7 @@ fn main() -> anyhow::Result<()> {
     let (plan, steps, floor) = (median(plan_s), median(steps_s), median(floor_s));
     let ratio = median(ratios);
     let outside_model = median(outside_model_s);
+    let [ema_forward, online_forward, backward, model_calls] = parts_s.map(median);
     println!(
         "{}",
         serde_json::json!({
@@ -242,6 +347,9 @@ fn main() -> anyhow::Result<()> {
             "batch": a.batch, "batched_plans_seconds": batched, "batched_speedup": plan * a.batch as f64 / batched,
             "batch_invariance_relative_difference": invariance,
             "sampler_outside_model_seconds_per_step": outside_model,
+            "step_seconds": { "ema_forward": ema_forward, "online_forward": online_forward,
+                "backward": backward, "model_calls": model_calls },
+            "overlapped_denoisers": overlapped,
         })
     );
     Ok(())
@@ -378,17 +486,8 @@ fn interleaved_rounds(
     for side in 0..sides {
         one(side)?; // warm-up: connection, caches
     }
-    let orders: Vec<Vec<usize>> = (0..sides).permutations(sides).collect();
-    let mut rounds = Vec::new();
-    for r in 0..repeats {
-        let mut t = [f64::NAN; 4];
-        for &side in &orders[r % orders.len()] {
-            t[side] = one(side)?;
-        }
-        rounds.push(t);
-    }
-    let col = |i: usize| median(rounds.iter().map(|t| t[i]).collect());
-    let ratio = |i: usize, j: usize| median(rounds.iter().map(|t| t[i] / t[j]).collect());
+    let rounds = interleave(sides, repeats, one)?;
+    let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
     let python = sides == 4;
     Ok(serde_json::json!({
         "rounds": rounds.iter().map(|t| serde_json::json!({

@@ -1,0 +1,87 @@
+//! The online denoiser's forward on a thread of its own, so that it overlaps the EMA forward
+//! on the caller's thread (the two are independent until the losses, Algorithm 1 lines 4-5).
+//! On a small CPU model the two single-stream forwards side by side beat one after the other
+//! with both cores each (libtorch's intra-op parallelism gains little on small GEMMs and its
+//! OpenMP team spins at every barrier); see docs/sampler.md, "Overlapped denoisers".
+
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tch::{Device, Tensor};
+
+use crate::bundle::TorchModule;
+use crate::error::{PlannerError, Result};
+
+struct Job {
+    x: Tensor,
+    t: Tensor,
+    reply: mpsc::SyncSender<(Result<Tensor>, Duration)>,
+}
+
+/// A thread that owns nothing but a handle on the online module and runs its forward on request.
+pub struct OnlineThread {
+    jobs: Option<mpsc::Sender<Job>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// A submitted forward; `wait` gives its output and the time the thread spent on it.
+pub struct PendingForward(mpsc::Receiver<(Result<Tensor>, Duration)>);
+
+impl PendingForward {
+    pub fn wait(self) -> (Result<Tensor>, Duration) {
+        self.0.recv().unwrap_or_else(|_| {
+            (
+                Err(PlannerError::Device(
+                    "the online denoiser's thread has stopped".into(),
+                )),
+                Duration::ZERO,
+            )
+        })
+    }
+}
+
+impl OnlineThread {
+    /// Starts the thread with `intra_op_threads` libtorch threads of its own.
+    pub fn spawn(module: Arc<TorchModule>, device: Device, intra_op_threads: i32) -> Self {
+        let (jobs, rx) = mpsc::channel::<Job>();
+        let thread = std::thread::Builder::new()
+            .name("cvp-online".into())
+            .spawn(move || {
+                tch::set_num_threads(intra_op_threads);
+                let _guard = tch::no_grad_guard();
+                for job in rx {
+                    let (out, busy) =
+                        crate::sampler::timed(device, || module.run(&[&job.x, &job.t]));
+                    let _ = job.reply.send((out, busy));
+                }
+            })
+            .expect("spawn the online denoiser's thread");
+        Self {
+            jobs: Some(jobs),
+            thread: Some(thread),
+        }
+    }
+
+    /// Starts the forward of `x` (no autograd) at timesteps `t`.
+    pub fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward {
+        let (reply, rx) = mpsc::sync_channel(1);
+        let job = Job {
+            x: x.detach(),
+            t: t.shallow_clone(),
+            reply,
+        };
+        // A send error drops `reply`, and `wait` then reports the stopped thread.
+        let _ = self.jobs.as_ref().expect("open until drop").send(job);
+        PendingForward(rx)
+    }
+}
+
+impl Drop for OnlineThread {
+    fn drop(&mut self) {
+        drop(self.jobs.take());
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}

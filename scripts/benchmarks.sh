@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Serving benchmarks, side by side in one run, written to docs/benchmarks.md (and printed):
 #  (a) throughput and p50/p99 at concurrency 1, 4, 8, 16 vs sequential (cvp-client bench)
-#  (b) sampler time over the model floor (cvp-bench: the same batched calls timed alone)
+#  (b) sampler time over the model floor (cvp-bench: the same batched calls timed alone), and
+#      the denoisers overlapped vs one after the other (cvp-bench --compare-overlap)
 #  (c) end-to-end gRPC plan time over the in-process sampler
 #  (d) Rust server vs the Python reference sampler (latency at c=1, throughput at c=8)
 #  (c) and (d) latency come from interleaved rounds (cvp-bench --grpc): one in-process plan, one
@@ -46,6 +47,9 @@ done
 echo "(b, c) in-process sampler and model floor" >&2
 ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 15 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
+echo "(b) overlapped vs sequential denoisers" >&2
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 24 --threads "$threads" \
+  --start "$start_png" --goal "$goal_png" --compare-overlap > "$work/overlap.json"
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/python.json"

@@ -10,6 +10,7 @@ work, bundle, factors, steps, soak, threads = Path(sys.argv[1]), *sys.argv[2:7]
 load = lambda name: json.loads((work / name).read_text())
 conc = {c: load(f"conc_{c}.json") for c in (1, 4, 8, 16)}
 inproc, python, soak_r = load("inproc.json"), load("python.json"), load("soak.json")
+overlap = load("overlap.json")
 rss_warm, rss_end = (int((work / f).read_text()) for f in ("rss_warm", "rss_end"))
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 cores = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
@@ -26,7 +27,9 @@ p(f"Produced by `scripts/benchmarks.sh` on {datetime.date.today().isoformat()}, 
   f"{cores} cores, {int(mem) // 1024 // 1024} GiB RAM, CPU only (device `cpu`). Bundle `{bundle}`; "
   f"request: compositional sync+async, {factors} factors, {steps} DDIM steps, seed 1, start/goal "
   f"`examples/{{start,goal}}.png`; {threads} libtorch thread(s) in the server, `cvp-bench` and the Python "
-  f"reference alike (`CVP_BENCH_THREADS`). All rows were measured in the same run, side by side; the "
+  f"reference alike (`CVP_BENCH_THREADS`); the server and `cvp-bench` "
+  f"{'overlap the two denoisers, one thread each' if inproc['overlapped_denoisers'] else 'run the denoisers one after the other'} "
+  f"(`--overlap-denoisers auto`), the reference runs them one after the other. All rows were measured in the same run, side by side; the "
   f"machine is shared and noisy, so read ratios, not absolute seconds.\n")
 p("## (a) Concurrency sweep (`cvp-client bench`, gRPC, release build)\n")
 p("| concurrency | requests | ok | throughput (plans/s) | vs sequential | p50 (s) | p90 (s) | p99 (s) |")
@@ -47,7 +50,7 @@ p("| measurement | sampler | model calls | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
 p(f"| separate floor runs: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | <= 1.05 | {verdict(in_run <= 1.05)} |")
-p("\nFloor: the same batched EMA forward with autograd, online forward and backward, "
+p("\nFloor: the same batched EMA forward with autograd, online forward (overlapped as in the sampler) and backward, "
   f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of {inproc['repeats']} sampler "
   f"runs is followed by a floor run; the ratio is the median of the {inproc['repeats']} pairs' ratios, the seconds are "
   "medians. The second row splits the sampler's own steps: the model calls as timed inside the "
@@ -55,8 +58,24 @@ p("\nFloor: the same batched EMA forward with autograd, online forward and backw
   f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
   "noise between the two numbers.\n")
-rounds = load("rounds.json")
 quartiles = lambda v: (sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4])
+o_rounds = overlap["rounds"]
+o_spread = lambda a, b: "%.3f-%.3f" % quartiles([r[a] / r[b] for r in o_rounds])
+p("## Overlapped denoisers vs one after the other (in-process, same run)\n")
+p("| workload | overlapped (s) | one after the other (s) | ratio | middle half of the rounds |")
+p("| --- | --- | --- | --- | --- |")
+p(f"| one request ({factors} factors) | {overlap['overlapped_seconds']:.4f} | {overlap['sequential_seconds']:.4f} | "
+  f"{overlap['overlapped_over_sequential']:.3f} | {o_spread('overlapped', 'sequential')} |")
+p(f"| {overlap['batch']} requests stepped together ({overlap['batch'] * int(factors)} factors) | "
+  f"{overlap['overlapped_batch_seconds']:.4f} | {overlap['sequential_batch_seconds']:.4f} | "
+  f"{overlap['overlapped_over_sequential_batch']:.3f} | {o_spread('overlapped_batch', 'sequential_batch')} |")
+p(f"\nOverlapped: the online denoiser's forward runs on a thread of its own while the EMA forward runs "
+  f"on the engine's, each with {max(1, int(threads) // 2)} libtorch thread(s), and everything else "
+  f"on the engine's with as many; one after the other: both forwards on the engine's thread with "
+  f"{threads}. The same process switches between the two (`cvp-bench --compare-overlap`), in "
+  f"{len(o_rounds)} interleaved rounds of the four plans, 50 ms apart, each after a 2-step "
+  "warm-up of the new thread teams; each ratio is the median of the rounds' ratios.\n")
+rounds = load("rounds.json")
 ratios = lambda a, b: [r[a] / r[b] for r in rounds["rounds"]]
 ratio_c, ratio_c_quiet = rounds["grpc_over_in_process"], rounds["grpc_no_progress_over_in_process"]
 lat_ratio, lat_ratio_quiet = rounds["grpc_over_python"], rounds["grpc_no_progress_over_python"]

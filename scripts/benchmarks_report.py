@@ -27,9 +27,9 @@ p(f"Produced by `scripts/benchmarks.sh` on {datetime.date.today().isoformat()}, 
   f"{cores} cores, {int(mem) // 1024 // 1024} GiB RAM, CPU only (device `cpu`). Bundle `{bundle}`; "
   f"request: compositional sync+async, {factors} factors, {steps} DDIM steps, seed 1, start/goal "
   f"`examples/{{start,goal}}.png`; {threads} libtorch thread(s) in the server, `cvp-bench` and the Python "
-  f"reference alike (`CVP_BENCH_THREADS`); the server and `cvp-bench` "
-  f"{'overlap the two denoisers, one thread each' if inproc['overlapped_denoisers'] else 'run the denoisers one after the other'} "
-  f"(`--overlap-denoisers auto`), the reference runs them one after the other. All rows were measured in the same run, side by side; the "
+  f"reference alike (`CVP_BENCH_THREADS`); the server and `cvp-bench` overlap the two denoisers' "
+  f"forwards in steps of at most {inproc['overlap_max_factors']} factors (`--overlap-max-factors`, "
+  f"the default), the reference runs them one after the other. All rows were measured in the same run, side by side; the "
   f"machine is shared and noisy, so read ratios, not absolute seconds.\n")
 p("## (a) Concurrency sweep (`cvp-client bench`, gRPC, release build)\n")
 p("| concurrency | requests | ok | throughput (plans/s) | vs sequential | p50 (s) | p90 (s) | p99 (s) |")
@@ -70,9 +70,12 @@ p(f"| {overlap['batch']} requests stepped together ({overlap['batch'] * int(fact
   f"{overlap['overlapped_batch_seconds']:.4f} | {overlap['sequential_batch_seconds']:.4f} | "
   f"{overlap['overlapped_over_sequential_batch']:.3f} | {o_spread('overlapped_batch', 'sequential_batch')} |")
 p(f"\nOverlapped: the online denoiser's forward runs on a thread of its own while the EMA forward runs "
-  f"on the engine's, each with {max(1, int(threads) // 2)} libtorch thread(s), and everything else "
-  f"on the engine's with as many; one after the other: both forwards on the engine's thread with "
-  f"{threads}. The same process switches between the two (`cvp-bench --compare-overlap`), in "
+  f"on the engine's, each with {max(1, int(threads) // 2)} libtorch thread(s), and the rest of the step "
+  f"on the engine's with as many; one after the other: both forwards and the rest on the engine's "
+  f"thread with {threads}; the tokenizer and inverse dynamics always with {threads}. The server "
+  f"overlaps steps of at most {inproc['overlap_max_factors']} factors (the first row), and runs "
+  "larger ones one after the other (the second row is why). The same process switches between the two "
+  "(`cvp-bench --compare-overlap`), in "
   f"{len(o_rounds)} interleaved rounds of the four plans, 50 ms apart, each after a 2-step "
   "warm-up of the new thread teams; each ratio is the median of the rounds' ratios.\n")
 rounds = load("rounds.json")

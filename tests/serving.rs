@@ -223,11 +223,12 @@ async fn alone_and_beside_others(
 
 /// Batch invariance, on a random-weight bundle and on the trained demo bundle, whose guided
 /// sampler turns a 1e-7 difference in one step into percent-level differences of the plan:
-/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical, also
-/// with the denoisers' forwards overlapped on two threads.
+/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical. The
+/// last case overlaps the denoisers (one thread each) when the request runs alone (3 factors)
+/// but not in the batch (2 threads for both, one after the other).
 #[tokio::test]
 async fn plans_are_batch_invariant() {
-    let overlapped = ["--threads", "2", "--overlap-denoisers", "on"];
+    let overlapped = ["--threads", "2", "--overlap-max-factors", "4"];
     for (bundle, steps, extra) in [
         (random_bundle("cosmos"), 60, &[][..]),
         (repo_root().join("bundles/demo"), 50, &[][..]),
@@ -243,7 +244,10 @@ async fn plans_are_batch_invariant() {
             bundle.display()
         );
         assert_eq!(info.max_batch_factors, 64);
-        assert_eq!(info.denoisers_overlapped, !extra.is_empty());
+        assert_eq!(
+            info.overlap_max_factors,
+            if extra.is_empty() { 0 } else { 4 }
+        );
         let (alone, together) =
             alone_and_beside_others(&srv, image_request(options(3, steps, 42))).await;
         let d = max_rel_diff(&alone, &together);

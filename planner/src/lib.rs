@@ -15,6 +15,7 @@ pub mod schedule;
 
 pub use bundle::{Bundle, Manifest, Precision};
 pub use error::{PlannerError, Result};
+pub use online_thread::ThreadPlan;
 pub use sampler::{
     FinishedPlan, MessagePassing, Method, PlanSpec, PlanState, Sampler, StepReport, StepTimings,
 };

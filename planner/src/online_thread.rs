@@ -13,6 +13,23 @@ use tch::{Device, Tensor};
 use crate::bundle::TorchModule;
 use crate::error::{PlannerError, Result};
 
+/// How a sampler shares libtorch's CPU threads (`Sampler::share_threads`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ThreadPlan {
+    /// libtorch threads in all.
+    pub threads: i32,
+    /// Guided steps of at most this many factors run the online forward on its own thread
+    /// beside the EMA forward, each thread with half of `threads`; larger steps and everything
+    /// else use all of them on the caller's thread (0: never overlap).
+    pub overlap_max_factors: usize,
+}
+
+impl ThreadPlan {
+    pub fn half(&self) -> i32 {
+        (self.threads / 2).max(1)
+    }
+}
+
 struct Job {
     x: Tensor,
     t: Tensor,

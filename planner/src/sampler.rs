@@ -6,7 +6,7 @@
 //! results do not depend on the rest of the batch (`FactorBatch`). See docs/sampler.md for the
 //! exact computation.
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
@@ -22,7 +22,7 @@ use crate::guidance::{
 };
 use crate::noise;
 use crate::observation::Observation;
-use crate::online_thread::OnlineThread;
+use crate::online_thread::{OnlineThread, ThreadPlan};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessagePassing {
@@ -153,8 +153,12 @@ pub struct FinishedPlan {
 
 pub struct Sampler {
     pub bundle: Bundle,
-    /// Runs the online forward beside the EMA forward (`overlap_online_forward`).
+    /// Set by `share_threads`; without it the caller's thread count is left alone.
+    thread_plan: Option<ThreadPlan>,
+    /// Runs the online forward beside the EMA forward.
     online_thread: Option<OnlineThread>,
+    /// The caller thread's libtorch thread count as last set here.
+    threads_now: Cell<i32>,
     /// Layouts of recent batch compositions (a batch keeps its composition for many steps).
     layouts: RefCell<HashMap<Vec<usize>, Rc<FactorBatch>>>,
 }
@@ -185,28 +189,70 @@ impl Sampler {
     pub fn new(bundle: Bundle) -> Self {
         Self {
             bundle,
+            thread_plan: None,
             online_thread: None,
+            threads_now: Cell::new(0),
             layouts: RefCell::default(),
         }
     }
 
-    /// With `Some(n)` the online forward runs from now on on its own thread with `n` libtorch
-    /// threads, overlapping the EMA forward (the caller sets its own thread's count, and keeps
-    /// it: kernels at different thread counts differ in the last bits, so a count that changed
-    /// with the batch would break batch invariance); with `None`, on the caller's thread again.
-    /// Whether it overlaps now: never for a bundle without an online module.
-    pub fn overlap_online_forward(&mut self, intra_op_threads: Option<i32>) -> bool {
-        self.online_thread = match (&self.bundle.online, intra_op_threads) {
-            (Some(online), Some(n)) => {
-                Some(OnlineThread::spawn(online.clone(), self.bundle.device, n))
-            }
+    /// From now on the sampler sets the calling thread's libtorch threads as `plan` says, and
+    /// runs the online forward of small guided steps on a thread of its own. The tokenizer
+    /// always runs with all the threads: its convolutions round differently at other counts,
+    /// and a request's latents must not depend on the batch it will join (the denoisers and
+    /// the step's other ops give the same bits at 1 and 2 threads, `tests/serving.rs`). Returns
+    /// the plan in use: no overlap for a bundle without an online module.
+    pub fn share_threads(&mut self, plan: ThreadPlan) -> ThreadPlan {
+        let overlap = plan.overlap_max_factors > 0;
+        self.online_thread = match &self.bundle.online {
+            Some(online) if overlap => Some(OnlineThread::spawn(
+                online.clone(),
+                self.bundle.device,
+                plan.half(),
+            )),
             _ => None,
         };
-        self.online_thread.is_some()
+        let plan = ThreadPlan {
+            overlap_max_factors: if self.online_thread.is_some() {
+                plan.overlap_max_factors
+            } else {
+                0
+            },
+            ..plan
+        };
+        self.thread_plan = Some(plan);
+        self.threads_now.set(0);
+        self.use_all_threads();
+        plan
     }
 
-    pub fn overlaps_online_forward(&self) -> bool {
-        self.online_thread.is_some()
+    pub fn thread_plan(&self) -> Option<ThreadPlan> {
+        self.thread_plan
+    }
+
+    fn use_threads(&self, n: i32) {
+        if self.threads_now.replace(n) != n {
+            tch::set_num_threads(n);
+        }
+    }
+
+    fn use_all_threads(&self) {
+        if let Some(plan) = self.thread_plan {
+            self.use_threads(plan.threads);
+        }
+    }
+
+    /// The online thread if a step of `factors` overlaps its forwards, after setting the
+    /// caller's threads for the step.
+    fn overlapping(&self, factors: usize) -> Option<&OnlineThread> {
+        let plan = self.thread_plan?;
+        let thread = (self.online_thread.as_ref()).filter(|_| factors <= plan.overlap_max_factors);
+        self.use_threads(if thread.is_some() {
+            plan.half()
+        } else {
+            plan.threads
+        });
+        thread
     }
 
     /// The two denoiser forwards of a guided step on `x_in` (which requires grad): the EMA
@@ -220,7 +266,7 @@ impl Sampler {
     ) -> Result<(Tensor, Tensor)> {
         let device = self.device();
         let t0 = Instant::now();
-        let pending = self.online_thread.as_ref().map(|w| w.submit(x_in, t_in));
+        let pending = (self.overlapping(x_in.size()[0] as usize)).map(|w| w.submit(x_in, t_in));
         let (x0, d) = timed(device, || self.bundle.ema.run(&[x_in, t_in]));
         timings.ema_forward += d;
         let target = match (pending, &self.bundle.online) {
@@ -267,6 +313,7 @@ impl Sampler {
 
     /// Observations -> diffusion latents `[C,h,w]`, images through one batched encoder call.
     pub fn encode(&self, observations: &[&Observation]) -> Result<Vec<Tensor>> {
+        self.use_all_threads();
         let device = self.device();
         let shape = self.frame_shape();
         let pixels: Vec<Tensor> = observations
@@ -643,6 +690,7 @@ impl Sampler {
 
     /// Merged plan, actions (one batched inverse-dynamics call) and optional decoded frames.
     pub fn finish(&self, states: &[&PlanState], decode: &[bool]) -> Result<Vec<FinishedPlan>> {
+        self.use_all_threads();
         let _guard = tch::no_grad_guard();
         let device = self.device();
         let plans: Vec<Tensor> = states
@@ -712,6 +760,7 @@ impl Sampler {
 
     /// Decodes merged latent frames `[L,C,h,w]` to PNGs (empty for state-space bundles).
     pub fn decode_frames(&self, plan: &Tensor) -> Result<Vec<Vec<u8>>> {
+        self.use_all_threads();
         let Some(tok) = &self.bundle.tokenizer else {
             return Ok(Vec::new());
         };

@@ -53,14 +53,14 @@ pub struct ServerArgs {
     /// On SIGTERM/SIGINT, how long in-flight plans may run before exit [default: 30].
     #[arg(long, env = "CVP_DRAIN_GRACE_SECONDS")]
     pub drain_grace_seconds: Option<f64>,
-    /// libtorch's CPU threads: intra-op threads, split in two halves when the denoisers overlap
-    /// [default: libtorch's choice, one per core].
+    /// libtorch's CPU threads [default: libtorch's choice, one per core].
     #[arg(long, env = "CVP_THREADS")]
     pub threads: Option<i32>,
-    /// Run the online denoiser's forward on its own thread beside the EMA forward; auto: on for
-    /// the CPU with at least 2 threads and a bundle with an online module [default: auto].
-    #[arg(long, env = "CVP_OVERLAP_DENOISERS")]
-    pub overlap_denoisers: Option<Overlap>,
+    /// Guided steps of at most this many factors run the online denoiser's forward on a thread
+    /// of its own beside the EMA forward, each with half the threads; 0: never [default: 8 on
+    /// the CPU with at least 2 threads, else 0].
+    #[arg(long, env = "CVP_OVERLAP_MAX_FACTORS")]
+    pub overlap_max_factors: Option<usize>,
     /// Log format: plain or json [default: plain].
     #[arg(long, env = "CVP_LOG_FORMAT")]
     pub log_format: Option<String>,
@@ -92,20 +92,10 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     pub drain_grace: std::time::Duration,
     pub threads: Option<i32>,
-    pub overlap_denoisers: Overlap,
+    pub overlap_max_factors: Option<usize>,
     pub json_logs: bool,
     pub tls: Option<TlsFiles>,
     pub auth_token: Option<String>,
-}
-
-/// `--overlap-denoisers`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Overlap {
-    #[default]
-    Auto,
-    On,
-    Off,
 }
 
 #[derive(Debug, Clone)]
@@ -191,7 +181,7 @@ impl ServerArgs {
             max_message_bytes: pick!(max_message_bytes).unwrap_or(64 << 20),
             drain_grace: std::time::Duration::from_secs_f64(drain),
             threads: pick!(threads),
-            overlap_denoisers: pick!(overlap_denoisers).unwrap_or_default(),
+            overlap_max_factors: pick!(overlap_max_factors),
             json_logs: log_format == "json",
             tls,
             auth_token: pick!(auth_token),

@@ -9,11 +9,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cvp_planner::observation::Observation;
-use cvp_planner::{Bundle, Device, FinishedPlan, Method, PlanSpec, PlanState, Sampler, StepReport};
+use cvp_planner::{
+    Bundle, Device, FinishedPlan, Method, PlanSpec, PlanState, Sampler, StepReport, ThreadPlan,
+};
 use cvp_proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot};
 
-use crate::config::Overlap;
 use crate::error::ServiceError;
 use crate::metrics as m;
 use crate::validation::ValidPlanRequest;
@@ -26,29 +27,38 @@ pub struct EngineConfig {
     pub max_batch_factors: usize,
     /// libtorch's CPU threads (None: libtorch's default), see `configure_threads`.
     pub threads: Option<i32>,
-    pub overlap_denoisers: Overlap,
+    /// `--overlap-max-factors` (None: the default, see `configure_threads`).
+    pub overlap_max_factors: Option<usize>,
 }
 
-/// Sets the calling thread's libtorch threads and, where `overlap` says so, has `sampler` run
-/// the online forward on a thread of its own beside the EMA forward, each thread with half of
-/// `threads` for the server's lifetime (auto: on the CPU with at least 2 threads). Returns
-/// whether they overlap.
-pub fn configure_threads(sampler: &mut Sampler, threads: Option<i32>, overlap: Overlap) -> bool {
+/// Above this many factors a step runs the denoisers one after the other with all the threads:
+/// on this project's 2-core box one 3-factor request plans faster overlapped, 8 requests of 3
+/// slower (docs/benchmarks.md, "Overlapped denoisers").
+pub const DEFAULT_OVERLAP_MAX_FACTORS: usize = 8;
+
+/// Hands `sampler` its thread plan: `threads` libtorch threads (default: libtorch's), and the
+/// denoisers overlapped in steps of at most `overlap_max_factors` factors (default: 8 on the CPU
+/// with at least 2 threads, else never). Returns the plan in use.
+pub fn configure_threads(
+    sampler: &mut Sampler,
+    threads: Option<i32>,
+    overlap_max_factors: Option<usize>,
+) -> ThreadPlan {
     // libtorch's own default, read before the first call changes it.
     static DEFAULT: std::sync::OnceLock<i32> = std::sync::OnceLock::new();
     let threads = threads
         .unwrap_or_else(|| *DEFAULT.get_or_init(tch::get_num_threads))
         .max(1);
-    let wanted = match overlap {
-        Overlap::On => true,
-        Overlap::Off => false,
-        Overlap::Auto => sampler.bundle.device == Device::Cpu && threads >= 2,
-    };
-    let each = (threads / 2).max(1);
-    let overlapped = sampler.overlap_online_forward(wanted.then_some(each));
-    // Halves on both threads: no OpenMP team spins on a core the other thread computes on.
-    tch::set_num_threads(if overlapped { each } else { threads });
-    overlapped
+    let overlap_max_factors =
+        overlap_max_factors.unwrap_or(if sampler.bundle.device == Device::Cpu && threads >= 2 {
+            DEFAULT_OVERLAP_MAX_FACTORS
+        } else {
+            0
+        });
+    sampler.share_threads(ThreadPlan {
+        threads,
+        overlap_max_factors,
+    })
 }
 
 /// What the engine sends back for one request: progress..., then exactly one `Done` or `Failed`.
@@ -119,9 +129,13 @@ pub fn start(
             let loaded = Bundle::load(&config.bundle, config.device)
                 .map(Sampler::new)
                 .map(|mut s| {
-                    let overlapped =
-                        configure_threads(&mut s, config.threads, config.overlap_denoisers);
-                    tracing::info!(overlapped, "denoiser forwards overlapped");
+                    let plan =
+                        configure_threads(&mut s, config.threads, config.overlap_max_factors);
+                    tracing::info!(
+                        threads = plan.threads,
+                        overlap_max_factors = plan.overlap_max_factors,
+                        "libtorch threads"
+                    );
                     s
                 })
                 .and_then(|s| {
@@ -156,7 +170,8 @@ pub fn start(
 #[derive(Debug, Clone, Copy)]
 pub struct WarmUp {
     pub batch_invariant: bool,
-    pub denoisers_overlapped: bool,
+    /// The thread plan's `overlap_max_factors` (0: the denoisers never overlap).
+    pub overlap_max_factors: usize,
 }
 
 /// One forward/backward of every module at the batch sizes it will see (the encoder on a
@@ -202,7 +217,7 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<W
     }
     Ok(WarmUp {
         batch_invariant: sampler.denoiser_is_batch_invariant(max_batch_factors.max(1))?,
-        denoisers_overlapped: sampler.overlaps_online_forward(),
+        overlap_max_factors: sampler.thread_plan().map_or(0, |p| p.overlap_max_factors),
     })
 }
 

@@ -82,7 +82,7 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         max_image_bytes: config.max_image_bytes,
         // Both filled in after the warm-up.
         batch_invariant: false,
-        denoisers_overlapped: false,
+        overlap_max_factors: 0,
         max_batch_factors: config.max_batch_factors as u32,
     };
     Ok((limits, info))
@@ -150,7 +150,7 @@ pub async fn serve(
         device,
         max_batch_factors: config.max_batch_factors,
         threads: config.threads,
-        overlap_denoisers: config.overlap_denoisers,
+        overlap_max_factors: config.overlap_max_factors,
     });
     let shared = Arc::new(Shared {
         engine,

@@ -276,7 +276,7 @@ impl Planner for PlannerService {
         let warm = self.shared.warm_up.get();
         Ok(Response::new(pb::ModelInfo {
             batch_invariant: warm.is_some_and(|w| w.batch_invariant),
-            denoisers_overlapped: warm.is_some_and(|w| w.denoisers_overlapped),
+            overlap_max_factors: warm.map_or(0, |w| w.overlap_max_factors as u32),
             ..self.shared.info.clone()
         }))
     }

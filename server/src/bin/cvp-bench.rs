@@ -21,7 +21,6 @@ use clap::Parser;
 use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
 use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
 use cvp_proto as pb;
-use cvp_server::config::Overlap;
 use cvp_server::engine::configure_threads;
 use itertools::Itertools;
 use tch::{Kind, Tensor};
@@ -40,9 +39,9 @@ struct Args {
     repeats: u64,
     #[arg(long)]
     threads: Option<i32>,
-    /// As the server's `--overlap-denoisers`.
-    #[arg(long, value_enum, default_value_t = Overlap::Auto)]
-    overlap_denoisers: Overlap,
+    /// As the server's `--overlap-max-factors`.
+    #[arg(long)]
+    overlap_max_factors: Option<usize>,
     /// Also time this many identical requests stepped together in one batch.
     #[arg(long, default_value_t = 8)]
     batch: usize,
@@ -61,8 +60,8 @@ struct Args {
     #[arg(long, requires = "grpc")]
     reference: Option<String>,
     /// Time `repeats` interleaved rounds of one request and of `batch` requests, each with the
-    /// denoisers overlapped and one after another (`--overlap-denoisers on` / `off`), and
-    /// nothing else.
+    /// denoisers overlapped whatever the factors and one after the other (`--overlap-max-factors`
+    /// huge / 0), and nothing else.
     #[arg(long, conflicts_with = "grpc")]
     compare_overlap: bool,
 }
@@ -105,19 +104,14 @@ fn compare_overlap(
     goal: &Observation,
     a: &Args,
 ) -> anyhow::Result<serde_json::Value> {
-    let sides = [
-        (Overlap::On, 1),
-        (Overlap::Off, 1),
-        (Overlap::On, a.batch),
-        (Overlap::Off, a.batch),
-    ];
+    let sides = [(usize::MAX, 1), (0, 1), (usize::MAX, a.batch), (0, a.batch)];
     let short = PlanSpec {
         sampling_steps: 2,
         ..spec.clone()
     };
     let one = |side: usize| -> anyhow::Result<f64> {
         let (overlap, n) = sides[side];
-        configure_threads(sampler, threads, overlap);
+        configure_threads(sampler, threads, Some(overlap));
         batched_plans(sampler, &short, start, goal, n)?; // warm: the new thread teams
         std::thread::sleep(std::time::Duration::from_millis(50));
         Ok(batched_plans(sampler, spec, start, goal, n)?.0)
@@ -176,7 +170,7 @@ fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let device = cvp_planner::parse_device(&a.device)?;
     let mut sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
-    let overlapped = configure_threads(&mut sampler, a.threads, a.overlap_denoisers);
+    let thread_plan = configure_threads(&mut sampler, a.threads, a.overlap_max_factors);
     let shape = sampler.bundle.latent_shape();
     let numel: i64 = shape.iter().product();
     let images = match (&a.start, &a.goal) {
@@ -349,7 +343,7 @@ fn main() -> anyhow::Result<()> {
             "sampler_outside_model_seconds_per_step": outside_model,
             "step_seconds": { "ema_forward": ema_forward, "online_forward": online_forward,
                 "backward": backward, "model_calls": model_calls },
-            "overlapped_denoisers": overlapped,
+            "threads": thread_plan.threads, "overlap_max_factors": thread_plan.overlap_max_factors,
         })
     );
     Ok(())

@@ -62,22 +62,26 @@ quartiles = lambda v: (sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4])
 o_rounds = overlap["rounds"]
 o_spread = lambda a, b: "%.3f-%.3f" % quartiles([r[a] / r[b] for r in o_rounds])
 p("## Overlapped denoisers vs one after the other (in-process, same run)\n")
-p("| workload | overlapped (s) | one after the other (s) | ratio | middle half of the rounds |")
-p("| --- | --- | --- | --- | --- |")
+o_fastest = lambda a, b: min(r[a] for r in o_rounds) / min(r[b] for r in o_rounds)
+p("| workload | overlapped (s) | one after the other (s) | ratio | middle half of the rounds | fastest of each side |")
+p("| --- | --- | --- | --- | --- | --- |")
 p(f"| one request ({factors} factors) | {overlap['overlapped_seconds']:.4f} | {overlap['sequential_seconds']:.4f} | "
-  f"{overlap['overlapped_over_sequential']:.3f} | {o_spread('overlapped', 'sequential')} |")
+  f"{overlap['overlapped_over_sequential']:.3f} | {o_spread('overlapped', 'sequential')} | "
+  f"{o_fastest('overlapped', 'sequential'):.3f} |")
 p(f"| {overlap['batch']} requests stepped together ({overlap['batch'] * int(factors)} factors) | "
   f"{overlap['overlapped_batch_seconds']:.4f} | {overlap['sequential_batch_seconds']:.4f} | "
-  f"{overlap['overlapped_over_sequential_batch']:.3f} | {o_spread('overlapped_batch', 'sequential_batch')} |")
+  f"{overlap['overlapped_over_sequential_batch']:.3f} | {o_spread('overlapped_batch', 'sequential_batch')} | "
+  f"{o_fastest('overlapped_batch', 'sequential_batch'):.3f} |")
 p(f"\nOverlapped: the online denoiser's forward runs on a thread of its own while the EMA forward runs "
   f"on the engine's, each with {max(1, int(threads) // 2)} libtorch thread(s), and the rest of the step "
   f"on the engine's with as many; one after the other: both forwards and the rest on the engine's "
   f"thread with {threads}; the tokenizer and inverse dynamics always with {threads}. The server "
-  f"overlaps steps of at most {inproc['overlap_max_factors']} factors (the first row), and runs "
-  "larger ones one after the other (the second row is why). The same process switches between the two "
+  f"overlaps steps of at most {inproc['overlap_max_factors']} factors (the first row); larger "
+  "batches (the second row: no steady gain) run one after the other. The same process switches between the two "
   "(`cvp-bench --compare-overlap`), in "
   f"{len(o_rounds)} interleaved rounds of the four plans, 50 ms apart, each after a 2-step "
-  "warm-up of the new thread teams; each ratio is the median of the rounds' ratios.\n")
+  "warm-up of the new thread teams; each ratio is the median of the rounds' ratios, and the last "
+  "column the fastest plan of one side over the fastest of the other (the least disturbed runs).\n")
 rounds = load("rounds.json")
 ratios = lambda a, b: [r[a] / r[b] for r in rounds["rounds"]]
 ratio_c, ratio_c_quiet = rounds["grpc_over_in_process"], rounds["grpc_no_progress_over_in_process"]

@@ -53,9 +53,9 @@ echo "(b) overlapped vs sequential denoisers" >&2
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/python.json"
-echo "(c, d) latency at concurrency 1: $rounds interleaved rounds" >&2
+echo "(c, d) latency at concurrency 1: $rounds interleaved rounds; (d) throughput: 12 rounds of 8 plans" >&2
 ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats "$rounds" --threads "$threads" \
-  --start "$start_png" --goal "$goal_png" --grpc "http://127.0.0.1:$grpc" \
+  --start "$start_png" --goal "$goal_png" --grpc "http://127.0.0.1:$grpc" --burst 8 --burst-rounds 12 \
   --reference "$py scripts/bench_reference.py --bundle $bundle --factors $factors --steps $steps --threads $threads --start $start_png --goal $goal_png" \
   > "$work/rounds.json"
 echo "(e) soak: $soak requests" >&2

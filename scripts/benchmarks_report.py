@@ -110,16 +110,25 @@ p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of 
   "%.3f-%.3f s, %.0f %% apart.\n" % (*quartiles([r["in_process"] for r in rounds["rounds"]]),
   100 * (lambda q: q[1] / q[0] - 1)(quartiles([r["in_process"] for r in rounds["rounds"]]))))
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
+bursts = rounds["bursts"]
+burst_ratio = bursts["grpc_throughput_over_python"]
+burst_spread = "%.2f-%.2f" % quartiles([r["python"] / r["grpc"] for r in bursts["rounds"]])
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
 p("| metric | Rust server | Python reference | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
 p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step | {grpc1:.4f} | {python1:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
 p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {lat_ratio_quiet:.3f} | <= 0.8 | {verdict(lat_ratio_quiet <= 0.8)} |")
-p(f"| throughput at concurrency 8 (plans/s) | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | >= 3x | {verdict(thr_ratio >= 3)} |")
+p(f"| throughput at concurrency 8 (plans/s), interleaved rounds: {bursts['plans']} gRPC plans at once vs {bursts['plans']} Python plans back to back | "
+  f"{bursts['plans'] / bursts['grpc_seconds']:.3f} | {bursts['plans'] / bursts['python_seconds']:.3f} | {burst_ratio:.2f}x | >= 3x | {verdict(burst_ratio >= 3)} |")
+p(f"| guide, runs minutes apart: (a) at concurrency 8 / the Python throughput run | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | | |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
 p(f"| guide, back-to-back runs: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
-  "with no server around it and no batching: for throughput, 8 requests run back to back. Each of its "
+  "with no server around it and no batching: for throughput, 8 requests run back to back. The "
+  f"throughput row comes from {len(bursts['rounds'])} rounds after the latency rounds, each 8 gRPC plans "
+  "sent at once on one connection (the default request, every event read; the engine batches them) "
+  "and 8 Python plans, in alternating order; the ratio is the median of the rounds' ratios, middle "
+  f"half of the rounds {burst_spread}. Each of its "
   "plans loads and encodes the same two PNGs, runs the same TorchScript modules and the inverse "
   "dynamics. Both sides spend most of a plan in those modules; the guide row is the model calls "
   "alone (no sampler, serving or image work) over the Python plan, both timed back to back (the "

@@ -30,31 +30,37 @@ impl ThreadPlan {
     }
 }
 
+/// A forward's inputs; they go back with the output, so that every tensor the engine thread
+/// made is freed there too (cross-thread frees cost the allocator's caches).
 struct Job {
     x: Tensor,
     t: Tensor,
-    reply: mpsc::SyncSender<(Result<Tensor>, Duration)>,
 }
 
-/// A thread that owns nothing but a handle on the online module and runs its forward on request.
+type Reply = (Result<Tensor>, Duration, Job);
+
+/// A thread that owns nothing but a handle on the online module and runs its forward on request,
+/// one at a time.
 pub struct OnlineThread {
     jobs: Option<mpsc::Sender<Job>>,
+    replies: mpsc::Receiver<Reply>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 /// A submitted forward; `wait` gives its output and the time the thread spent on it.
-pub struct PendingForward(mpsc::Receiver<(Result<Tensor>, Duration)>);
+pub struct PendingForward<'a>(&'a mpsc::Receiver<Reply>);
 
-impl PendingForward {
+impl PendingForward<'_> {
     pub fn wait(self) -> (Result<Tensor>, Duration) {
-        self.0.recv().unwrap_or_else(|_| {
-            (
+        match self.0.recv() {
+            Ok((out, busy, _inputs)) => (out, busy),
+            Err(_) => (
                 Err(PlannerError::Device(
                     "the online denoiser's thread has stopped".into(),
                 )),
                 Duration::ZERO,
-            )
-        })
+            ),
+        }
     }
 }
 
@@ -62,6 +68,7 @@ impl OnlineThread {
     /// Starts the thread with `intra_op_threads` libtorch threads of its own.
     pub fn spawn(module: Arc<TorchModule>, device: Device, intra_op_threads: i32) -> Self {
         let (jobs, rx) = mpsc::channel::<Job>();
+        let (reply, replies) = mpsc::channel::<Reply>();
         let thread = std::thread::Builder::new()
             .name("cvp-online".into())
             .spawn(move || {
@@ -70,27 +77,29 @@ impl OnlineThread {
                 for job in rx {
                     let (out, busy) =
                         crate::sampler::timed(device, || module.run(&[&job.x, &job.t]));
-                    let _ = job.reply.send((out, busy));
+                    if reply.send((out, busy, job)).is_err() {
+                        return;
+                    }
                 }
             })
             .expect("spawn the online denoiser's thread");
         Self {
             jobs: Some(jobs),
+            replies,
             thread: Some(thread),
         }
     }
 
-    /// Starts the forward of `x` (no autograd) at timesteps `t`.
-    pub fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward {
-        let (reply, rx) = mpsc::sync_channel(1);
+    /// Starts the forward of `x` (no autograd) at timesteps `t`; one at a time (wait for it
+    /// before the next).
+    pub fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward<'_> {
         let job = Job {
             x: x.detach(),
             t: t.shallow_clone(),
-            reply,
         };
-        // A send error drops `reply`, and `wait` then reports the stopped thread.
+        // A send error means the thread stopped; `wait` then reports it.
         let _ = self.jobs.as_ref().expect("open until drop").send(job);
-        PendingForward(rx)
+        PendingForward(&self.replies)
     }
 }
 

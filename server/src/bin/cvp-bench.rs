@@ -59,6 +59,12 @@ struct Args {
     /// must print `ready`, then one plan's seconds for each line it reads.
     #[arg(long, requires = "grpc")]
     reference: Option<String>,
+    /// With `--reference`, also this many interleaved rounds of `burst` gRPC plans at once
+    /// (the default request) vs as many Python plans back to back: throughput side by side.
+    #[arg(long, default_value_t = 0, requires = "reference")]
+    burst_rounds: usize,
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..))]
+    burst: u64,
     /// Time `repeats` interleaved rounds of one request and of `batch` requests, each with the
     /// denoisers overlapped whatever the factors and one after the other (`--overlap-max-factors`
     /// huge / 0), and nothing else.
@@ -250,6 +256,7 @@ fn main() -> anyhow::Result<()> {
             &sampler.bundle.hash,
             a.reference.as_deref(),
             a.repeats as usize,
+            (a.burst as usize, a.burst_rounds),
             timed_plan,
         )?;
         println!("{}", serde_json::to_string(&rounds)?);
@@ -442,15 +449,34 @@ async fn grpc_plan(
     tokio::time::timeout(std::time::Duration::from_secs(600), plan).await?
 }
 
+/// `n` copies of `request` sent at once on one connection: seconds until the last result.
+async fn grpc_burst(
+    client: &pb::planner_client::PlannerClient<tonic::transport::Channel>,
+    request: &pb::PlanRequest,
+    n: usize,
+    bundle_hash: &str,
+) -> anyhow::Result<f64> {
+    let t0 = Instant::now();
+    let plans = (0..n).map(|_| {
+        let mut client = client.clone();
+        async move { grpc_plan(&mut client, request.clone(), bundle_hash).await }
+    });
+    futures::future::try_join_all(plans).await?;
+    Ok(t0.elapsed().as_secs_f64())
+}
+
 /// `repeats` rounds, each one in-process, one gRPC plan per request (with and without progress
 /// events) and (optionally) one Python plan, round r in the r-th permutation of the sides;
-/// reports every round and the medians of the rounds' ratios.
+/// then, with the reference, `burst.1` rounds of `burst.0` gRPC plans at once vs as many Python
+/// plans back to back, in alternating order. Reports every round and the medians of the rounds'
+/// ratios.
 fn interleaved_rounds(
     url: &str,
     requests: [pb::PlanRequest; 2],
     bundle_hash: &str,
     reference: Option<&str>,
     repeats: usize,
+    burst: (usize, usize),
     in_process: impl Fn() -> anyhow::Result<f64>,
 ) -> anyhow::Result<serde_json::Value> {
     let runtime = tokio::runtime::Builder::new_current_thread()
@@ -483,6 +509,28 @@ fn interleaved_rounds(
     let rounds = interleave(sides, repeats, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
     let python = sides == 4;
+    let (burst_size, burst_rounds) = burst;
+    let bursts = match reference.as_mut() {
+        Some(reference) if burst_rounds > 0 => {
+            let one = |side: usize| -> anyhow::Result<f64> {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                if side == 0 {
+                    runtime.block_on(grpc_burst(&client, &requests[0], burst_size, bundle_hash))
+                } else {
+                    (0..burst_size).map(|_| reference.plan()).sum()
+                }
+            };
+            let bursts = interleave(2, burst_rounds, one)?;
+            let (col, ratio) = (column_median(&bursts), ratio_median(&bursts));
+            Some(serde_json::json!({
+                "plans": burst_size,
+                "rounds": bursts.iter().map(|t| serde_json::json!({"grpc": t[0], "python": t[1]})).collect::<Vec<_>>(),
+                "grpc_seconds": col(0), "python_seconds": col(1),
+                "grpc_throughput_over_python": ratio(1, 0),
+            }))
+        }
+        _ => None,
+    };
     Ok(serde_json::json!({
         "rounds": rounds.iter().map(|t| serde_json::json!({
             "in_process": t[0], "grpc": t[1], "grpc_no_progress": t[2], "python": python.then_some(t[3]),
@@ -493,5 +541,6 @@ fn interleaved_rounds(
         "grpc_over_grpc_no_progress": ratio(1, 2),
         "grpc_over_python": python.then(|| ratio(1, 3)),
         "grpc_no_progress_over_python": python.then(|| ratio(2, 3)),
+        "bursts": bursts,
     }))
 }

@@ -32,8 +32,8 @@ pub struct EngineConfig {
 }
 
 /// Above this many factors a step runs the denoisers one after the other with all the threads:
-/// on this project's 2-core box one 3-factor request plans faster overlapped, 8 requests of 3
-/// slower (docs/benchmarks.md, "Overlapped denoisers").
+/// on this project's 2-core box, overlapped over one after the other, one 3-factor request took
+/// a median 0.96, 8 requests of 3 factors 1.04 (docs/benchmarks.md, "Run-to-run variation").
 pub const DEFAULT_OVERLAP_MAX_FACTORS: usize = 8;
 
 /// Hands `sampler` its thread plan: `threads` libtorch threads (default: libtorch's), and the

@@ -1,9 +1,11 @@
 //! The online denoiser's forward on a thread of its own, so that it overlaps the EMA forward
-//! on the caller's thread (the two are independent until the losses, Algorithm 1 lines 4-5).
-//! On a small CPU model the two single-stream forwards side by side beat one after the other
-//! with both cores each (libtorch's intra-op parallelism gains little on small GEMMs and its
-//! OpenMP team spins at every barrier); see docs/sampler.md, "Overlapped denoisers".
+//! on the caller's thread (the two are independent until the losses of Algorithm 1), and the
+//! thread plan that decides when: in small steps, where two single-team forwards side by side
+//! beat one after the other with all the cores (libtorch's intra-op parallelism gains little on
+//! small GEMMs, and its OpenMP team spins at every barrier). See docs/sampler.md, "Overlapped
+//! denoisers", and docs/operations.md, "CPU threads".
 
+use std::cell::Cell;
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::Duration;
@@ -27,6 +29,65 @@ pub struct ThreadPlan {
 impl ThreadPlan {
     pub fn half(&self) -> i32 {
         (self.threads / 2).max(1)
+    }
+}
+
+/// A sampler's thread plan at work: its online thread, and the caller thread's libtorch thread
+/// count as last set here (set only when it changes).
+pub(crate) struct ThreadSharing {
+    plan: ThreadPlan,
+    online: Option<OnlineThread>,
+    now: Cell<i32>,
+}
+
+impl ThreadSharing {
+    /// No overlap (and no thread) without an online module.
+    pub(crate) fn new(plan: ThreadPlan, online: Option<&Arc<TorchModule>>, device: Device) -> Self {
+        let online = online
+            .filter(|_| plan.overlap_max_factors > 0)
+            .map(|m| OnlineThread::spawn(m.clone(), device, plan.half()));
+        let plan = ThreadPlan {
+            overlap_max_factors: if online.is_some() {
+                plan.overlap_max_factors
+            } else {
+                0
+            },
+            ..plan
+        };
+        let me = Self {
+            plan,
+            online,
+            now: Cell::new(0),
+        };
+        me.use_all();
+        me
+    }
+
+    pub(crate) fn plan(&self) -> ThreadPlan {
+        self.plan
+    }
+
+    fn set(&self, n: i32) {
+        if self.now.replace(n) != n {
+            tch::set_num_threads(n);
+        }
+    }
+
+    /// All the threads on the caller's: everything but an overlapped step.
+    pub(crate) fn use_all(&self) {
+        self.set(self.plan.threads);
+    }
+
+    /// The online thread if a step of `factors` overlaps its forwards, after setting the
+    /// caller's threads for the step.
+    pub(crate) fn overlapping(&self, factors: usize) -> Option<&OnlineThread> {
+        let online = (self.online.as_ref()).filter(|_| factors <= self.plan.overlap_max_factors);
+        self.set(if online.is_some() {
+            self.plan.half()
+        } else {
+            self.plan.threads
+        });
+        online
     }
 }
 

@@ -6,7 +6,7 @@
 //! results do not depend on the rest of the batch (`FactorBatch`). See docs/sampler.md for the
 //! exact computation.
 
-use std::cell::{Cell, RefCell};
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
@@ -22,7 +22,7 @@ use crate::guidance::{
 };
 use crate::noise;
 use crate::observation::Observation;
-use crate::online_thread::{OnlineThread, ThreadPlan};
+use crate::online_thread::{ThreadPlan, ThreadSharing};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessagePassing {
@@ -154,11 +154,7 @@ pub struct FinishedPlan {
 pub struct Sampler {
     pub bundle: Bundle,
     /// Set by `share_threads`; without it the caller's thread count is left alone.
-    thread_plan: Option<ThreadPlan>,
-    /// Runs the online forward beside the EMA forward.
-    online_thread: Option<OnlineThread>,
-    /// The caller thread's libtorch thread count as last set here.
-    threads_now: Cell<i32>,
+    threads: Option<ThreadSharing>,
     /// Layouts of recent batch compositions (a batch keeps its composition for many steps).
     layouts: RefCell<HashMap<Vec<usize>, Rc<FactorBatch>>>,
 }
@@ -189,9 +185,7 @@ impl Sampler {
     pub fn new(bundle: Bundle) -> Self {
         Self {
             bundle,
-            thread_plan: None,
-            online_thread: None,
-            threads_now: Cell::new(0),
+            threads: None,
             layouts: RefCell::default(),
         }
     }
@@ -203,56 +197,21 @@ impl Sampler {
     /// the step's other ops give the same bits at 1 and 2 threads, `tests/serving.rs`). Returns
     /// the plan in use: no overlap for a bundle without an online module.
     pub fn share_threads(&mut self, plan: ThreadPlan) -> ThreadPlan {
-        let overlap = plan.overlap_max_factors > 0;
-        self.online_thread = match &self.bundle.online {
-            Some(online) if overlap => Some(OnlineThread::spawn(
-                online.clone(),
-                self.bundle.device,
-                plan.half(),
-            )),
-            _ => None,
-        };
-        let plan = ThreadPlan {
-            overlap_max_factors: if self.online_thread.is_some() {
-                plan.overlap_max_factors
-            } else {
-                0
-            },
-            ..plan
-        };
-        self.thread_plan = Some(plan);
-        self.threads_now.set(0);
-        self.use_all_threads();
+        self.threads = None; // the old online thread ends first
+        let threads = ThreadSharing::new(plan, self.bundle.online.as_ref(), self.bundle.device);
+        let plan = threads.plan();
+        self.threads = Some(threads);
         plan
     }
 
     pub fn thread_plan(&self) -> Option<ThreadPlan> {
-        self.thread_plan
-    }
-
-    fn use_threads(&self, n: i32) {
-        if self.threads_now.replace(n) != n {
-            tch::set_num_threads(n);
-        }
+        self.threads.as_ref().map(ThreadSharing::plan)
     }
 
     fn use_all_threads(&self) {
-        if let Some(plan) = self.thread_plan {
-            self.use_threads(plan.threads);
+        if let Some(threads) = &self.threads {
+            threads.use_all();
         }
-    }
-
-    /// The online thread if a step of `factors` overlaps its forwards, after setting the
-    /// caller's threads for the step.
-    fn overlapping(&self, factors: usize) -> Option<&OnlineThread> {
-        let plan = self.thread_plan?;
-        let thread = (self.online_thread.as_ref()).filter(|_| factors <= plan.overlap_max_factors);
-        self.use_threads(if thread.is_some() {
-            plan.half()
-        } else {
-            plan.threads
-        });
-        thread
     }
 
     /// The two denoiser forwards of a guided step on `x_in` (which requires grad): the EMA
@@ -266,7 +225,9 @@ impl Sampler {
     ) -> Result<(Tensor, Tensor)> {
         let device = self.device();
         let t0 = Instant::now();
-        let pending = (self.overlapping(x_in.size()[0] as usize)).map(|w| w.submit(x_in, t_in));
+        let factors = x_in.size()[0] as usize;
+        let online_thread = self.threads.as_ref().and_then(|t| t.overlapping(factors));
+        let pending = online_thread.map(|w| w.submit(x_in, t_in));
         let (x0, d) = timed(device, || self.bundle.ema.run(&[x_in, t_in]));
         timings.ema_forward += d;
         let target = match (pending, &self.bundle.online) {

@@ -59,8 +59,16 @@ p("\nFloor: the same batched EMA forward with autograd, online forward (overlapp
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
   "noise between the two numbers.\n")
 quartiles = lambda v: (sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4])
+
+
+def spread(rows, a, b, digits=3):
+    """The middle half of the rounds' ratios of side a over side b."""
+    lo, hi = quartiles([r[a] / r[b] for r in rows])
+    return f"{lo:.{digits}f}-{hi:.{digits}f}"
+
+
 o_rounds = overlap["rounds"]
-o_spread = lambda a, b: "%.3f-%.3f" % quartiles([r[a] / r[b] for r in o_rounds])
+o_spread = lambda a, b: spread(o_rounds, a, b)
 p("## Overlapped denoisers vs one after the other (in-process, same run)\n")
 o_fastest = lambda a, b: min(r[a] for r in o_rounds) / min(r[b] for r in o_rounds)
 p("| workload | overlapped (s) | one after the other (s) | ratio | middle half of the rounds | fastest of each side |")
@@ -83,21 +91,20 @@ p(f"\nOverlapped: the online denoiser's forward runs on a thread of its own whil
   "warm-up of the new thread teams; each ratio is the median of the rounds' ratios, and the last "
   "column the fastest plan of one side over the fastest of the other (the least disturbed runs).\n")
 rounds = load("rounds.json")
-ratios = lambda a, b: [r[a] / r[b] for r in rounds["rounds"]]
 ratio_c, ratio_c_quiet = rounds["grpc_over_in_process"], rounds["grpc_no_progress_over_in_process"]
 lat_ratio, lat_ratio_quiet = rounds["grpc_over_python"], rounds["grpc_no_progress_over_python"]
 grpc1, quiet1 = rounds["grpc_plan_seconds"], rounds["grpc_no_progress_plan_seconds"]
 inproc1, python1 = rounds["in_process_plan_seconds"], rounds["python_plan_seconds"]
 n_rounds = len(rounds["rounds"])
-spread = lambda a, b: "%.3f-%.3f" % quartiles(ratios(a, b))
+r_spread = lambda a, b: spread(rounds["rounds"], a, b)
 p("## (c) End-to-end gRPC over the in-process sampler\n")
 p("| request | gRPC plan, c=1 (s) | in-process plan (s) | ratio | middle half of the rounds | target | |")
 p("| --- | --- | --- | --- | --- | --- | --- |")
-p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | {spread('grpc', 'in_process')} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
-p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ratio_c_quiet:.3f} | {spread('grpc_no_progress', 'in_process')} | <= 1.02 | {verdict(ratio_c_quiet <= 1.02)} |")
+p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | {r_spread('grpc', 'in_process')} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
+p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ratio_c_quiet:.3f} | {r_spread('grpc_no_progress', 'in_process')} | <= 1.02 | {verdict(ratio_c_quiet <= 1.02)} |")
 progress_cost = rounds["grpc_over_grpc_no_progress"]
 p(f"\nThe cost of per-step progress events, per round (gRPC with them over gRPC without): "
-  f"{progress_cost:.3f}, middle half of the rounds {spread('grpc', 'grpc_no_progress')}.")
+  f"{progress_cost:.3f}, middle half of the rounds {r_spread('grpc', 'grpc_no_progress')}.")
 orders = (f"each of the 24 orders of the four sides {n_rounds // 24}x, so that each side follows "
           "each other equally often" if n_rounds % 24 == 0 else "the sides in rotating orders")
 p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
@@ -112,7 +119,7 @@ p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of 
 thr_ratio = conc[8]["throughput_plans_per_s"] / python["throughput_plans_per_s"]
 bursts = rounds["bursts"]
 burst_ratio = bursts["grpc_throughput_over_python"]
-burst_spread = "%.2f-%.2f" % quartiles([r["python"] / r["grpc"] for r in bursts["rounds"]])
+burst_spread = spread(bursts["rounds"], "python", "grpc", 2)
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
 p("| metric | Rust server | Python reference | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")

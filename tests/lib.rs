@@ -243,6 +243,24 @@ pub async fn collect_plan(
     Ok((events, None))
 }
 
+/// The events of a `Plan` stream that must succeed.
+pub async fn plan_events(
+    client: &mut PlannerClient<Channel>,
+    request: pb::PlanRequest,
+) -> Vec<pb::plan_event::Event> {
+    let (events, err) = collect_plan(client, request).await.unwrap();
+    assert!(err.is_none(), "{err:?}");
+    events
+}
+
+/// The first event of a stream, which must be `Accepted`.
+pub fn accepted_of(events: &[pb::plan_event::Event]) -> &pb::Accepted {
+    match events.first() {
+        Some(pb::plan_event::Event::Accepted(a)) => a,
+        other => panic!("first event must be Accepted: {other:?}"),
+    }
+}
+
 /// The final result of a stream that must have succeeded.
 pub fn result_of(events: &[pb::plan_event::Event]) -> &pb::PlanResult {
     match events.last() {

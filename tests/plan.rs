@@ -28,14 +28,8 @@ async fn stream_is_accepted_then_progress_then_exactly_one_result() {
     let (n, steps) = (3usize, 12u32);
     let mut opts = options(n as u32, steps, 7);
     opts.preview_every = 5;
-    let (events, err) = collect_plan(&mut client, image_request(opts))
-        .await
-        .unwrap();
-    assert!(err.is_none(), "{err:?}");
-
-    let Event::Accepted(acc) = &events[0] else {
-        panic!("first event must be Accepted: {:?}", events[0])
-    };
+    let events = plan_events(&mut client, image_request(opts)).await;
+    let acc = accepted_of(&events);
     assert_eq!(acc.bundle_hash, info.bundle_hash);
     assert_eq!(acc.merged_frames as usize, n * (t - 1) + 1);
     let o = acc.options.as_ref().unwrap();
@@ -115,15 +109,13 @@ async fn progress_every_thins_the_progress_events_and_zero_turns_them_off() {
     ] {
         let mut opts = options(2, 10, 3);
         opts.progress_every = every;
-        let (events, err) = collect_plan(&mut client, image_request(opts))
-            .await
-            .unwrap();
-        assert!(err.is_none(), "{err:?}");
-        let Event::Accepted(acc) = &events[0] else {
-            panic!("{:?}", events[0])
-        };
+        let events = plan_events(&mut client, image_request(opts)).await;
         assert_eq!(
-            acc.options.as_ref().unwrap().progress_every,
+            accepted_of(&events)
+                .options
+                .as_ref()
+                .unwrap()
+                .progress_every,
             Some(every.unwrap_or(1))
         );
         assert_eq!(progress_steps(&events), want, "progress_every {every:?}");

@@ -102,17 +102,17 @@ type Reply = (Result<Tensor>, Duration, Job);
 
 /// A thread that owns nothing but a handle on the online module and runs its forward on request,
 /// one at a time.
-pub struct OnlineThread {
+pub(crate) struct OnlineThread {
     jobs: Option<mpsc::Sender<Job>>,
     replies: mpsc::Receiver<Reply>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 /// A submitted forward; `wait` gives its output and the time the thread spent on it.
-pub struct PendingForward<'a>(&'a mpsc::Receiver<Reply>);
+pub(crate) struct PendingForward<'a>(&'a mpsc::Receiver<Reply>);
 
 impl PendingForward<'_> {
-    pub fn wait(self) -> (Result<Tensor>, Duration) {
+    pub(crate) fn wait(self) -> (Result<Tensor>, Duration) {
         match self.0.recv() {
             Ok((out, busy, _inputs)) => (out, busy),
             Err(_) => (
@@ -127,7 +127,7 @@ impl PendingForward<'_> {
 
 impl OnlineThread {
     /// Starts the thread with `intra_op_threads` libtorch threads of its own.
-    pub fn spawn(module: Arc<TorchModule>, device: Device, intra_op_threads: i32) -> Self {
+    pub(crate) fn spawn(module: Arc<TorchModule>, device: Device, intra_op_threads: i32) -> Self {
         let (jobs, rx) = mpsc::channel::<Job>();
         let (reply, replies) = mpsc::channel::<Reply>();
         let thread = std::thread::Builder::new()
@@ -153,7 +153,7 @@ impl OnlineThread {
 
     /// Starts the forward of `x` (no autograd) at timesteps `t`; one at a time (wait for it
     /// before the next).
-    pub fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward<'_> {
+    pub(crate) fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward<'_> {
         let job = Job {
             x: x.detach(),
             t: t.shallow_clone(),

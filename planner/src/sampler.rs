@@ -230,23 +230,18 @@ impl Sampler {
         let pending = online_thread.map(|w| w.submit(x_in, t_in));
         let (x0, d) = timed(device, || self.bundle.ema.run(&[x_in, t_in]));
         timings.ema_forward += d;
-        let target = match (pending, &self.bundle.online) {
-            (Some(pending), _) => {
-                let (out, d) = pending.wait();
-                timings.online_forward += d;
-                Some(out)
-            }
-            (None, Some(online)) => {
-                let (out, d) = timed(device, || tch::no_grad(|| online.run(&[x_in, t_in])));
-                timings.online_forward += d;
-                Some(out)
-            }
-            (None, None) => None,
+        let online = match pending {
+            Some(pending) => Some(pending.wait()),
+            None => (self.bundle.online.as_ref())
+                .map(|m| timed(device, || tch::no_grad(|| m.run(&[x_in, t_in])))),
         };
         timings.model_calls += t0.elapsed();
         let x0 = x0?;
-        let target = match target {
-            Some(out) => out?,
+        let target = match online {
+            Some((out, d)) => {
+                timings.online_forward += d;
+                out?
+            }
             None => x0.detach(),
         };
         Ok((x0, target))

@@ -44,11 +44,7 @@ pub fn configure_threads(
     threads: Option<i32>,
     overlap_max_factors: Option<usize>,
 ) -> ThreadPlan {
-    // libtorch's own default, read before the first call changes it.
-    static DEFAULT: std::sync::OnceLock<i32> = std::sync::OnceLock::new();
-    let threads = threads
-        .unwrap_or_else(|| *DEFAULT.get_or_init(tch::get_num_threads))
-        .max(1);
+    let threads = threads.unwrap_or_else(tch::get_num_threads).max(1);
     let overlap_max_factors =
         overlap_max_factors.unwrap_or(if sampler.bundle.device == Device::Cpu && threads >= 2 {
             DEFAULT_OVERLAP_MAX_FACTORS

@@ -104,12 +104,13 @@ fn batched_plans(
 /// the r-th of their orders; the medians of the rounds' overlapped / sequential ratios.
 fn compare_overlap(
     sampler: &mut Sampler,
-    threads: Option<i32>,
     spec: &PlanSpec,
     start: &Observation,
     goal: &Observation,
     a: &Args,
 ) -> anyhow::Result<serde_json::Value> {
+    // Each side re-plans all of the threads the first plan had (its thread count changes).
+    let threads = sampler.thread_plan().map(|p| p.threads);
     let sides = [(usize::MAX, 1), (0, 1), (usize::MAX, a.batch), (0, a.batch)];
     let short = PlanSpec {
         sampling_steps: 2,
@@ -219,7 +220,7 @@ fn main() -> anyhow::Result<()> {
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
 
     if a.compare_overlap {
-        let rounds = compare_overlap(&mut sampler, a.threads, &spec, &start, &goal, &a)?;
+        let rounds = compare_overlap(&mut sampler, &spec, &start, &goal, &a)?;
         println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }
@@ -298,24 +299,22 @@ fn main() -> anyhow::Result<()> {
             latents.next().unwrap(),
         );
         let ts = Instant::now();
-        let mut parts = [0.0; 4];
+        let mut parts = [std::time::Duration::ZERO; 4]; // summed over the steps
         while !state.is_done() {
             let (mut reports, t) = sampler.step(&mut [&mut state])?;
             reports.pop().unwrap()?;
             for (p, d) in
-                parts
-                    .iter_mut()
-                    .zip([t.ema_forward, t.online_forward, t.backward, t.model_calls])
+                (parts.iter_mut()).zip([t.ema_forward, t.online_forward, t.backward, t.model_calls])
             {
-                *p += d.as_secs_f64() / a.steps as f64;
+                *p += d;
             }
         }
-        let model = parts[3] * a.steps as f64;
-        for (v, p) in parts_s.iter_mut().zip(parts) {
-            v.push(p);
-        }
         let steps = ts.elapsed().as_secs_f64();
-        outside_model_s.push((steps - model) / a.steps as f64);
+        let per_step = |d: std::time::Duration| d.as_secs_f64() / a.steps as f64;
+        for (v, p) in parts_s.iter_mut().zip(parts) {
+            v.push(per_step(p));
+        }
+        outside_model_s.push(steps / a.steps as f64 - per_step(parts[3]));
         alone = sampler.finish(&[&state], &[false])?.pop();
         plan_s.push(t0.elapsed().as_secs_f64());
         let floor = floor_run()?;

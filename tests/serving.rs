@@ -156,11 +156,14 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let info = model_info(&mut c1).await;
     let healthy =
         tokio::spawn(async move { c2.plan_once(image_request(options(3, 200, 1))).await });
-    // Finite but overflowing latents: the guidance loss overflows to inf, the update to NaN.
+    // Finite but overflowing latents: DiffCollage inpaints them into the noisy chain, and the
+    // denoiser overflows on it (the guided losses reduce in float64 and stay finite).
+    let mut poisoned_options = options(2, 200, 2);
+    poisoned_options.method = proto::Method::Diffcollage as i32;
     let poisoned = proto::PlanRequest {
         start: Some(latent_obs(&info.latent_shape, 3.0e38)),
         goal: Some(latent_obs(&info.latent_shape, -3.0e38)),
-        options: Some(options(2, 200, 2)),
+        options: Some(poisoned_options),
         request_id: String::new(),
     };
     let (events, status) = collect_plan(&mut c1, poisoned).await.unwrap();

@@ -1,8 +1,9 @@
 //! Requests stacked along the factor axis of one `[F, T, C, h, w]` batch (`F = sum n_r`): request
-//! `r` owns factors `offset_r .. offset_r + n_r`. The losses of every request in a step run as a
-//! fixed number of tensor ops on the end-frame rows (`guidance::end_frames`, two rows per factor),
-//! however many requests share the batch; per-request scalars (DSG inner products) are added
-//! on the host from per-factor sums, in factor order.
+//! `r` owns factors `offset_r .. offset_r + n_r`. The losses of a step are computed on the host,
+//! request by request, from the end-frame rows (`guidance::end_frames`, two rows of `D` values per
+//! factor); the DSG update runs as a fixed number of tensor ops on the whole batch, with its
+//! per-request scalars added on the host from per-factor sums, in factor order. Either way a
+//! request's numbers do not depend on what else is batched.
 
 use std::ops::Range;
 
@@ -11,16 +12,16 @@ use tch::{Device, Tensor};
 pub struct FactorBatch {
     factors: Vec<usize>,
     total: usize,
+    /// `D = C*h*w`, the values of one latent frame (one end-frame row).
+    frame_numel: usize,
     device: Device,
-    /// `[2F]`: the request of each end-frame row (rows `2j`, `2j + 1` belong to factor `j`).
-    pub(crate) request_of_row: Tensor,
-    /// `[2F]`: the row each end-frame row is compared with, in `cat([end frames [2F], anchors
-    /// [2R]])` (the anchors: request by request, its start then its goal): `B_{i-1} x_{i-1}` (or
-    /// the start) for `A_i x_i`, `A_{i+1} x_{i+1}` (or the goal) for `B_i x_i`.
-    pub(crate) neighbour_row: Tensor,
-    /// `[2F, 1]` float32: how often each row's mismatch appears in `L_sync^2`, 1 for the anchor
-    /// rows (`A_1 x_1 - s`, `B_n x_n - g`) and 2 for the inner rows (once from each side).
-    pub(crate) sync_row_weight: Tensor,
+    /// `[2F]`: the row each end-frame row is compared with, in `[end frames [2F], anchors [2R]]`
+    /// (the anchors: request by request, its start then its goal): `B_{i-1} x_{i-1}` (or the
+    /// start) for `A_i x_i`, `A_{i+1} x_{i+1}` (or the goal) for `B_i x_i`.
+    pub(crate) neighbour_row: Vec<usize>,
+    /// `[2F]`: how often each row's mismatch appears in `L_sync^2`, 1 for the anchor rows
+    /// (`A_1 x_1 - s`, `B_n x_n - g`) and 2 for the inner rows (once from each side).
+    pub(crate) sync_row_weight: Vec<f32>,
 }
 
 fn upload<T: tch::kind::Element>(values: &[T], device: Device) -> Tensor {
@@ -28,23 +29,21 @@ fn upload<T: tch::kind::Element>(values: &[T], device: Device) -> Tensor {
 }
 
 impl FactorBatch {
-    pub fn new(factors: &[usize], device: Device) -> Self {
+    pub fn new(factors: &[usize], frame_numel: usize, device: Device) -> Self {
         assert!(
             factors.iter().all(|&n| n >= 1),
             "every request has a factor"
         );
         let total: usize = factors.iter().sum();
-        let (mut request_of_row, mut neighbour_row) =
-            (Vec::with_capacity(2 * total), Vec::with_capacity(2 * total));
+        let mut neighbour_row = Vec::with_capacity(2 * total);
         let mut sync_row_weight = Vec::with_capacity(2 * total);
         let mut offset = 0;
         for (r, &n) in factors.iter().enumerate() {
             for j in offset..offset + n {
                 let (start, goal) = (2 * total + 2 * r, 2 * total + 2 * r + 1);
-                request_of_row.extend([r as i64, r as i64]);
                 // A_j x_j meets the last frame of factor j - 1, B_j x_j the first of j + 1.
-                neighbour_row.push(if j == offset { start } else { 2 * j - 1 } as i64);
-                neighbour_row.push(if j == offset + n - 1 { goal } else { 2 * j + 2 } as i64);
+                neighbour_row.push(if j == offset { start } else { 2 * j - 1 });
+                neighbour_row.push(if j == offset + n - 1 { goal } else { 2 * j + 2 });
                 sync_row_weight.extend([
                     if j == offset { 1f32 } else { 2.0 },
                     if j == offset + n - 1 { 1.0 } else { 2.0 },
@@ -55,10 +54,10 @@ impl FactorBatch {
         Self {
             factors: factors.to_vec(),
             total,
+            frame_numel,
             device,
-            request_of_row: upload(&request_of_row, device),
-            neighbour_row: upload(&neighbour_row, device),
-            sync_row_weight: upload(&sync_row_weight, device).view([2 * total as i64, 1]),
+            neighbour_row,
+            sync_row_weight,
         }
     }
 
@@ -75,6 +74,11 @@ impl FactorBatch {
         &self.factors
     }
 
+    /// `D`, the length of an end-frame row.
+    pub fn frame_numel(&self) -> usize {
+        self.frame_numel
+    }
+
     /// Each request's factor indices.
     pub fn ranges(&self) -> impl Iterator<Item = Range<usize>> + '_ {
         self.factors.iter().scan(0, |offset, &n| {
@@ -84,20 +88,9 @@ impl FactorBatch {
         })
     }
 
-    /// Per-request values broadcast over each request's end-frame rows: `[2F]` float32.
-    pub fn per_row(&self, per_request: &[f64]) -> Tensor {
-        assert_eq!(per_request.len(), self.requests());
-        let w: Vec<f32> = (self.factors.iter().zip(per_request))
-            .flat_map(|(&n, &v)| std::iter::repeat_n(v as f32, 2 * n))
-            .collect();
-        upload(&w, self.device)
-    }
-
-    /// `[R]` per-request float32 values as a tensor.
-    pub fn per_request(&self, values: &[f64]) -> Tensor {
-        assert_eq!(values.len(), self.requests());
-        let v: Vec<f32> = values.iter().map(|&x| x as f32).collect();
-        upload(&v, self.device)
+    /// Each request's end-frame rows (`2 offset_r .. 2 (offset_r + n_r)`).
+    pub fn row_ranges(&self) -> impl Iterator<Item = Range<usize>> + '_ {
+        self.ranges().map(|f| 2 * f.start..2 * f.end)
     }
 
     /// `K` values per request -> `K` tensors `[F, 1, 1, 1, 1]` holding each factor's request
@@ -113,15 +106,6 @@ impl FactorBatch {
         }
         let table = upload(&table, self.device).view([K as i64, f as i64, 1, 1, 1, 1]);
         std::array::from_fn(|k| table.get(k as i64))
-    }
-
-    /// `[R]` sums over each request's end-frame rows of `[2F]` values, in row order.
-    pub fn sum_rows_per_request(&self, values: &Tensor) -> Tensor {
-        Tensor::zeros([self.requests() as i64], (values.kind(), self.device)).index_add(
-            0,
-            &self.request_of_row,
-            values,
-        )
     }
 
     /// Per-request sums of per-factor values `[F]` (on the host, float64, in factor order).
@@ -152,27 +136,15 @@ mod tests {
 
     #[test]
     fn layout_of_three_requests() {
-        let b = FactorBatch::new(&[1, 3, 2], Device::Cpu);
+        let b = FactorBatch::new(&[1, 3, 2], 4, Device::Cpu);
         assert_eq!(b.total_factors(), 6);
+        assert_eq!(b.frame_numel(), 4);
         assert_eq!(b.ranges().collect::<Vec<_>>(), vec![0..1, 1..4, 4..6]);
-        assert_eq!(
-            Vec::<i64>::try_from(&b.request_of_row).unwrap(),
-            vec![0, 0, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2]
-        );
+        assert_eq!(b.row_ranges().collect::<Vec<_>>(), vec![0..2, 2..8, 8..12]);
         // Rows 12.. are the anchors: start 0, goal 0, start 1, goal 1, start 2, goal 2.
         assert_eq!(
-            Vec::<i64>::try_from(&b.neighbour_row).unwrap(),
+            b.neighbour_row,
             vec![12, 13, 14, 4, 3, 6, 5, 15, 16, 10, 9, 17]
-        );
-        let w = b.per_row(&[1.0, 2.0, 3.0]);
-        assert_eq!(
-            Vec::<f32>::try_from(&w).unwrap(),
-            vec![1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 3.0, 3.0, 3.0, 3.0]
-        );
-        let rows = Tensor::arange(12, (Kind::Float, Device::Cpu));
-        assert_eq!(
-            Vec::<f32>::try_from(b.sum_rows_per_request(&rows)).unwrap(),
-            vec![1.0, 27.0, 38.0]
         );
         let x = Tensor::arange(6, (Kind::Float, Device::Cpu)).view([6, 1]);
         assert_eq!(
@@ -184,7 +156,7 @@ mod tests {
             vec![0.0, 6.0, 9.0]
         );
         assert_eq!(
-            Vec::<f32>::try_from(b.sync_row_weight.flatten(0, -1)).unwrap(),
+            b.sync_row_weight,
             vec![1.0, 1.0, 1.0, 2.0, 2.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0, 1.0]
         );
         assert!(b.slice(&x, 1).equal(&x.narrow(0, 1, 3)));

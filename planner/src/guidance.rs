@@ -2,13 +2,19 @@
 //!
 //! Factor tensors are `[n, T, C, h, w]` (or `[F, T, C, h, w]` for a batch of requests, see
 //! `FactorBatch`); `first_frame` / `last_frame` are the selectors `A_i` / `B_i` applied to every
-//! factor at once (`[n, C, h, w]`); `end_frames` stacks both as rows `[2F, D]`, `D = C*h*w`.
-//! Starts and goals travel as `anchors` `[2R, D]`: request by request, its start then its goal.
+//! factor at once (`[n, C, h, w]`). The losses work on the host, on `end_frames`: both selectors
+//! as row-major float32 rows `[2F, D]`, `D = C*h*w`, which are small whatever the model (two
+//! frames per factor), so a step's losses cost one copy each way instead of dozens of tensor
+//! ops. Starts and goals travel as `anchors` `[2R, D]`: request by request, its start then its
+//! goal. Reductions run in float64 from the float32 rows (docs/sampler.md).
+
+use std::ops::Range;
 
 use tch::Tensor;
 
 use crate::batch::FactorBatch;
 use crate::error::Result;
+use crate::sampler::MessagePassing;
 
 /// `A_i x_i` for every factor.
 pub fn first_frame(x: &Tensor) -> Tensor {
@@ -21,12 +27,31 @@ pub fn last_frame(x: &Tensor) -> Tensor {
     x.select(1, t - 1)
 }
 
-/// `A_i x_i` and `B_i x_i` of every factor as rows `[2F, D]`: row `2j` is factor `j`'s first
-/// frame, row `2j + 1` its last (needs `T >= 2`).
-pub fn end_frames(x: &Tensor) -> Tensor {
+/// `A_i x_i` and `B_i x_i` of every factor of a float32 `[F, T, C, h, w]` as host rows `[2F, D]`:
+/// row `2j` is factor `j`'s first frame, row `2j + 1` its last (needs `T >= 2`); one copy.
+pub fn end_frames(x: &Tensor) -> Result<Vec<f32>> {
     let t = x.size()[1];
     assert!(t >= 2, "a clip has a first and a last frame");
-    x.slice(1, 0, t, t - 1).flatten(0, 1).flatten(1, -1)
+    let ends = x.slice(1, 0, t, t - 1);
+    let numel = ends.numel();
+    let mut rows = vec![0f32; numel];
+    ends.f_copy_data(&mut rows, numel)?;
+    Ok(rows)
+}
+
+/// Row `p` of row-major rows of `d` values.
+fn row(rows: &[f32], d: usize, p: usize) -> &[f32] {
+    &rows[p * d..(p + 1) * d]
+}
+
+/// Rows `range` of row-major rows of `d` values.
+fn rows_of(rows: &[f32], d: usize, range: Range<usize>) -> &[f32] {
+    &rows[range.start * d..range.end * d]
+}
+
+/// `||v||^2` summed in float64 (each square of a float32 is exact in float64).
+fn squared_norm(v: &[f32]) -> f64 {
+    v.iter().map(|&x| x as f64 * x as f64).sum()
 }
 
 /// The rows of `Sigma^-1 x_{0|t} - eta` (Eq. 11, `c_i = 1`) that are not identically zero, per
@@ -37,30 +62,61 @@ pub fn end_frames(x: &Tensor) -> Tensor {
 /// `B_i x_i - sg(A_{i+1} x̂_{i+1})`.
 pub fn chain_residuals(
     batch: &FactorBatch,
-    ends: &Tensor,
-    neighbours: &Tensor,
-    anchors: &Tensor,
-) -> Tensor {
-    ends - Tensor::cat(&[neighbours, anchors], 0).index_select(0, &batch.neighbour_row)
+    ends: &[f32],
+    neighbours: &[f32],
+    anchors: &[f32],
+) -> Vec<f32> {
+    let (d, rows) = (batch.frame_numel(), 2 * batch.total_factors());
+    let mut out = Vec::with_capacity(rows * d);
+    for (p, &q) in batch.neighbour_row.iter().enumerate() {
+        let other = if q < rows {
+            row(neighbours, d, q)
+        } else {
+            row(anchors, d, q - rows)
+        };
+        out.extend(row(ends, d, p).iter().zip(other).map(|(a, b)| a - b));
+    }
+    out
 }
 
-/// `[2F]` squared L2 norm of each row of `[2F, D]` rows.
-pub fn squared_rows(rows: &Tensor) -> Tensor {
-    rows.square().sum_dim_intlist(1, false, rows.kind())
+/// Per request, `sum_j ||B_j x_j - A_{j+1} x_{j+1}||^2` over its inner boundaries (float64), from
+/// end-frame rows (0 for a single factor).
+pub fn inner_boundary_squares(batch: &FactorBatch, ends: &[f32]) -> Vec<f64> {
+    let d = batch.frame_numel();
+    let mismatch = |j: usize| {
+        let (last, next_first) = (row(ends, d, 2 * j + 1), row(ends, d, 2 * j + 2));
+        (last.iter().zip(next_first))
+            .map(|(a, b)| {
+                let m = (a - b) as f64;
+                m * m
+            })
+            .sum::<f64>()
+    };
+    batch
+        .ranges()
+        .map(|f| (f.start..f.end - 1).map(mismatch).sum())
+        .collect()
 }
 
-/// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11) per request `[R]`, without building `Sigma^-1`,
-/// and the gradient of their sum w.r.t. the end frames `[2F, D]`, from `residuals =
-/// chain_residuals(ends, ends)` and their `squared_rows`. `A_i^T` and `B_i^T` write distinct
-/// frames, so `L_sync^2` is the sum of the squared residual rows; an inner mismatch appears in two
-/// rows with opposite signs, so row `p`'s gradient is `w_p S_p / L_sync` with `w_p = 2` for inner
-/// rows, 1 for the anchor rows.
-pub fn sync_loss(batch: &FactorBatch, residuals: &Tensor, squared: &Tensor) -> (Tensor, Tensor) {
-    let loss = batch.sum_rows_per_request(squared).sqrt();
-    // A request with no mismatch at all has a zero gradient (0 / 1e-15), not 0 / 0.
-    let per_row = loss.clamp_min(1e-15).index_select(0, &batch.request_of_row);
-    let grad = residuals * (&batch.sync_row_weight / per_row.unsqueeze(1));
-    (loss, grad)
+/// `L_sync = ||Sigma^-1 x_{0|t} - eta||` (Eq. 11) per request, without building `Sigma^-1`, and the
+/// gradient of their sum w.r.t. the end frames `[2F, D]`, from `residuals = chain_residuals(ends,
+/// ends)`. `A_i^T` and `B_i^T` write distinct frames, so `L_sync^2` is the sum of the squared
+/// residual rows; an inner mismatch appears in two rows with opposite signs, so row `p`'s gradient
+/// is `w_p S_p / L_sync` with `w_p = 2` for inner rows, 1 for the anchor rows.
+pub fn sync_loss(batch: &FactorBatch, residuals: &[f32]) -> (Vec<f64>, Vec<f32>) {
+    let d = batch.frame_numel();
+    let mut losses = Vec::with_capacity(batch.requests());
+    let mut grad = Vec::with_capacity(residuals.len());
+    for rows in batch.row_ranges() {
+        let loss = squared_norm(rows_of(residuals, d, rows.clone())).sqrt();
+        for p in rows {
+            // A request with no mismatch at all has a zero gradient (0 / 1e-15), not 0 / 0.
+            let scale = (batch.sync_row_weight[p] as f64 / loss.max(1e-15)) as f32;
+            grad.extend(row(residuals, d, p).iter().map(|&v| v * scale));
+        }
+        losses.push(loss);
+    }
+    (losses, grad)
 }
 
 /// The weights of one request's `2n` end-frame rows in `L_async` (Eq. 12), in row order: 1 for the
@@ -82,37 +138,91 @@ pub fn async_weights(factors: usize, gamma: f64) -> Vec<f32> {
         .collect()
 }
 
-/// `L_async` (Eq. 12) per request `[R]`, and the gradient of their sum w.r.t. `ends` `[2F, D]`:
-/// anchors `||A_1 x_1 - s||`, `||B_n x_n - g||`, forward messages `gamma^i ||sg(B_i x̂_i) - A_{i+1}
+/// `L_async` (Eq. 12) per request, and the gradient of their sum w.r.t. `ends` `[2F, D]`: anchors
+/// `||A_1 x_1 - s||`, `||B_n x_n - g||`, forward messages `gamma^i ||sg(B_i x̂_i) - A_{i+1}
 /// x_{i+1}||` and backward messages `gamma^{n-i} ||B_i x_i - sg(A_{i+1} x̂_{i+1})||`:
-/// `chain_residuals` of `ends` against the end frames of `targets` `[F, T, C, h, w]` (the online
-/// model's estimates, never differentiated), row `p` weighted `w_p` (`weights` `[2F]`, each
-/// request's `async_weights`); row `p`'s gradient is `w_p Y_p / ||Y_p||`.
+/// `chain_residuals` of `ends` against `target_ends` (the online model's end frames, never
+/// differentiated), row `p` weighted `w_p` (`weights` `[2F]`, each request's `async_weights`); row
+/// `p`'s gradient is `w_p Y_p / ||Y_p||`.
 pub fn async_loss(
     batch: &FactorBatch,
-    ends: &Tensor,
-    targets: &Tensor,
-    anchors: &Tensor,
-    weights: &Tensor,
-) -> (Tensor, Tensor) {
-    let residuals = chain_residuals(batch, ends, &end_frames(&targets.detach()), anchors);
-    let norms = residuals.norm_scalaropt_dim(2.0, [1i64], false);
-    let loss = batch.sum_rows_per_request(&(&norms * weights));
-    // A row with no mismatch has a zero gradient (0 / 1e-30), not 0 / 0.
-    let grad = &residuals * (weights / norms.clamp_min(1e-30)).unsqueeze(1);
-    (loss, grad)
+    ends: &[f32],
+    target_ends: &[f32],
+    anchors: &[f32],
+    weights: &[f32],
+) -> (Vec<f64>, Vec<f32>) {
+    let d = batch.frame_numel();
+    let residuals = chain_residuals(batch, ends, target_ends, anchors);
+    let mut losses = Vec::with_capacity(batch.requests());
+    let mut grad = Vec::with_capacity(residuals.len());
+    for rows in batch.row_ranges() {
+        let mut loss = 0.0;
+        for p in rows {
+            let (y, w) = (row(&residuals, d, p), weights[p] as f64);
+            let norm = squared_norm(y).sqrt();
+            loss += w * norm;
+            // A row with no mismatch has a zero gradient (0 / 1e-30), not 0 / 0.
+            let scale = (w / norm.max(1e-30)) as f32;
+            grad.extend(y.iter().map(|&v| v * scale));
+        }
+        losses.push(loss);
+    }
+    (losses, grad)
+}
+
+/// Each request's guidance loss, by its message passing: `L_sync + L_async`, `L_sync` or
+/// `L_async` (Algorithm 1), and the gradient of their sum w.r.t. `ends` `[2F, D]`.
+pub fn guidance_loss(
+    batch: &FactorBatch,
+    passing: &[MessagePassing],
+    ends: &[f32],
+    target_ends: &[f32],
+    anchors: &[f32],
+    async_row_weights: &[f32],
+) -> (Vec<f64>, Vec<f32>) {
+    let d = batch.frame_numel();
+    let (sync, sync_grad) = sync_loss(batch, &chain_residuals(batch, ends, ends, anchors));
+    let (asynchronous, async_grad) =
+        async_loss(batch, ends, target_ends, anchors, async_row_weights);
+    let mut losses = Vec::with_capacity(batch.requests());
+    let mut grad = Vec::with_capacity(ends.len());
+    for ((r, rows), &mp) in batch.row_ranges().enumerate().zip(passing) {
+        let (s, a) = (
+            rows_of(&sync_grad, d, rows.clone()),
+            rows_of(&async_grad, d, rows),
+        );
+        match mp {
+            MessagePassing::SyncAsync => {
+                losses.push(sync[r] + asynchronous[r]);
+                grad.extend(s.iter().zip(a).map(|(s, a)| s + a));
+            }
+            MessagePassing::Sync => {
+                losses.push(sync[r]);
+                grad.extend_from_slice(s);
+            }
+            MessagePassing::Async => {
+                losses.push(asynchronous[r]);
+                grad.extend_from_slice(a);
+            }
+        }
+    }
+    (losses, grad)
 }
 
 /// `[F, T, C, h, w]` gradient w.r.t. the factors whose end frames have gradient `ends_grad`
-/// `[2F, D]` (zero on the other frames): the vector for the model's vector-Jacobian product.
-pub fn scatter_end_frames(ends_grad: &Tensor, like: &Tensor) -> Tensor {
+/// `[2F, D]` (zero on the other frames), on `like`'s device: the vector for the model's
+/// vector-Jacobian product.
+pub fn scatter_end_frames(ends_grad: &[f32], like: &Tensor) -> Tensor {
     let size = like.size();
     let (f, t) = (size[0], size[1]);
     let mut ends_shape = vec![f, 2];
     ends_shape.extend(&size[2..]);
     let grad = Tensor::zeros_like(like);
-    grad.slice(1, 0, t, t - 1)
-        .copy_(&ends_grad.view(ends_shape.as_slice()));
+    grad.slice(1, 0, t, t - 1).copy_(
+        &Tensor::from_slice(ends_grad)
+            .view(ends_shape.as_slice())
+            .to_device(like.device()),
+    );
     grad
 }
 
@@ -256,202 +366,273 @@ mod tests {
         (big, eta)
     }
 
+    /// Float32 values of any tensor as flat host rows.
+    fn host(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1)).unwrap()
+    }
+
     /// `anchors` `[2R, D]` of starts and goals `[R, C, h, w]` (start, goal, request by request).
-    fn anchors(s: &Tensor, g: &Tensor) -> Tensor {
-        Tensor::stack(&[s, g], 1).flatten(0, 1).flatten(1, -1)
+    fn anchors(s: &Tensor, g: &Tensor) -> Vec<f32> {
+        host(&Tensor::stack(&[s, g], 1))
     }
 
     /// `[2F]` async weights of a batch.
-    fn weights(b: &FactorBatch, gammas: &[f64]) -> Tensor {
-        let w: Vec<f32> = (b.factors().iter().zip(gammas))
+    fn weights(b: &FactorBatch, gammas: &[f64]) -> Vec<f32> {
+        (b.factors().iter().zip(gammas))
             .flat_map(|(&n, &gamma)| async_weights(n, gamma))
-            .collect();
-        Tensor::from_slice(&w)
+            .collect()
     }
 
-    fn sync_of_residuals(b: &FactorBatch, residuals: &Tensor) -> (Tensor, Tensor) {
-        sync_loss(b, residuals, &squared_rows(residuals))
+    /// A batch of requests with `factors[r]` factors each: float32 `x` `[F,T,C,h,w]`, the online
+    /// model's `target` of the same shape, starts and goals `[R,C,h,w]`.
+    struct Batch {
+        b: FactorBatch,
+        x: Tensor,
+        target: Tensor,
+        s: Tensor,
+        g: Tensor,
     }
 
-    /// `L_sync` of factors `x` (the residuals against themselves).
-    fn sync_of(b: &FactorBatch, x: &Tensor, s: &Tensor, g: &Tensor) -> Tensor {
-        let ends = end_frames(x);
-        sync_of_residuals(b, &chain_residuals(b, &ends, &ends, &anchors(s, g))).0
-    }
-
-    fn async_of(
-        b: &FactorBatch,
-        x: &Tensor,
-        target: &Tensor,
-        s: &Tensor,
-        g: &Tensor,
-        gammas: &[f64],
-    ) -> Tensor {
-        async_loss(
-            b,
-            &end_frames(x),
-            target,
-            &anchors(s, g),
-            &weights(b, gammas),
-        )
-        .0
-    }
-
-    /// A batch of requests with `factors[r]` factors each: `x` `[F,T,C,h,w]`, starts, goals.
-    fn batch_of(
-        factors: &[usize],
-        t: i64,
-        frame: [i64; 3],
-    ) -> (FactorBatch, Tensor, Tensor, Tensor) {
-        let b = FactorBatch::new(factors, Device::Cpu);
+    fn batch_of(factors: &[usize], t: i64, frame: [i64; 3]) -> Batch {
         let [c, h, w] = frame;
-        let f = b.total_factors() as i64;
-        let r = factors.len() as i64;
-        (
+        let b = FactorBatch::new(factors, (c * h * w) as usize, Device::Cpu);
+        let (f, r) = (b.total_factors() as i64, factors.len() as i64);
+        let float = (Kind::Float, Device::Cpu);
+        Batch {
             b,
-            Tensor::randn([f, t, c, h, w], OPTS),
-            Tensor::randn([r, c, h, w], OPTS),
-            Tensor::randn([r, c, h, w], OPTS),
-        )
+            x: Tensor::randn([f, t, c, h, w], float),
+            target: Tensor::randn([f, t, c, h, w], float),
+            s: Tensor::randn([r, c, h, w], float),
+            g: Tensor::randn([r, c, h, w], float),
+        }
     }
 
-    /// Three requests of 3, 1 and 2 factors (`T = 4`) with online-model targets, and their
-    /// discounts.
+    impl Batch {
+        fn sync(&self) -> (Vec<f64>, Vec<f32>) {
+            let ends = end_frames(&self.x).unwrap();
+            let a = anchors(&self.s, &self.g);
+            sync_loss(&self.b, &chain_residuals(&self.b, &ends, &ends, &a))
+        }
+
+        fn asynchronous(&self, gammas: &[f64]) -> (Vec<f64>, Vec<f32>) {
+            async_loss(
+                &self.b,
+                &end_frames(&self.x).unwrap(),
+                &end_frames(&self.target).unwrap(),
+                &anchors(&self.s, &self.g),
+                &weights(&self.b, gammas),
+            )
+        }
+
+        fn guidance(&self, passing: &[MessagePassing], gammas: &[f64]) -> (Vec<f64>, Vec<f32>) {
+            guidance_loss(
+                &self.b,
+                passing,
+                &end_frames(&self.x).unwrap(),
+                &end_frames(&self.target).unwrap(),
+                &anchors(&self.s, &self.g),
+                &weights(&self.b, gammas),
+            )
+        }
+    }
+
+    /// The oracles, in float64 from the paper's formulas, on request `r`'s factors `x` (which may
+    /// require grad) and its online targets: `L_sync` through the dense `Sigma^-1` and `eta`...
+    fn dense_sync(x: &Tensor, s: &Tensor, g: &Tensor) -> Tensor {
+        let size = x.size();
+        let (n, t, d) = (size[0] as usize, size[1] as usize, s.numel());
+        let (big, eta) = dense_system(n, t, d, s, g);
+        (big.matmul(&x.flatten(0, -1)) - eta).norm()
+    }
+
+    /// ... and `L_async` term by term (Eq. 12).
+    fn formula_async(x: &Tensor, target: &Tensor, s: &Tensor, g: &Tensor, gamma: f64) -> Tensor {
+        let n = x.size()[0];
+        let (first, last) = (
+            |t: &Tensor, i: i64| t.get(i).get(0),
+            |t: &Tensor, i: i64| t.get(i).get(-1),
+        );
+        let mut loss = (s - first(x, 0)).norm() + (last(x, n - 1) - g).norm();
+        for i in 1..n {
+            // 1-based boundary i sits between 0-based factors i-1 and i; float32 weights.
+            let forward = gamma.powi(i as i32) as f32 as f64;
+            let backward = gamma.powi((n - i) as i32) as f32 as f64;
+            loss = loss + (last(target, i - 1) - first(x, i)).norm() * forward;
+            loss = loss + (last(x, i - 1) - first(target, i)).norm() * backward;
+        }
+        loss
+    }
+
+    /// Three requests of 3, 1 and 2 factors (`T = 4`), their discounts and message passing.
     const MIXED: [usize; 3] = [3, 1, 2];
     const MIXED_GAMMAS: [f64; 3] = [0.6, 0.9, 0.3];
+    const MIXED_PASSING: [MessagePassing; 3] = [
+        MessagePassing::SyncAsync,
+        MessagePassing::Sync,
+        MessagePassing::Async,
+    ];
 
-    fn mixed_batch() -> (FactorBatch, Tensor, Tensor, Tensor, Tensor) {
-        let (b, x, s, g) = batch_of(&MIXED, 4, [2, 2, 1]);
-        let target = Tensor::randn(x.size(), OPTS);
-        (b, x, s, g, target)
+    fn mixed_batch() -> Batch {
+        batch_of(&MIXED, 4, [2, 2, 1])
+    }
+
+    fn double(t: &Tensor) -> Tensor {
+        t.to_kind(Kind::Double)
+    }
+
+    fn close(got: f64, want: f64) -> bool {
+        (got - want).abs() <= 1e-6 * want.abs().max(1.0)
     }
 
     #[test]
     fn sync_loss_equals_dense_residual_norm_per_request() {
-        let (t, c, h, w) = (4usize, 2i64, 1i64, 3i64);
-        let d = (c * h * w) as usize;
-        let factors = [3usize, 1, 2];
-        let (b, x, s, g) = batch_of(&factors, t as i64, [c, h, w]);
-        let ours = sync_of(&b, &x, &s, &g);
-        for (r, &n) in factors.iter().enumerate() {
-            let (big, eta) = dense_system(n, t, d, &s.get(r as i64), &g.get(r as i64));
-            let dense = (big.matmul(&b.slice(&x, r).flatten(0, -1)) - eta).norm();
-            assert!(
-                max_abs(&(dense - ours.get(r as i64))) < 1e-10,
-                "request {r}"
-            );
+        let m = batch_of(&MIXED, 4, [2, 1, 3]);
+        let (ours, _) = m.sync();
+        for r in 0..MIXED.len() {
+            let (s, g) = (double(&m.s.get(r as i64)), double(&m.g.get(r as i64)));
+            let want = f64::try_from(dense_sync(&double(&m.b.slice(&m.x, r)), &s, &g)).unwrap();
+            assert!(close(ours[r], want), "request {r}: {} vs {want}", ours[r]);
         }
     }
 
     #[test]
     fn async_loss_matches_the_formula_per_request() {
-        let (factors, gammas) = (MIXED, MIXED_GAMMAS);
-        let (b, x, s, g, target) = mixed_batch();
-        let ours = async_of(&b, &x, &target, &s, &g, &gammas);
-        let norm = |t: Tensor| f64::try_from(t.norm()).unwrap();
-        for (r, &n) in factors.iter().enumerate() {
-            let (xr, tr) = (b.slice(&x, r), b.slice(&target, r));
-            let (first, last) = (
-                |t: &Tensor, i: usize| t.get(i as i64).get(0),
-                |t: &Tensor, i: usize| t.get(i as i64).get(-1),
+        let m = mixed_batch();
+        let (ours, _) = m.asynchronous(&MIXED_GAMMAS);
+        for (r, &gamma) in MIXED_GAMMAS.iter().enumerate() {
+            let (x, target) = (m.b.slice(&m.x, r), m.b.slice(&m.target, r));
+            let (s, g) = (m.s.get(r as i64), m.g.get(r as i64));
+            let want = formula_async(
+                &double(&x),
+                &double(&target),
+                &double(&s),
+                &double(&g),
+                gamma,
             );
-            let mut want =
-                norm(s.get(r as i64) - first(&xr, 0)) + norm(last(&xr, n - 1) - g.get(r as i64));
-            for i in 1..n {
-                // 1-based boundary i sits between 0-based factors i-1 and i.
-                want += gammas[r].powi(i as i32) * norm(last(&tr, i - 1) - first(&xr, i));
-                want += gammas[r].powi((n - i) as i32) * norm(last(&xr, i - 1) - first(&tr, i));
-            }
-            let got = f64::try_from(ours.get(r as i64)).unwrap();
-            // The discount weights are float32.
-            assert!(
-                (got - want).abs() < 1e-6 * want,
-                "request {r}: {got} vs {want}"
-            );
+            let want = f64::try_from(want).unwrap();
+            assert!(close(ours[r], want), "request {r}: {} vs {want}", ours[r]);
         }
-    }
-
-    #[test]
-    fn async_loss_never_differentiates_targets() {
-        let b = FactorBatch::new(&[3], Device::Cpu);
-        let x = Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let target =
-            Tensor::randn([3, 4, 2, 2, 2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let s = Tensor::randn([1, 2, 2, 2], (Kind::Float, Device::Cpu));
-        let g = Tensor::randn([1, 2, 2, 2], (Kind::Float, Device::Cpu));
-        let loss = || async_of(&b, &x, &target, &s, &g, &[0.6]).sum(Kind::Float);
-        let grads = Tensor::f_run_backward(&[&loss()], &[&x, &target], false, true);
-        // Gradient w.r.t. the target is undefined or zero: stop-gradient cut it from the graph.
-        match grads {
-            Err(_) => {}
-            Ok(g) => assert!(!g[1].defined() || max_abs(&g[1]) == 0.0),
-        }
-        let gx = Tensor::run_backward(&[&loss()], &[&x], false, false);
-        assert!(max_abs(&gx[0]) > 0.0);
     }
 
     #[test]
     fn async_loss_weights_messages_by_discount() {
         // Two factors: forward term gamma^1, backward term gamma^{2-1}; zero anchors.
-        let b = FactorBatch::new(&[2], Device::Cpu);
-        let x = Tensor::zeros([2, 2, 1, 1, 1], OPTS);
+        let b = FactorBatch::new(&[2], 1, Device::Cpu);
+        let x = Tensor::zeros([2, 2, 1, 1, 1], (Kind::Float, Device::Cpu));
         let _ = x.get(1).get(0).fill_(1.0); // A_2 x_2 = 1, B_1 x_1 = 0
-        let target = x.copy();
-        let zero = Tensor::zeros([1, 1, 1, 1], OPTS);
+        let target = end_frames(&x).unwrap();
         let _ = x.get(1).get(1).fill_(0.0); // B_2 x_2 = g = 0
-        let loss = f64::try_from(async_of(&b, &x, &target, &zero, &zero, &[0.5]).get(0)).unwrap();
+        let w = async_weights(2, 0.5);
+        let (loss, _) = async_loss(&b, &end_frames(&x).unwrap(), &target, &[0.0, 0.0], &w);
         // forward: 0.5 * |0 - 1|, backward: 0.5 * |0 - 1|, anchors 0.
-        assert!((loss - 1.0).abs() < 1e-12, "loss {loss}");
+        assert!((loss[0] - 1.0).abs() < 1e-12, "loss {}", loss[0]);
     }
 
     #[test]
-    fn sync_loss_has_a_zero_gradient_at_zero_mismatch() {
-        let b = FactorBatch::new(&[2], Device::Cpu);
-        let ends = end_frames(&Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu)));
-        let zero = Tensor::zeros([2, 1], (Kind::Float, Device::Cpu));
-        let (loss, grad) = sync_of_residuals(&b, &chain_residuals(&b, &ends, &ends, &zero));
-        assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
-        assert_eq!(max_abs(&grad), 0.0);
-        let target = Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu));
-        let (loss, grad) = async_loss(&b, &ends, &target, &zero, &weights(&b, &[0.6]));
-        assert_eq!(f64::try_from(loss.get(0)).unwrap(), 0.0);
-        assert_eq!(max_abs(&grad), 0.0);
+    fn losses_have_a_zero_gradient_at_zero_mismatch() {
+        let b = FactorBatch::new(&[2], 1, Device::Cpu);
+        let ends = end_frames(&Tensor::zeros([2, 3, 1, 1, 1], (Kind::Float, Device::Cpu))).unwrap();
+        let zero = [0f32; 2];
+        let (loss, grad) = sync_loss(&b, &chain_residuals(&b, &ends, &ends, &zero));
+        assert_eq!((loss[0], grad.iter().any(|&v| v != 0.0)), (0.0, false));
+        let (loss, grad) = async_loss(&b, &ends, &ends, &zero, &async_weights(2, 0.6));
+        assert_eq!((loss[0], grad.iter().any(|&v| v != 0.0)), (0.0, false));
     }
 
     #[test]
-    fn closed_form_gradients_equal_autograd() {
-        let gammas = MIXED_GAMMAS;
-        let (b, x, s, g, target) = mixed_batch();
-        let a = anchors(&s, &g);
-        let ends = end_frames(&x).set_requires_grad(true);
-        let autograd = |loss: &Tensor| {
-            Tensor::run_backward(&[&loss.sum(Kind::Double)], &[&ends], false, false)
-                .pop()
-                .unwrap()
-        };
-        let (loss, grad) = sync_of_residuals(&b, &chain_residuals(&b, &ends, &ends, &a));
-        assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
-        let (loss, grad) = async_loss(&b, &ends, &target, &a, &weights(&b, &gammas));
-        assert!(max_abs(&(autograd(&loss) - grad)) < 1e-12);
-        // Back to the factors: only the first and last frames carry gradient.
-        let ends_grad = Tensor::randn(ends.size(), OPTS);
-        let xg = x.detach().set_requires_grad(true);
-        let want = Tensor::run_backward(
-            &[&(end_frames(&xg) * &ends_grad).sum(Kind::Double)],
-            &[&xg],
-            false,
-            false,
-        )
-        .pop()
-        .unwrap();
-        assert!(scatter_end_frames(&ends_grad, &x).equal(&want));
+    fn closed_form_gradients_equal_autograd_of_the_formulas() {
+        let m = mixed_batch();
+        let (losses, ends_grad) = m.guidance(&MIXED_PASSING, &MIXED_GAMMAS);
+        // The oracle: each request's loss by its message passing, differentiated w.r.t. x only
+        // (the targets are constants), back to the factors through `scatter_end_frames`.
+        let x = double(&m.x).set_requires_grad(true);
+        let mut total = Tensor::zeros([], OPTS);
+        for (r, &mp) in MIXED_PASSING.iter().enumerate() {
+            let (xr, target) = (m.b.slice(&x, r), double(&m.b.slice(&m.target, r)));
+            let (s, g) = (double(&m.s.get(r as i64)), double(&m.g.get(r as i64)));
+            let sync = || dense_sync(&xr, &s, &g);
+            let asynchronous = || formula_async(&xr, &target, &s, &g, MIXED_GAMMAS[r]);
+            let loss = match mp {
+                MessagePassing::SyncAsync => sync() + asynchronous(),
+                MessagePassing::Sync => sync(),
+                MessagePassing::Async => asynchronous(),
+            };
+            let want = f64::try_from(&loss).unwrap();
+            assert!(
+                close(losses[r], want),
+                "request {r}: {} vs {want}",
+                losses[r]
+            );
+            total = total + loss;
+        }
+        let want = Tensor::run_backward(&[&total], &[&x], false, false)
+            .pop()
+            .unwrap();
+        let got = double(&scatter_end_frames(&ends_grad, &m.x));
+        assert!(max_abs(&(got - want)) < 1e-5);
+    }
+
+    #[test]
+    fn a_requests_loss_does_not_depend_on_its_batch() {
+        let m = mixed_batch();
+        let (losses, grad) = m.guidance(&MIXED_PASSING, &MIXED_GAMMAS);
+        let d = m.b.frame_numel();
+        for ((r, rows), &mp) in m.b.row_ranges().enumerate().zip(&MIXED_PASSING) {
+            let alone = Batch {
+                b: FactorBatch::new(&[MIXED[r]], d, Device::Cpu),
+                x: m.b.slice(&m.x, r),
+                target: m.b.slice(&m.target, r),
+                s: m.s.narrow(0, r as i64, 1),
+                g: m.g.narrow(0, r as i64, 1),
+            };
+            let (loss, alone_grad) = alone.guidance(&[mp], &MIXED_GAMMAS[r..=r]);
+            assert_eq!(loss[0].to_bits(), losses[r].to_bits(), "request {r}");
+            assert_eq!(alone_grad, rows_of(&grad, d, rows), "request {r}");
+        }
+    }
+
+    #[test]
+    fn inner_boundary_squares_sum_the_inner_mismatches() {
+        let m = mixed_batch();
+        let squares = inner_boundary_squares(&m.b, &end_frames(&m.x).unwrap());
+        for (r, &n) in MIXED.iter().enumerate() {
+            let x = double(&m.b.slice(&m.x, r));
+            let want = if n < 2 {
+                0.0
+            } else {
+                let n = n as i64;
+                let mismatch =
+                    last_frame(&x).narrow(0, 0, n - 1) - first_frame(&x).narrow(0, 1, n - 1);
+                f64::try_from(mismatch.square().sum(Kind::Double)).unwrap()
+            };
+            assert!(
+                close(squares[r], want),
+                "request {r}: {} vs {want}",
+                squares[r]
+            );
+        }
+    }
+
+    #[test]
+    fn scatter_end_frames_is_the_end_frames_transpose() {
+        let m = mixed_batch();
+        let ends_grad: Vec<f32> = (0..end_frames(&m.x).unwrap().len())
+            .map(|i| i as f32)
+            .collect();
+        let xg = m.x.detach().set_requires_grad(true);
+        let ends = xg.slice(1, 0, 4, 3).flatten(0, -1);
+        let objective = (ends * Tensor::from_slice(&ends_grad)).sum(Kind::Float);
+        let want = Tensor::run_backward(&[&objective], &[&xg], false, false)
+            .pop()
+            .unwrap();
+        assert!(scatter_end_frames(&ends_grad, &m.x).equal(&want));
     }
 
     #[test]
     fn dsg_step_lands_each_request_on_its_sphere() {
         let factors = [2usize, 1, 3];
         let (sigmas, weights) = ([0.3, 1.0, 0.05], [0.6, 0.0, 1.0]);
-        let b = FactorBatch::new(&factors, Device::Cpu);
+        let b = FactorBatch::new(&factors, 12, Device::Cpu);
         let shape = [6, 4, 3, 2, 2];
         let (mu, grad, eps) = (
             Tensor::randn(shape, OPTS),

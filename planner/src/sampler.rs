@@ -17,8 +17,8 @@ use crate::batch::{per_factor_sums, FactorBatch};
 use crate::bundle::Bundle;
 use crate::error::{PlannerError, Result};
 use crate::guidance::{
-    anchor_residuals, async_loss, async_weights, boundary_residual, chain_residuals, dsg_step,
-    end_frames, merge_factors, scatter_end_frames, split_factors, squared_rows, sync_loss,
+    anchor_residuals, async_weights, boundary_residual, dsg_step, end_frames, guidance_loss,
+    inner_boundary_squares, merge_factors, scatter_end_frames, split_factors,
 };
 use crate::noise;
 use crate::observation::Observation;
@@ -78,10 +78,10 @@ pub struct PlanState {
     pub spec: PlanSpec,
     start: Tensor,
     goal: Tensor,
-    /// `[2, D]`: the start and goal rows the chain residuals are anchored to.
-    anchors: Tensor,
+    /// `[2, D]` on the host: the start and goal rows the chain residuals are anchored to.
+    anchors: Vec<f32>,
     /// `[2n]`: the rows' weights in `L_async` (`guidance::async_weights`).
-    async_weights: Tensor,
+    async_weights: Vec<f32>,
     /// Factors `[n,T,C,h,w]`, or the merged chain `[L,C,h,w]` for DiffCollage.
     x: Tensor,
     timesteps: Vec<i64>,
@@ -249,13 +249,14 @@ impl Sampler {
 
     fn layout(&self, states: &[&mut PlanState]) -> Rc<FactorBatch> {
         let factors: Vec<usize> = states.iter().map(|s| s.spec.factors).collect();
+        let frame_numel = self.frame_shape().iter().product::<i64>() as usize;
         let mut layouts = self.layouts.borrow_mut();
         if layouts.len() >= 64 && !layouts.contains_key(&factors) {
             layouts.clear();
         }
         layouts
             .entry(factors)
-            .or_insert_with_key(|f| Rc::new(FactorBatch::new(f, self.bundle.device)))
+            .or_insert_with_key(|f| Rc::new(FactorBatch::new(f, frame_numel, self.bundle.device)))
             .clone()
     }
 
@@ -306,7 +307,7 @@ impl Sampler {
     }
 
     /// Initial state: `z_T ~ N(0, I)` over the merged chain, split into overlapping factors.
-    pub fn start(&self, spec: PlanSpec, start: Tensor, goal: Tensor) -> PlanState {
+    pub fn start(&self, spec: PlanSpec, start: Tensor, goal: Tensor) -> Result<PlanState> {
         let t = self.bundle.clip_frames() as i64;
         let n = spec.factors as i64;
         let mut shape = vec![spec.merged_frames(t as usize) as i64];
@@ -318,10 +319,13 @@ impl Sampler {
             split_factors(&z, n, t)
         };
         let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
-        let anchors = Tensor::stack(&[&start, &goal], 0).flatten(1, -1);
-        let async_weights = Tensor::from_slice(&async_weights(spec.factors, spec.discount))
-            .to_device(self.device());
-        PlanState {
+        let anchors = Vec::<f32>::try_from(
+            Tensor::stack(&[&start, &goal], 0)
+                .to_kind(Kind::Float)
+                .flatten(0, -1),
+        )?;
+        let async_weights = async_weights(spec.factors, spec.discount);
+        Ok(PlanState {
             spec,
             start,
             goal,
@@ -332,7 +336,7 @@ impl Sampler {
             step: 0,
             tweedie: None,
             factor_tweedie: None,
-        }
+        })
     }
 
     fn factor_view(&self, state: &PlanState) -> Tensor {
@@ -436,40 +440,13 @@ impl Sampler {
         Ok(report)
     }
 
-    /// Per request, from one device -> host copy of the `[R]` losses (0 without), `[2F]` squared
-    /// chain residuals of the Tweedie estimate and `[F]` sums of `x_new`: (loss, sum of squared
-    /// inner-boundary mismatches, whether `x_new` is finite).
-    fn step_checks(
-        batch: &FactorBatch,
-        losses: Option<&Tensor>,
-        squared_residuals: &Tensor,
-        x_new: &Tensor,
-    ) -> Result<Vec<(f64, f64, bool)>> {
-        let f = batch.total_factors();
-        let sums = per_factor_sums(x_new);
-        let parts: Vec<&Tensor> = losses
-            .into_iter()
-            .chain([squared_residuals, &sums])
-            .collect();
-        let host = Vec::<f32>::try_from(Tensor::cat(&parts, 0))?;
-        let r = if losses.is_some() {
-            batch.requests()
-        } else {
-            0
-        };
-        let (losses, rest) = host.split_at(r);
-        let (squares, sums) = rest.split_at(2 * f);
+    /// Per request, whether its factors of `x_new` `[F, ...]` are all finite (one device -> host
+    /// copy of the per-factor sums).
+    fn finite_requests(batch: &FactorBatch, x_new: &Tensor) -> Result<Vec<bool>> {
+        let sums = Vec::<f32>::try_from(per_factor_sums(x_new))?;
         Ok(batch
             .ranges()
-            .enumerate()
-            .map(|(i, range)| {
-                // `B_j x_j - A_{j+1} x_{j+1}` is the last-frame row of every factor but the last.
-                let inner = (range.start..range.end - 1)
-                    .map(|j| squares[2 * j + 1] as f64)
-                    .sum();
-                let finite = sums[range].iter().all(|v| v.is_finite());
-                (losses.get(i).map_or(0.0, |&l| l as f64), inner, finite)
-            })
+            .map(|range| sums[range].iter().all(|v| v.is_finite()))
             .collect())
     }
 
@@ -489,7 +466,6 @@ impl Sampler {
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let batch = self.layout(states);
-        let anchors = cat_factors(states.iter().map(|s| s.anchors.shallow_clone()).collect());
         let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
         let x_in = x_t.detach().set_requires_grad(true);
         let t_in = self.timestep_rows(states);
@@ -502,51 +478,27 @@ impl Sampler {
             })
             .collect();
         let _guard = tch::no_grad_guard();
-        // The losses' values and their gradient w.r.t. the Tweedie estimates in closed form
-        // (guidance.rs); the model's vector-Jacobian product takes it back to `x_t`.
+        // The losses' values and their gradient w.r.t. the Tweedie estimates' end frames, on the
+        // host in closed form (guidance.rs); the model's vector-Jacobian product takes it back
+        // to `x_t`.
         let x0_value = x0.detach();
-        let ends = end_frames(&x0_value);
-        let residuals = chain_residuals(&batch, &ends, &ends, &anchors);
-        let squared = squared_rows(&residuals); // for L_sync and the boundary residual
-        let sync_term = || sync_loss(&batch, &residuals, &squared);
-        let row_weights = cat_factors(
-            states
-                .iter()
-                .map(|s| s.async_weights.shallow_clone())
-                .collect(),
-        );
-        let async_term = || async_loss(&batch, &ends, &x0_target, &anchors, &row_weights);
-        let uniform = passing
+        let ends = end_frames(&x0_value)?;
+        let anchors: Vec<f32> = states
             .iter()
-            .all(|&mp| mp == passing[0])
-            .then_some(passing[0]);
-        let (losses, ends_grad) = match uniform {
-            Some(MessagePassing::SyncAsync) => {
-                let ((sync, sync_grad), (asynchronous, async_grad)) = (sync_term(), async_term());
-                (sync + asynchronous, sync_grad + async_grad)
-            }
-            Some(MessagePassing::Sync) => sync_term(),
-            Some(MessagePassing::Async) => async_term(),
-            None => {
-                // Mixed methods: 0/1 masks select each request's terms exactly (x * 1 = x,
-                // y + x * 0 = y), per request for the losses and per row for the gradients.
-                let ((sync, sync_grad), (asynchronous, async_grad)) = (sync_term(), async_term());
-                let masks = |f: fn(MessagePassing) -> bool| {
-                    let per_request: Vec<f64> =
-                        passing.iter().map(|&mp| f(mp) as u8 as f64).collect();
-                    (
-                        batch.per_request(&per_request),
-                        batch.per_row(&per_request).unsqueeze(1),
-                    )
-                };
-                let (sync_mask, sync_rows) = masks(|mp| mp != MessagePassing::Async);
-                let (async_mask, async_rows) = masks(|mp| mp != MessagePassing::Sync);
-                (
-                    sync * sync_mask + asynchronous * async_mask,
-                    sync_grad * sync_rows + async_grad * async_rows,
-                )
-            }
-        };
+            .flat_map(|s| s.anchors.iter().copied())
+            .collect();
+        let row_weights: Vec<f32> = states
+            .iter()
+            .flat_map(|s| s.async_weights.iter().copied())
+            .collect();
+        let (losses, ends_grad) = guidance_loss(
+            &batch,
+            &passing,
+            &ends,
+            &end_frames(&x0_target)?,
+            &anchors,
+            &row_weights,
+        );
         let vjp = scatter_end_frames(&ends_grad, &x0_value);
         let (grad, d) = timed(device, || {
             let objective = tch::with_grad(|| (&x0 * &vjp).sum(Kind::Float));
@@ -568,11 +520,12 @@ impl Sampler {
         let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
         let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
         let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &guidance_weights)?;
-        let checks = Self::step_checks(&batch, Some(&losses), &squared, &x_new)?;
+        let finite = Self::finite_requests(&batch, &x_new)?;
+        let inner = inner_boundary_squares(&batch, &ends);
         let mut out = Vec::with_capacity(states.len());
-        for (i, (s, (loss, inner, finite))) in states.iter_mut().zip(checks).enumerate() {
+        for (i, s) in states.iter_mut().enumerate() {
             s.factor_tweedie = Some(batch.slice(&x0, i));
-            out.push(self.advance(s, batch.slice(&x_new, i), inner, finite, loss));
+            out.push(self.advance(s, batch.slice(&x_new, i), inner[i], finite[i], losses[i]));
         }
         Ok(out)
     }
@@ -618,14 +571,8 @@ impl Sampler {
             s.factor_tweedie = Some(x0_i);
             x_news.push(x_new);
         }
-        // Residuals and finiteness as for guided requests (zeros stand in for the anchors, which
-        // do not enter the inner-boundary residual); no loss.
-        let ends = end_frames(&x0);
-        let anchors = Tensor::zeros(
-            [2 * states.len() as i64, ends.size()[1]],
-            (Kind::Float, device),
-        );
-        let squared_residuals = squared_rows(&chain_residuals(&batch, &ends, &ends, &anchors));
+        // Residuals and finiteness as for guided requests; no loss.
+        let inner = inner_boundary_squares(&batch, &end_frames(&x0)?);
         let clip_frames = self.bundle.clip_frames() as i64;
         let x_factors = cat_factors(
             (states.iter().zip(&x_news))
@@ -635,12 +582,12 @@ impl Sampler {
                 })
                 .collect(),
         );
-        let checks = Self::step_checks(&batch, None, &squared_residuals, &x_factors)?;
+        let finite = Self::finite_requests(&batch, &x_factors)?;
         Ok(states
             .iter_mut()
             .zip(x_news)
-            .zip(checks)
-            .map(|((s, x_new), (loss, inner, finite))| self.advance(s, x_new, inner, finite, loss))
+            .enumerate()
+            .map(|(i, (s, x_new))| self.advance(s, x_new, inner[i], finite[i], 0.0))
             .collect())
     }
 
@@ -785,7 +732,7 @@ impl Sampler {
     ) -> Result<FinishedPlan> {
         let mut latents = self.encode(&[start, goal])?.into_iter();
         let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
-        let mut state = self.start(spec, s, g);
+        let mut state = self.start(spec, s, g)?;
         while !state.is_done() {
             let (mut reports, _) = self.step(&mut [&mut state])?;
             reports.pop().expect("one report")?;

@@ -181,7 +181,7 @@ mod tests {
     fn batched_means_equal_each_request_mean() {
         let s = CosineSchedule::new(500);
         let factors = [2usize, 1, 3];
-        let batch = FactorBatch::new(&factors, tch::Device::Cpu);
+        let batch = FactorBatch::new(&factors, 1, tch::Device::Cpu);
         let coefficients = [s.ddim(499, 400), s.ddim(120, 60), s.ddim(3, -1)];
         let x_t = Tensor::randn([6, 4, 2, 1, 1], (Kind::Float, tch::Device::Cpu));
         let x0 = Tensor::randn([6, 4, 2, 1, 1], (Kind::Float, tch::Device::Cpu));

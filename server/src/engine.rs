@@ -201,12 +201,12 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<W
             spec(guided, factors),
             latents[0].shallow_clone(),
             latents[1].shallow_clone(),
-        );
+        )?;
         let mut b = sampler.start(
             spec(Method::Unguided, factors),
             latents[0].shallow_clone(),
             latents[1].shallow_clone(),
-        );
+        )?;
         sampler.step(&mut [&mut a])?;
         sampler.step(&mut [&mut b])?;
         sampler.finish(&[&a], &[sampler.bundle.tokenizer.is_some()])?;
@@ -356,15 +356,17 @@ impl Engine {
             // One encoder call per request (its start and goal): convolutions are not
             // batch-invariant, and a request's latents must not depend on what arrived with it.
             let t0 = Instant::now();
-            let latents = self
+            let state = self
                 .sampler
-                .encode(&[&job.request.start, &job.request.goal]);
+                .encode(&[&job.request.start, &job.request.goal])
+                .and_then(|latents| {
+                    let mut latents = latents.into_iter();
+                    let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
+                    self.sampler.start(job.request.spec.clone(), s, g)
+                });
             let encode_seconds = t0.elapsed().as_secs_f64();
-            let (s, g) = match latents {
-                Ok(l) => {
-                    let mut l = l.into_iter();
-                    (l.next().unwrap(), l.next().unwrap())
-                }
+            let state = match state {
+                Ok(state) => state,
                 Err(e) => {
                     job.fail(ServiceError::Internal(ServiceError::from(e).to_string()));
                     continue;
@@ -373,7 +375,6 @@ impl Engine {
             metrics::histogram!(m::QUEUE_DURATION)
                 .record(t0.duration_since(job.accepted_at).as_secs_f64());
             let _ = job.events.send(EngineEvent::Started);
-            let state = self.sampler.start(job.request.spec.clone(), s, g);
             self.active.push(Active {
                 job,
                 state,

@@ -261,18 +261,14 @@ def boundary_rms(x: torch.Tensor) -> float:
     return rms(x[:-1, -1] - x[1:, 0])
 
 
-# The server batches requests along the factor axis and computes every per-request quantity with
-# a fixed set of tensor ops (planner/src/batch.rs, guidance.rs). The sampler is sensitive to
-# rounding over hundreds of steps, so the reference performs the same ops in the same order for
-# its one request: end frames as rows [2n, D], neighbours picked with index_select, per-request
-# row sums with index_add in row order, the losses' gradients in closed form, per-factor inner
-# products added on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1].
-# docs/sampler.md states the contract.
-
-
-def _request_sum(v: torch.Tensor) -> torch.Tensor:
-    """[k] -> [1]: the server's per-request sum (index_add, in row order)."""
-    return torch.zeros(1, dtype=v.dtype).index_add(0, torch.zeros(v.shape[0], dtype=torch.int64), v)
+# The server batches requests along the factor axis and computes every per-request quantity so
+# that it does not depend on the batch (planner/src/batch.rs, guidance.rs). The sampler is
+# sensitive to rounding over hundreds of steps, so the reference performs the same arithmetic for
+# its one request: end frames as rows [2n, D], neighbours picked by row, the losses' reductions
+# in float64 (order-independent in practice: float32 squares are exact in float64) with their
+# gradients in closed form and the row scales rounded to float32, per-factor inner products added
+# on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1]. docs/sampler.md states the
+# contract.
 
 
 def _column(value: float, n: int) -> torch.Tensor:
@@ -312,32 +308,33 @@ def chain_residuals(ends: torch.Tensor, neighbours: torch.Tensor, anchors: torch
 
 
 def sync_loss(residuals: torch.Tensor):
-    """L_sync = ||Sigma^-1 x - eta|| [1] and its gradient w.r.t. the end frames: w S / L, w = 2 for
-    inner rows (each inner mismatch appears once from each side), 1 for the anchor rows."""
+    """L_sync = ||Sigma^-1 x - eta|| (float64) and its gradient w.r.t. the end frames: w S / L, w = 2
+    for inner rows (each inner mismatch appears once from each side), 1 for the anchor rows; the
+    server's host arithmetic: squares summed in float64, the row scale rounded to float32."""
     n = residuals.shape[0] // 2
-    loss = _request_sum(residuals.square().sum(1)).sqrt()
+    loss = residuals.double().square().sum().sqrt()
     w = torch.tensor(
         [v for j in range(n) for v in (1.0 if j == 0 else 2.0, 1.0 if j == n - 1 else 2.0)],
-        dtype=torch.float32,
-    ).reshape(2 * n, 1)
-    per_row = loss.clamp_min(1e-15).index_select(0, torch.zeros(2 * n, dtype=torch.int64))
-    return loss, residuals * (w / per_row.unsqueeze(1))
+        dtype=torch.float64,
+    )
+    scale = (w / loss.clamp_min(1e-15)).float()
+    return loss, residuals * scale.unsqueeze(1)
 
 
 def async_loss(ends: torch.Tensor, x0_hat: torch.Tensor, anchors: torch.Tensor, gamma: float):
-    """L_async [1] (anchors + gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i -
-    sg(A_{i+1} x^_{i+1})||) and its gradient w.r.t. the end frames: w Y / ||Y|| per row."""
+    """L_async (anchors + gamma^i ||sg(B_i x^_i) - A_{i+1} x_{i+1}|| + gamma^{n-i} ||B_i x_i -
+    sg(A_{i+1} x^_{i+1})||, float64) and its gradient w.r.t. the end frames: w Y / ||Y|| per row,
+    with each row's norm in float64 and its scale rounded to float32."""
     n = ends.shape[0] // 2
     residuals = chain_residuals(ends, end_frames(x0_hat.detach()), anchors)
     w = []
     for k in range(n):
         w.append(1.0 if k == 0 else gamma ** float(k))  # into factor k+1 over boundary i = k
         w.append(1.0 if k == n - 1 else gamma ** float(n - k - 1))  # back over boundary i = k+1
-    weights = torch.tensor(w, dtype=torch.float32)
-    # aten::norm.ScalarOpt_dim: the same op the Rust sampler calls
-    norms = torch.ops.aten.norm.ScalarOpt_dim(residuals, 2.0, [1], False)
-    loss = _request_sum(norms * weights)
-    return loss, residuals * (weights / norms.clamp_min(1e-30)).unsqueeze(1)
+    weights = torch.tensor(w, dtype=torch.float32).double()  # float32 weights, as the server's
+    norms = residuals.double().square().sum(1).sqrt()
+    loss = (norms * weights).sum()
+    return loss, residuals * (weights / norms.clamp_min(1e-30)).float().unsqueeze(1)
 
 
 def scatter_end_frames(ends_grad: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

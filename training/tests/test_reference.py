@@ -63,7 +63,7 @@ def test_sync_loss_matches_dense_system():
     (dense_grad,) = torch.autograd.grad(dense, xg)
     ends = ref.end_frames(x)
     loss, ends_grad = ref.sync_loss(ref.chain_residuals(ends, ends, torch.stack([s, g]).flatten(1)))
-    assert torch.allclose(loss, dense.detach(), atol=1e-5)
+    assert torch.allclose(loss.float(), dense.detach(), atol=1e-5)
     # the closed-form gradient, back on the factors, is the dense system's
     assert torch.allclose(ref.scatter_end_frames(ends_grad, x), dense_grad, atol=1e-5)
 

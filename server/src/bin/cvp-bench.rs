@@ -88,7 +88,7 @@ fn batched_plans(
             seed: i as u64,
             ..spec.clone()
         };
-        states.push(sampler.start(spec, latents.next().unwrap(), latents.next().unwrap()));
+        states.push(sampler.start(spec, latents.next().unwrap(), latents.next().unwrap())?);
     }
     while !states[0].is_done() {
         let mut refs: Vec<_> = states.iter_mut().collect();
@@ -297,7 +297,7 @@ fn main() -> anyhow::Result<()> {
             spec.clone(),
             latents.next().unwrap(),
             latents.next().unwrap(),
-        );
+        )?;
         let ts = Instant::now();
         let mut parts = [std::time::Duration::ZERO; 4]; // summed over the steps
         while !state.is_done() {

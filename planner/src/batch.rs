@@ -105,7 +105,8 @@ impl FactorBatch {
             }
         }
         let table = upload(&table, self.device).view([K as i64, f as i64, 1, 1, 1, 1]);
-        std::array::from_fn(|k| table.get(k as i64))
+        let mut columns = table.unbind(0).into_iter();
+        std::array::from_fn(|_| columns.next().expect("K columns"))
     }
 
     /// Per-request sums of per-factor values `[F]` (on the host, float64, in factor order).

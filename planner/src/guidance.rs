@@ -15,6 +15,7 @@ use tch::Tensor;
 use crate::batch::FactorBatch;
 use crate::error::Result;
 use crate::sampler::MessagePassing;
+use crate::schedule::DdimCoefficients;
 
 /// `A_i x_i` for every factor.
 pub fn first_frame(x: &Tensor) -> Tensor {
@@ -228,23 +229,26 @@ pub fn scatter_end_frames(ends_grad: &[f32], like: &Tensor) -> Tensor {
 
 /// Diffusion Sphere Guidance step (Eq. 13) per request: `d* = -r grad/||grad||`, `d_sample =
 /// sigma eps`, `d_m = d_sample + g_r (d* - d_sample)`, `x_{t-1} = mu + r d_m/||d_m||`,
-/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors).
+/// `r = sqrt(S) sigma`, with every norm over the whole request (all of its factors) and `mu`,
+/// `sigma` the request's DDIM step (`ddim`, on `x_t` and its Tweedie estimate `x0`).
 ///
 /// With `c = (1 - g_r) sigma` and `k = -g_r r / ||grad||`, `d_m = c eps + k grad`, so `||d_m||^2 =
 /// c^2 <eps, eps> + 2 c k <eps, grad> + k^2 <grad, grad>` and `x_{t-1} = mu + (r c / ||d_m||) eps +
 /// (r k / ||d_m||) grad`: the three inner products are summed per factor on the device and per
 /// request on the host (float64, factor order, `FactorBatch::request_sums`), the scalars computed
-/// in float64 and applied as float32 columns. A request with `sigma = 0` (its last step) has
-/// `r = 0` and gets `mu`.
+/// in float64 and applied as float32 columns, from one upload with the DDIM mean's:
+/// `(x0 * x0_weight).addcmul(x_t, x_t_weight).addcmul(eps, ..).addcmul(grad, ..)`. A request with
+/// `sigma = 0` (its last step) has `r = 0` and gets `mu`.
 pub fn dsg_step(
     batch: &FactorBatch,
-    mu: &Tensor,
+    ddim: &[DdimCoefficients],
+    x_t: &Tensor,
+    x0: &Tensor,
     grad: &Tensor,
     eps: &Tensor,
-    sigmas: &[f64],
     guidance_weights: &[f64],
 ) -> Result<Tensor> {
-    let per_factor_numel: i64 = mu.size()[1..].iter().product();
+    let per_factor_numel: i64 = x0.size()[1..].iter().product();
     let f = batch.total_factors();
     let elementwise = Tensor::stack(&[eps * eps, eps * grad, grad * grad], 0).flatten(2, -1);
     let per_factor = Vec::<f32>::try_from(
@@ -254,18 +258,20 @@ pub fn dsg_step(
     )?;
     let [eps_eps, eps_grad, grad_grad] =
         [0, 1, 2].map(|i| batch.request_sums(&per_factor[i * f..(i + 1) * f]));
-    let columns: Vec<[f64; 2]> = (0..batch.requests())
+    let columns: Vec<[f64; 4]> = (0..batch.requests())
         .map(|r| {
-            let (sigma, g_r) = (sigmas[r], guidance_weights[r]);
-            let radius = ((batch.factors()[r] as i64 * per_factor_numel) as f64).sqrt() * sigma;
-            let c = (1.0 - g_r) * sigma;
+            let (step, g_r) = (&ddim[r], guidance_weights[r]);
+            let radius =
+                ((batch.factors()[r] as i64 * per_factor_numel) as f64).sqrt() * step.sigma;
+            let c = (1.0 - g_r) * step.sigma;
             let k = -g_r * radius / grad_grad[r].sqrt().max(1e-12);
             let d_m_squared = c * c * eps_eps[r] + 2.0 * c * k * eps_grad[r] + k * k * grad_grad[r];
             let scale = radius / d_m_squared.max(0.0).sqrt().max(1e-12);
-            [scale * c, scale * k]
+            [step.x0_weight, step.x_t_weight, scale * c, scale * k]
         })
         .collect();
-    let [eps_weight, grad_weight] = batch.per_factor_columns(&columns);
+    let [x0_weight, x_t_weight, eps_weight, grad_weight] = batch.per_factor_columns(&columns);
+    let mu = (x0 * x0_weight).addcmul(x_t, &x_t_weight);
     Ok(mu.addcmul(eps, &eps_weight).addcmul(grad, &grad_weight))
 }
 
@@ -631,18 +637,21 @@ mod tests {
     #[test]
     fn dsg_step_lands_each_request_on_its_sphere() {
         let factors = [2usize, 1, 3];
-        let (sigmas, weights) = ([0.3, 1.0, 0.05], [0.6, 0.0, 1.0]);
+        let schedule = crate::schedule::CosineSchedule::new(500);
+        let ddim = [
+            schedule.ddim(400, 300),
+            schedule.ddim(499, 450),
+            schedule.ddim(20, 10),
+        ];
+        let weights = [0.6, 0.0, 1.0];
         let b = FactorBatch::new(&factors, 12, Device::Cpu);
         let shape = [6, 4, 3, 2, 2];
-        let (mu, grad, eps) = (
-            Tensor::randn(shape, OPTS),
-            Tensor::randn(shape, OPTS),
-            Tensor::randn(shape, OPTS),
-        );
-        let x = dsg_step(&b, &mu, &grad, &eps, &sigmas, &weights).unwrap();
+        let [x_t, x0, grad, eps] = [0; 4].map(|_| Tensor::randn(shape, OPTS));
+        let x = dsg_step(&b, &ddim, &x_t, &x0, &grad, &eps, &weights).unwrap();
+        let mean = |r: usize, c: &DdimCoefficients| c.mean(&b.slice(&x_t, r), &b.slice(&x0, r));
         for (r, &n) in factors.iter().enumerate() {
-            let d = b.slice(&x, r) - b.slice(&mu, r);
-            let radius = ((n * 4 * 3 * 2 * 2) as f64).sqrt() * sigmas[r];
+            let d = b.slice(&x, r) - mean(r, &ddim[r]);
+            let radius = ((n * 4 * 3 * 2 * 2) as f64).sqrt() * ddim[r].sigma;
             let dist = f64::try_from(d.norm()).unwrap();
             assert!(
                 (dist - radius).abs() < 1e-6 * radius.max(1.0),
@@ -650,13 +659,22 @@ mod tests {
             );
         }
         // g_r = 1: pure steepest descent direction (request 2).
-        let d = b.slice(&x, 2) - b.slice(&mu, 2);
+        let d = b.slice(&x, 2) - mean(2, &ddim[2]);
         let g2 = b.slice(&grad, 2);
         assert!(max_abs(&(&d / d.norm() + &g2 / g2.norm())) < 1e-6);
-        // sigma = 0 (a request's last step): exactly the mean.
-        let x = dsg_step(&b, &mu, &grad, &eps, &[0.0, 0.5, 0.0], &weights).unwrap();
-        assert!(b.slice(&x, 0).equal(&b.slice(&mu, 0)));
-        assert!(b.slice(&x, 2).equal(&b.slice(&mu, 2)));
+        // sigma = 0 (a request's last step): the DDIM mean, each request with its own.
+        let last = [
+            schedule.ddim(5, -1),
+            schedule.ddim(60, 30),
+            schedule.ddim(0, -1),
+        ];
+        let x = dsg_step(&b, &last, &x_t, &x0, &grad, &eps, &weights).unwrap();
+        for r in [0, 2] {
+            assert!(
+                max_abs(&(b.slice(&x, r) - mean(r, &last[r]))) < 1e-6,
+                "request {r}"
+            );
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! small GEMMs, and its OpenMP team spins at every barrier). See docs/sampler.md, "Overlapped
 //! denoisers", and docs/operations.md, "CPU threads".
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::Duration;
@@ -78,10 +78,26 @@ impl ThreadSharing {
         self.set(self.plan.threads);
     }
 
+    /// Drops the tensors of a step of `factors` on the online thread after its next forward if
+    /// the step overlapped (the next one then likely does too), else here.
+    pub(crate) fn release(&self, tensors: Vec<Tensor>, factors: usize) {
+        match self.overlap_thread(factors) {
+            Some(online) => online.release(tensors),
+            None => drop(tensors),
+        }
+    }
+
+    fn overlap_thread(&self, factors: usize) -> Option<&OnlineThread> {
+        (self.online.as_ref()).filter(|_| factors <= self.plan.overlap_max_factors)
+    }
+
     /// The online thread if a step of `factors` overlaps its forwards, after setting the
     /// caller's threads for the step.
     pub(crate) fn overlapping(&self, factors: usize) -> Option<&OnlineThread> {
-        let online = (self.online.as_ref()).filter(|_| factors <= self.plan.overlap_max_factors);
+        let online = self.overlap_thread(factors);
+        if let (None, Some(thread)) = (online, &self.online) {
+            drop(thread.released.take()); // the last step overlapped, this one does not
+        }
         self.set(if online.is_some() {
             self.plan.half()
         } else {
@@ -93,17 +109,27 @@ impl ThreadSharing {
 
 /// A forward's inputs; they go back with the output, so that every tensor the engine thread
 /// made is freed there too (cross-thread frees cost the allocator's caches).
-struct Job {
+struct Inputs {
     x: Tensor,
     t: Tensor,
 }
 
-type Reply = (Result<Tensor>, Duration, Job);
+/// A forward, and tensors of the caller's last step to drop here once the output is sent (an
+/// autograd graph, whose hundreds of nodes take tens of microseconds to free), so that the
+/// caller's step goes on meanwhile and no extra wake-up is paid for them.
+struct Job {
+    inputs: Inputs,
+    release: Vec<Tensor>,
+}
+
+type Reply = (Result<Tensor>, Duration, Inputs);
 
 /// A thread that owns nothing but a handle on the online module and runs its forward on request,
 /// one at a time.
 pub(crate) struct OnlineThread {
     jobs: Option<mpsc::Sender<Job>>,
+    /// Tensors for the next job to drop (`release`).
+    released: RefCell<Vec<Tensor>>,
     replies: mpsc::Receiver<Reply>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -135,17 +161,19 @@ impl OnlineThread {
             .spawn(move || {
                 tch::set_num_threads(intra_op_threads);
                 let _guard = tch::no_grad_guard();
-                for job in rx {
+                for Job { inputs, release } in rx {
                     let (out, busy) =
-                        crate::sampler::timed(device, || module.run(&[&job.x, &job.t]));
-                    if reply.send((out, busy, job)).is_err() {
+                        crate::sampler::timed(device, || module.run(&[&inputs.x, &inputs.t]));
+                    if reply.send((out, busy, inputs)).is_err() {
                         return;
                     }
+                    drop(release);
                 }
             })
             .expect("spawn the online denoiser's thread");
         Self {
             jobs: Some(jobs),
+            released: RefCell::default(),
             replies,
             thread: Some(thread),
         }
@@ -155,12 +183,20 @@ impl OnlineThread {
     /// before the next).
     pub(crate) fn submit(&self, x: &Tensor, t: &Tensor) -> PendingForward<'_> {
         let job = Job {
-            x: x.detach(),
-            t: t.shallow_clone(),
+            inputs: Inputs {
+                x: x.detach(),
+                t: t.shallow_clone(),
+            },
+            release: self.released.take(),
         };
         // A send error means the thread stopped; `wait` then reports it.
         let _ = self.jobs.as_ref().expect("open until drop").send(job);
         PendingForward(&self.replies)
+    }
+
+    /// Drops `tensors` on this thread after its next forward.
+    fn release(&self, tensors: Vec<Tensor>) {
+        self.released.borrow_mut().extend(tensors);
     }
 }
 

@@ -208,6 +208,16 @@ impl Sampler {
         self.threads.as_ref().map(ThreadSharing::plan)
     }
 
+    /// Drops the tensors of a guided step of `factors` (the EMA forward's autograd graph, whose
+    /// nodes outlive the backward): on the online thread after its next forward when such steps
+    /// overlap, so that freeing them stays off the step's path, else here.
+    pub fn release(&self, tensors: Vec<Tensor>, factors: usize) {
+        match &self.threads {
+            Some(threads) => threads.release(tensors, factors),
+            None => drop(tensors),
+        }
+    }
+
     fn use_all_threads(&self) {
         if let Some(threads) = &self.threads {
             threads.use_all();
@@ -508,18 +518,25 @@ impl Sampler {
         timings.model_calls += d;
         let grad = grad?.pop().expect("one input");
 
+        self.release(vec![x0, x_in, vjp], batch.total_factors());
         let x0 = x0_value;
         let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
-        let mu = crate::schedule::ddim_means(&batch, &coefficients, &x_t, &x0);
         let eps = cat_factors(
             states
                 .iter()
                 .map(|s| noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device))
                 .collect(),
         );
-        let sigmas: Vec<f64> = coefficients.iter().map(|c| c.sigma).collect();
         let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
-        let x_new = dsg_step(&batch, &mu, &grad, &eps, &sigmas, &guidance_weights)?;
+        let x_new = dsg_step(
+            &batch,
+            &coefficients,
+            &x_t,
+            &x0,
+            &grad,
+            &eps,
+            &guidance_weights,
+        )?;
         let finite = Self::finite_requests(&batch, &x_new)?;
         let inner = inner_boundary_squares(&batch, &ends);
         let mut out = Vec::with_capacity(states.len());

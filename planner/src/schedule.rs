@@ -1,7 +1,5 @@
 //! Cosine noise schedule, explicit timestep lists and DDIM (eta = 1) coefficients.
 
-use crate::batch::FactorBatch;
-
 /// `alphas_cumprod` of the cosine (`squaredcos_cap_v2`) schedule over `N` training steps.
 #[derive(Debug, Clone)]
 pub struct CosineSchedule {
@@ -96,21 +94,6 @@ impl DdimCoefficients {
     }
 }
 
-/// The DDIM means of every request of a batch, each with its own coefficients, in one pass.
-pub fn ddim_means(
-    batch: &FactorBatch,
-    coefficients: &[DdimCoefficients],
-    x_t: &tch::Tensor,
-    x0: &tch::Tensor,
-) -> tch::Tensor {
-    let rows: Vec<[f64; 2]> = coefficients
-        .iter()
-        .map(|c| [c.x0_weight, c.x_t_weight])
-        .collect();
-    let [x0_weight, x_t_weight] = batch.per_factor_columns(&rows);
-    (x0 * x0_weight).addcmul(x_t, &x_t_weight)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -175,21 +158,5 @@ mod tests {
         let x_t = &x0 * s.alpha_bar(0).sqrt() + &eps * (1.0 - s.alpha_bar(0)).sqrt();
         let mu = c.mean(&x_t, &x0);
         assert!(f64::try_from((&mu - &x0).abs().max()).unwrap() < 1e-10);
-    }
-
-    #[test]
-    fn batched_means_equal_each_request_mean() {
-        let s = CosineSchedule::new(500);
-        let factors = [2usize, 1, 3];
-        let batch = FactorBatch::new(&factors, 1, tch::Device::Cpu);
-        let coefficients = [s.ddim(499, 400), s.ddim(120, 60), s.ddim(3, -1)];
-        let x_t = Tensor::randn([6, 4, 2, 1, 1], (Kind::Float, tch::Device::Cpu));
-        let x0 = Tensor::randn([6, 4, 2, 1, 1], (Kind::Float, tch::Device::Cpu));
-        let means = ddim_means(&batch, &coefficients, &x_t, &x0);
-        for (r, c) in coefficients.iter().enumerate() {
-            let want = c.mean(&batch.slice(&x_t, r), &batch.slice(&x0, r));
-            let diff = f64::try_from((batch.slice(&means, r) - want).abs().max()).unwrap();
-            assert!(diff < 1e-6, "request {r}: {diff}");
-        }
     }
 }

@@ -278,6 +278,7 @@ fn main() -> anyhow::Result<()> {
             let (x0, _) = sampler.denoise(&xi, &ts, &mut Default::default())?;
             let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
             let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
+            sampler.release(vec![x0, xi], a.factors); // the graph freed as the sampler frees it
         }
         Ok(t0.elapsed().as_secs_f64())
     };

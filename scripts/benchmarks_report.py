@@ -48,12 +48,13 @@ outside = inproc["sampler_outside_model_seconds_per_step"]
 in_run = per_step / (per_step - outside)
 p("| measurement | sampler | model calls | ratio | target | |")
 p("| --- | --- | --- | --- | --- | --- |")
-p(f"| separate floor runs: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
+p(f"| floor timed alone, step by step: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
 p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | <= 1.05 | {verdict(in_run <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward (overlapped as in the sampler) and backward, "
-  f"{steps} times on a `[{factors},T,C,h,w]` batch, with nothing else (`cvp-bench`). Each of {inproc['repeats']} sampler "
-  f"runs is followed by a floor run; the ratio is the median of the {inproc['repeats']} pairs' ratios, the seconds are "
-  "medians. The second row splits the sampler's own steps: the model calls as timed inside the "
+  f"on a `[{factors},T,C,h,w]` batch, with nothing else, and its graph freed as the sampler frees it (`cvp-bench`). "
+  f"Each of the sampler's steps is followed by one floor step, so that each is timed milliseconds from the step it is "
+  f"compared with; per plan, the sampler's {steps} steps over the {steps} floor steps, and the ratio is the median of "
+  f"{inproc['repeats']} plans' ratios, the seconds medians. The second row splits the sampler's own steps: the model calls as timed inside the "
   "sampler (the timed backward is the model's vector-Jacobian product), "
   f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "

@@ -270,21 +270,21 @@ fn main() -> anyhow::Result<()> {
         [a.factors as i64, t, shape[0], shape[1], shape[2]],
         (Kind::Float, device),
     );
-    let ts = Tensor::full([a.factors as i64], 250i64, (Kind::Int64, device));
-    let floor_run = || -> anyhow::Result<f64> {
+    let floor_t = Tensor::full([a.factors as i64], 250i64, (Kind::Int64, device));
+    let floor_step = || -> anyhow::Result<std::time::Duration> {
         let t0 = Instant::now();
-        for _ in 0..a.steps {
-            let xi = x.detach().set_requires_grad(true);
-            let (x0, _) = sampler.denoise(&xi, &ts, &mut Default::default())?;
-            let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
-            let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
-            sampler.release(vec![x0, xi], a.factors); // the graph freed as the sampler frees it
-        }
-        Ok(t0.elapsed().as_secs_f64())
+        let xi = x.detach().set_requires_grad(true);
+        let (x0, _) = sampler.denoise(&xi, &floor_t, &mut Default::default())?;
+        let g = Tensor::run_backward(&[&x0.sum(Kind::Float)], &[&xi], false, false);
+        let _ = g[0].sum(Kind::Float).double_value(&[]); // sync, as the sampler does per step
+        sampler.release(vec![x0, xi], a.factors); // the graph freed as the sampler frees it
+        Ok(t0.elapsed())
     };
 
-    // Full sampler (encode + steps + inverse dynamics), the in-process plan time, each repeat
-    // followed by a floor run so that every ratio compares neighbours in time.
+    // Full sampler (encode + steps + inverse dynamics), the in-process plan time. Each of its
+    // steps is followed by one floor step, so that the floor is timed a few milliseconds from the
+    // step it is compared with (the machine drifts within a run); the floor is left out of the
+    // plan's times.
     let (mut plan_s, mut steps_s, mut floor_s, mut ratios) = (vec![], vec![], vec![], vec![]);
     let mut alone = None;
     let mut outside_model_s = vec![];
@@ -299,29 +299,32 @@ fn main() -> anyhow::Result<()> {
             latents.next().unwrap(),
             latents.next().unwrap(),
         )?;
-        let ts = Instant::now();
+        let encode = t0.elapsed();
+        let (mut steps, mut floor) = (std::time::Duration::ZERO, std::time::Duration::ZERO);
         let mut parts = [std::time::Duration::ZERO; 4]; // summed over the steps
         while !state.is_done() {
+            let step_start = Instant::now();
             let (mut reports, t) = sampler.step(&mut [&mut state])?;
             reports.pop().unwrap()?;
+            steps += step_start.elapsed();
+            floor += floor_step()?;
             for (p, d) in
                 (parts.iter_mut()).zip([t.ema_forward, t.online_forward, t.backward, t.model_calls])
             {
                 *p += d;
             }
         }
-        let steps = ts.elapsed().as_secs_f64();
         let per_step = |d: std::time::Duration| d.as_secs_f64() / a.steps as f64;
         for (v, p) in parts_s.iter_mut().zip(parts) {
             v.push(per_step(p));
         }
-        outside_model_s.push(steps / a.steps as f64 - per_step(parts[3]));
+        outside_model_s.push(per_step(steps) - per_step(parts[3]));
+        let finish_start = Instant::now();
         alone = sampler.finish(&[&state], &[false])?.pop();
-        plan_s.push(t0.elapsed().as_secs_f64());
-        let floor = floor_run()?;
-        steps_s.push(steps);
-        floor_s.push(floor);
-        ratios.push(steps / floor);
+        plan_s.push((encode + steps + finish_start.elapsed()).as_secs_f64());
+        steps_s.push(steps.as_secs_f64());
+        floor_s.push(floor.as_secs_f64());
+        ratios.push(steps.as_secs_f64() / floor.as_secs_f64());
     }
 
     // Batched: `batch` requests stepped together (different seeds), in-process.

@@ -153,13 +153,21 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let srv = server(&[]).await;
     let mut c1 = srv.client().await;
     let mut c2 = srv.client().await;
+    let mut c3 = srv.client().await;
     let info = model_info(&mut c1).await;
+    // Finite but overflowing latents: DiffCollage inpaints them into the noisy chain, and the
+    // denoiser overflows on it (the guided losses reduce in float64 and stay finite). Beside it,
+    // a healthy DiffCollage request (the same unguided step) and a guided one.
+    let diffcollage = |factors, seed| {
+        let mut o = options(factors, 200, seed);
+        o.method = proto::Method::Diffcollage as i32;
+        o
+    };
     let healthy =
         tokio::spawn(async move { c2.plan_once(image_request(options(3, 200, 1))).await });
-    // Finite but overflowing latents: DiffCollage inpaints them into the noisy chain, and the
-    // denoiser overflows on it (the guided losses reduce in float64 and stay finite).
-    let mut poisoned_options = options(2, 200, 2);
-    poisoned_options.method = proto::Method::Diffcollage as i32;
+    let healthy_plain =
+        tokio::spawn(async move { c3.plan_once(image_request(diffcollage(2, 3))).await });
+    let poisoned_options = diffcollage(2, 2);
     let poisoned = proto::PlanRequest {
         start: Some(latent_obs(&info.latent_shape, 3.0e38)),
         goal: Some(latent_obs(&info.latent_shape, -3.0e38)),
@@ -180,6 +188,9 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
         .unwrap()
         .expect("the healthy request in the same batch succeeds");
     assert_eq!(ok.into_inner().actions.len(), 9);
+    let ok = (healthy_plain.await.unwrap())
+        .expect("the healthy request in the same unguided step succeeds");
+    assert_eq!(ok.into_inner().actions.len(), 6);
     srv.stop().await.unwrap();
 }
 

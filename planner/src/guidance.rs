@@ -182,6 +182,23 @@ pub fn guidance_loss(
     async_row_weights: &[f32],
 ) -> (Vec<f64>, Vec<f32>) {
     let d = batch.frame_numel();
+    let rows = 2 * batch.total_factors();
+    assert_eq!(
+        passing.len(),
+        batch.requests(),
+        "one message passing per request"
+    );
+    assert_eq!(
+        (ends.len(), target_ends.len()),
+        (rows * d, rows * d),
+        "end-frame rows"
+    );
+    assert_eq!(
+        anchors.len(),
+        2 * batch.requests() * d,
+        "a start and a goal per request"
+    );
+    assert_eq!(async_row_weights.len(), rows, "a weight per end-frame row");
     let (sync, sync_grad) = sync_loss(batch, &chain_residuals(batch, ends, ends, anchors));
     let (asynchronous, async_grad) =
         async_loss(batch, ends, target_ends, anchors, async_row_weights);
@@ -626,7 +643,8 @@ mod tests {
             .map(|i| i as f32)
             .collect();
         let xg = m.x.detach().set_requires_grad(true);
-        let ends = xg.slice(1, 0, 4, 3).flatten(0, -1);
+        let t = xg.size()[1];
+        let ends = xg.slice(1, 0, t, t - 1).flatten(0, -1);
         let objective = (ends * Tensor::from_slice(&ends_grad)).sum(Kind::Float);
         let want = Tensor::run_backward(&[&objective], &[&xg], false, false)
             .pop()

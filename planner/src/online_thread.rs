@@ -73,9 +73,14 @@ impl ThreadSharing {
         }
     }
 
-    /// All the threads on the caller's: everything but an overlapped step.
+    /// All the threads on the caller's: everything but an overlapped step. Also frees what the
+    /// last overlapped step left for the online thread (a plan ends, or requests arrive), so
+    /// that nothing waits there for a step that may not come.
     pub(crate) fn use_all(&self) {
         self.set(self.plan.threads);
+        if let Some(thread) = &self.online {
+            drop(thread.released.take());
+        }
     }
 
     /// Drops the tensors of a step of `factors` on the online thread after its next forward if
@@ -107,8 +112,9 @@ impl ThreadSharing {
     }
 }
 
-/// A forward's inputs; they go back with the output, so that every tensor the engine thread
-/// made is freed there too (cross-thread frees cost the allocator's caches).
+/// A forward's inputs; they go back with the output, so that the tensors the engine thread made
+/// are freed there too (cross-thread frees cost the allocator's caches), except the autograd
+/// graphs it hands over with `release`, whose freeing is worth moving off the step's path.
 struct Inputs {
     x: Tensor,
     t: Tensor,

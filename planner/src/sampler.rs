@@ -1,10 +1,10 @@
 //! Algorithm 1 (compositional generation) and its baselines, batched across requests: every
 //! step runs the factors of all active requests through the EMA model (with autograd) and the
 //! online model in one call each, the per-request losses and their gradient w.r.t. the Tweedie
-//! estimates in closed form, one backward (a vector-Jacobian product through the EMA model) for
-//! their sum, then the DSG updates of all requests, as batched tensor ops whose per-request
-//! results do not depend on the rest of the batch (`FactorBatch`). See docs/sampler.md for the
-//! exact computation.
+//! estimates' end frames in closed form on the host, one backward (a vector-Jacobian product
+//! through the EMA model) for their sum, then the DSG updates of all requests as batched tensor
+//! ops; no request's results depend on the rest of the batch (`FactorBatch`). See
+//! docs/sampler.md for the exact computation.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -318,6 +318,19 @@ impl Sampler {
 
     /// Initial state: `z_T ~ N(0, I)` over the merged chain, split into overlapping factors.
     pub fn start(&self, spec: PlanSpec, start: Tensor, goal: Tensor) -> Result<PlanState> {
+        let frame_numel: i64 = self.frame_shape().iter().product();
+        for (field, latent) in [("start", &start), ("goal", &goal)] {
+            if latent.numel() as i64 != frame_numel {
+                return Err(PlannerError::invalid(
+                    field,
+                    format!(
+                        "a latent frame has {frame_numel} values ({:?}), got {}",
+                        self.frame_shape(),
+                        latent.numel()
+                    ),
+                ));
+            }
+        }
         let t = self.bundle.clip_frames() as i64;
         let n = spec.factors as i64;
         let mut shape = vec![spec.merged_frames(t as usize) as i64];
@@ -467,8 +480,8 @@ impl Sampler {
     }
 
     /// Compositional requests: EMA forward with autograd, online forward without, the losses and
-    /// their closed-form gradient, one backward through the EMA model, then DSG and the checks of
-    /// all requests as batched tensor ops (`FactorBatch`).
+    /// their closed-form gradient on the host, one backward through the EMA model, then DSG of all
+    /// requests as batched tensor ops and the checks (`FactorBatch`).
     fn guided_step(
         &self,
         states: &mut [&mut PlanState],
@@ -518,7 +531,8 @@ impl Sampler {
         timings.model_calls += d;
         let grad = grad?.pop().expect("one input");
 
-        self.release(vec![x0, x_in, vjp], batch.total_factors());
+        drop(vjp);
+        self.release(vec![x0, x_in], batch.total_factors());
         let x0 = x0_value;
         let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
         let eps = cat_factors(

@@ -356,15 +356,15 @@ impl Engine {
             // One encoder call per request (its start and goal): convolutions are not
             // batch-invariant, and a request's latents must not depend on what arrived with it.
             let t0 = Instant::now();
-            let state = self
+            let latents = self
                 .sampler
-                .encode(&[&job.request.start, &job.request.goal])
-                .and_then(|latents| {
-                    let mut latents = latents.into_iter();
-                    let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
-                    self.sampler.start(job.request.spec.clone(), s, g)
-                });
+                .encode(&[&job.request.start, &job.request.goal]);
             let encode_seconds = t0.elapsed().as_secs_f64();
+            let state = latents.and_then(|latents| {
+                let mut latents = latents.into_iter();
+                let (s, g) = (latents.next().unwrap(), latents.next().unwrap());
+                self.sampler.start(job.request.spec.clone(), s, g)
+            });
             let state = match state {
                 Ok(state) => state,
                 Err(e) => {

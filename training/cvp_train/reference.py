@@ -265,10 +265,16 @@ def boundary_rms(x: torch.Tensor) -> float:
 # that it does not depend on the batch (planner/src/batch.rs, guidance.rs). The sampler is
 # sensitive to rounding over hundreds of steps, so the reference performs the same arithmetic for
 # its one request: end frames as rows [2n, D], neighbours picked by row, the losses' reductions
-# in float64 (order-independent in practice: float32 squares are exact in float64) with their
-# gradients in closed form and the row scales rounded to float32, per-factor inner products added
+# in float64, added in the server's order, with their gradients in closed form and the row scales
+# rounded to float32, per-factor inner products added
 # on the host in float64, scalars as float32 columns [n, 1, 1, 1, 1]. docs/sampler.md states the
 # contract.
+
+
+def _sequential_sum(v: torch.Tensor) -> torch.Tensor:
+    """Sums over the last dimension, adding in index order as the server's host loops do
+    (torch's CPU cumsum is one sequential pass in the dtype's accumulator)."""
+    return v.cumsum(-1)[..., -1]
 
 
 def _column(value: float, n: int) -> torch.Tensor:
@@ -312,7 +318,7 @@ def sync_loss(residuals: torch.Tensor):
     for inner rows (each inner mismatch appears once from each side), 1 for the anchor rows; the
     server's host arithmetic: squares summed in float64, the row scale rounded to float32."""
     n = residuals.shape[0] // 2
-    loss = residuals.double().square().sum().sqrt()
+    loss = _sequential_sum(residuals.double().square().flatten()).sqrt()
     w = torch.tensor(
         [v for j in range(n) for v in (1.0 if j == 0 else 2.0, 1.0 if j == n - 1 else 2.0)],
         dtype=torch.float64,
@@ -332,8 +338,8 @@ def async_loss(ends: torch.Tensor, x0_hat: torch.Tensor, anchors: torch.Tensor, 
         w.append(1.0 if k == 0 else gamma ** float(k))  # into factor k+1 over boundary i = k
         w.append(1.0 if k == n - 1 else gamma ** float(n - k - 1))  # back over boundary i = k+1
     weights = torch.tensor(w, dtype=torch.float32).double()  # float32 weights, as the server's
-    norms = residuals.double().square().sum(1).sqrt()
-    loss = (norms * weights).sum()
+    norms = _sequential_sum(residuals.double().square()).sqrt()
+    loss = _sequential_sum(norms * weights)
     return loss, residuals * (weights / norms.clamp_min(1e-30)).float().unsqueeze(1)
 
 

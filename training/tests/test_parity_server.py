@@ -78,7 +78,8 @@ def test_latent_plan_parity(server, tiny_bundle, factors, steps, seed):
     s = torch.randn(b.latent_shape, generator=g_)
     g = torch.randn(b.latent_shape, generator=g_)
     for r in compare(server, b, s, g, ["sync_async", "sync", "async", "diffcollage", "unguided"], factors, steps, 0.6, 0.6, seed):
-        assert r["relative_difference"] <= 1e-4, r
+        # the same arithmetic in the same order on both sides (docs/sampler.md): bit-identical
+        assert r["relative_difference"] == 0.0, r
         assert r["actions_max_abs_difference"] <= 1e-3, r
         assert abs(r["server_boundary_residual"] - r["reference_boundary_residual"]) <= 1e-5 + 1e-3 * r["reference_boundary_residual"], r
 

@@ -1,8 +1,8 @@
 //! In-process measurements for docs/benchmarks.md (scripts/benchmarks.sh runs it):
 //! - the sampler's time for one request vs the "model floor": the same batched EMA forward
 //!   (with autograd), online forward (overlapped as the sampler runs it) and backward calls,
-//!   timed alone, each sampler run followed
-//!   by a floor run (the reported ratio is the median of the pairs' ratios);
+//!   timed alone, one floor step after each of the sampler's steps (the reported ratio is the
+//!   median over plans of the sampler's steps over their floor steps);
 //! - the in-process plan time of a request, the reference point for gRPC overhead;
 //! - with `--grpc URL`, (c) and (d) at concurrency 1 from interleaved rounds: each round runs one
 //!   in-process plan, two plans through the server over gRPC (a tonic client on loopback TCP,

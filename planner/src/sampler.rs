@@ -377,7 +377,7 @@ impl Sampler {
     fn timestep_rows(&self, states: &[&mut PlanState]) -> Tensor {
         let rows: Vec<i64> = states
             .iter()
-            .flat_map(|s| std::iter::repeat(s.timesteps[s.step]).take(s.spec.factors))
+            .flat_map(|s| std::iter::repeat_n(s.timesteps[s.step], s.spec.factors))
             .collect();
         Tensor::from_slice(&rows).to_device(self.device())
     }

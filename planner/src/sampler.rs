@@ -388,18 +388,6 @@ impl Sampler {
         &self,
         states: &mut [&mut PlanState],
     ) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
-        self.step_with(states, &mut || {})
-    }
-
-    /// `step`, calling `meanwhile` once during it: right before the guided requests' backward
-    /// (which leaves cores idle where the forwards overlap), else after the step's model calls.
-    /// The engine streams the last step's events there.
-    pub fn step_with(
-        &self,
-        states: &mut [&mut PlanState],
-        meanwhile: &mut dyn FnMut(),
-    ) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
-        let mut meanwhile = Some(meanwhile);
         assert!(
             states.iter().all(|s| !s.is_done()),
             "step() on a finished plan"
@@ -419,7 +407,7 @@ impl Sampler {
                 .partition(|(_, s)| matches!(s.spec.method, Method::Compositional(_)));
         if !guided.is_empty() {
             let mut group: Vec<&mut PlanState> = guided.iter_mut().map(|(_, s)| &mut **s).collect();
-            let out = self.guided_step(&mut group, &mut timings, &mut meanwhile)?;
+            let out = self.guided_step(&mut group, &mut timings)?;
             for ((i, _), r) in guided.iter().zip(out) {
                 reports[*i] = Some(r);
             }
@@ -430,9 +418,6 @@ impl Sampler {
             for ((i, _), r) in plain.iter().zip(out) {
                 reports[*i] = Some(r);
             }
-        }
-        if let Some(f) = meanwhile.take() {
-            f();
         }
         Ok((
             reports
@@ -501,7 +486,6 @@ impl Sampler {
         &self,
         states: &mut [&mut PlanState],
         timings: &mut StepTimings,
-        meanwhile: &mut Option<&mut dyn FnMut()>,
     ) -> Result<Vec<Result<StepReport>>> {
         let device = self.device();
         let batch = self.layout(states);
@@ -539,9 +523,6 @@ impl Sampler {
             &row_weights,
         );
         let vjp = scatter_end_frames(&ends_grad, &x0_value);
-        if let Some(f) = meanwhile.take() {
-            f();
-        }
         let (grad, d) = timed(device, || {
             let objective = tch::with_grad(|| (&x0 * &vjp).sum(Kind::Float));
             Tensor::f_run_backward(&[&objective], &[&x_in], false, false)

@@ -223,27 +223,6 @@ struct Active {
     admitted_at: Instant,
     encode_seconds: f64,
     sent_progress: bool,
-    /// The last step's `Progress`, streamed during the next step (`Sampler::step_with`: while
-    /// the backward leaves cores idle) or before this request's next terminal event.
-    held_progress: Option<pb::Progress>,
-}
-
-impl Active {
-    fn send_held_progress(&mut self) {
-        send_progress(&self.job, &mut self.sent_progress, &mut self.held_progress);
-    }
-}
-
-/// Streams a request's held `Progress`, if any (the first one also goes to the
-/// time-to-first-progress histogram).
-fn send_progress(job: &Job, sent_progress: &mut bool, held: &mut Option<pb::Progress>) {
-    if let Some(p) = held.take() {
-        if !*sent_progress {
-            *sent_progress = true;
-            metrics::histogram!(m::FIRST_PROGRESS).record(job.accepted_at.elapsed().as_secs_f64());
-        }
-        let _ = job.events.send(EngineEvent::Progress(p));
-    }
 }
 
 struct Engine {
@@ -339,13 +318,12 @@ impl Engine {
             true
         });
         self.dequeued(before - self.pending.len());
-        self.active.retain_mut(|a| {
+        self.active.retain(|a| {
             if a.job.events.is_closed() {
                 tracing::debug!(parent: &a.job.span, "client gone; leaving the batch");
                 return false;
             }
             if let Some(e) = a.job.expired(now) {
-                a.send_held_progress();
                 a.job.fail(e);
                 return false;
             }
@@ -403,7 +381,6 @@ impl Engine {
                 admitted_at: t0,
                 encode_seconds,
                 sent_progress: false,
-                held_progress: None,
             });
         }
     }
@@ -415,28 +392,9 @@ impl Engine {
         }
         let _enter = step_span.enter();
         let t0 = Instant::now();
-        // The last step's progress goes out during this one, while a core is free for the
-        // async side and the clients (docs/operations.md, "Streaming cost").
-        let mut held = Vec::with_capacity(self.active.len());
-        let mut states: Vec<&mut PlanState> = Vec::with_capacity(self.active.len());
-        for a in self.active.iter_mut() {
-            let Active {
-                state,
-                job,
-                sent_progress,
-                held_progress,
-                ..
-            } = a;
-            states.push(state);
-            held.push((&*job, sent_progress, held_progress));
-        }
-        let mut stream_held = || {
-            for (job, sent, progress) in held.iter_mut() {
-                send_progress(job, sent, progress);
-            }
-        };
-        let result = self.sampler.step_with(&mut states, &mut stream_held);
-        stream_held(); // if the step failed before it got there
+        let mut states: Vec<&mut PlanState> =
+            self.active.iter_mut().map(|a| &mut a.state).collect();
+        let result = self.sampler.step(&mut states);
         let (reports, timings) = match result {
             Ok(r) => r,
             Err(e) => {
@@ -470,6 +428,11 @@ impl Engine {
                     a.job.fail(e.into());
                 }
                 Ok(r) => {
+                    if !a.sent_progress {
+                        a.sent_progress = true;
+                        metrics::histogram!(m::FIRST_PROGRESS)
+                            .record(a.job.accepted_at.elapsed().as_secs_f64());
+                    }
                     let k = a.job.request.preview_every;
                     if k > 0 && r.step % k == 0 && r.step < r.total_steps {
                         if let Some(p) = preview(&self.sampler, &a.state, &r) {
@@ -478,10 +441,9 @@ impl Engine {
                     }
                     let k = a.job.request.progress_every;
                     if k > 0 && (r.step % k == 0 || r.step == r.total_steps) {
-                        a.held_progress = Some(progress(&r));
+                        let _ = a.job.events.send(EngineEvent::Progress(progress(&r)));
                     }
                     if a.state.is_done() {
-                        a.send_held_progress(); // no next step: now, before the result
                         finished.push(a);
                     } else {
                         keep.push(a);

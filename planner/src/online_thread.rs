@@ -100,14 +100,10 @@ impl ThreadSharing {
     /// caller's threads for the step.
     pub(crate) fn overlapping(&self, factors: usize) -> Option<&OnlineThread> {
         let online = self.overlap_thread(factors);
-        if let (None, Some(thread)) = (online, &self.online) {
-            drop(thread.released.take()); // the last step overlapped, this one does not
+        match online {
+            Some(_) => self.set(self.plan.half()),
+            None => self.use_all(), // also frees what the last overlapped step left
         }
-        self.set(if online.is_some() {
-            self.plan.half()
-        } else {
-            self.plan.threads
-        });
         online
     }
 }

@@ -259,7 +259,7 @@ impl Sampler {
 
     fn layout(&self, states: &[&mut PlanState]) -> Rc<FactorBatch> {
         let factors: Vec<usize> = states.iter().map(|s| s.spec.factors).collect();
-        let frame_numel = self.frame_shape().iter().product::<i64>() as usize;
+        let frame_numel = self.frame_numel();
         let mut layouts = self.layouts.borrow_mut();
         if layouts.len() >= 64 && !layouts.contains_key(&factors) {
             layouts.clear();
@@ -272,6 +272,11 @@ impl Sampler {
 
     fn device(&self) -> Device {
         self.bundle.device
+    }
+
+    /// `D = C*h*w`, the values of one latent frame.
+    fn frame_numel(&self) -> usize {
+        self.bundle.latent_shape().iter().product::<i64>() as usize
     }
 
     fn frame_shape(&self) -> Vec<i64> {
@@ -318,9 +323,9 @@ impl Sampler {
 
     /// Initial state: `z_T ~ N(0, I)` over the merged chain, split into overlapping factors.
     pub fn start(&self, spec: PlanSpec, start: Tensor, goal: Tensor) -> Result<PlanState> {
-        let frame_numel: i64 = self.frame_shape().iter().product();
+        let frame_numel = self.frame_numel();
         for (field, latent) in [("start", &start), ("goal", &goal)] {
-            if latent.numel() as i64 != frame_numel {
+            if latent.numel() != frame_numel {
                 return Err(PlannerError::invalid(
                     field,
                     format!(
@@ -439,8 +444,7 @@ impl Sampler {
         loss: f64,
     ) -> Result<StepReport> {
         let n = state.spec.factors;
-        let boundary_numel =
-            (n.saturating_sub(1) * self.frame_shape().iter().product::<i64>() as usize) as f64;
+        let boundary_numel = (n.saturating_sub(1) * self.frame_numel()) as f64;
         let report = StepReport {
             step: state.step + 1,
             total_steps: state.timesteps.len(),

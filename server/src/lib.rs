@@ -158,7 +158,6 @@ pub async fn serve(
         info: info.clone(),
         admission: Arc::new(Semaphore::new(config.max_queue)),
         max_in_flight: config.max_queue,
-        ready: AtomicBool::new(false),
         warm_up: std::sync::OnceLock::new(),
         draining: AtomicBool::new(false),
         in_flight: Arc::new(AtomicUsize::new(0)),
@@ -213,7 +212,6 @@ pub async fn serve(
                      differ with what shares its batch (on the CPU, MKL_CBWR=AUTO,STRICT fixes it)"
                 );
             }
-            shared.ready.store(true, Ordering::SeqCst);
             set_health(&health, tonic_health::ServingStatus::Serving).await;
             ::metrics::gauge!(metrics::BUNDLE_INFO, "name" => info.bundle_name.clone(), "hash" => info.bundle_hash.clone(), "device" => device_name.clone()).set(1.0);
             tracing::info!(bundle = %config.bundle.display(), hash = %info.bundle_hash, device = %device_name, "ready");

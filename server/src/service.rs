@@ -40,8 +40,7 @@ pub struct Shared {
     /// Permits = requests queued or running; past it, RESOURCE_EXHAUSTED at once.
     pub admission: Arc<Semaphore>,
     pub max_in_flight: usize,
-    pub ready: AtomicBool,
-    /// What the warm-up found, once it is done; reported in GetModelInfo.
+    /// What the warm-up found, once it is done (the engine is ready); reported in GetModelInfo.
     pub warm_up: std::sync::OnceLock<WarmUp>,
     pub draining: AtomicBool,
     pub in_flight: Arc<AtomicUsize>,
@@ -93,7 +92,7 @@ impl PlannerService {
         if s.draining.load(Ordering::SeqCst) {
             return Err(ServiceError::Unavailable);
         }
-        if !s.ready.load(Ordering::SeqCst) {
+        if s.warm_up.get().is_none() {
             return Err(ServiceError::Internal(
                 "engine is not ready (still warming up)".into(),
             ));

@@ -10,7 +10,8 @@
 #  rounds' ratios), so that the machine's drift over a run cancels.
 #  (e) server RSS growth over a 1,000-request soak
 # Knobs: CVP_BENCH_BUNDLE (bundles/demo), CVP_BENCH_FACTORS (3), CVP_BENCH_STEPS (50),
-#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (72),
+#        CVP_BENCH_SOAK (1000), CVP_BENCH_THREADS (nproc), CVP_BENCH_ROUNDS (216),
+#        CVP_BENCH_BURST_ROUNDS (24),
 #        CVP_BENCH_RAW (a folder to keep the raw JSON measurements in).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -22,7 +23,10 @@ bundle="${CVP_BENCH_BUNDLE:-bundles/demo}"
 factors="${CVP_BENCH_FACTORS:-3}"
 steps="${CVP_BENCH_STEPS:-50}"
 soak="${CVP_BENCH_SOAK:-1000}"
-rounds="${CVP_BENCH_ROUNDS:-72}"   # each of the 24 orders of the 4 sides 3 times
+# Each of the 24 orders of the 4 sides 9 times: on the 2-core VM the rounds' ratios spread by
+# 25-35 % (middle half), and 216 rounds put the median's 95 % interval within about +-2.5 %.
+rounds="${CVP_BENCH_ROUNDS:-216}"
+burst_rounds="${CVP_BENCH_BURST_ROUNDS:-24}"
 threads="${CVP_BENCH_THREADS:-$(nproc)}"   # libtorch threads, the same for server, cvp-bench and
                                              # Python (default: every core, both libraries' default)
 py="$CVP_VENV/bin/python"
@@ -53,9 +57,9 @@ echo "(b) overlapped vs sequential denoisers" >&2
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/python.json"
-echo "(c, d) latency at concurrency 1: $rounds interleaved rounds; (d) throughput: 12 rounds of 8 plans" >&2
+echo "(c, d) latency at concurrency 1: $rounds interleaved rounds; (d) throughput: $burst_rounds rounds of 8 plans" >&2
 ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats "$rounds" --threads "$threads" \
-  --start "$start_png" --goal "$goal_png" --grpc "http://127.0.0.1:$grpc" --burst 8 --burst-rounds 12 \
+  --start "$start_png" --goal "$goal_png" --grpc "http://127.0.0.1:$grpc" --burst 8 --burst-rounds "$burst_rounds" \
   --reference "$py scripts/bench_reference.py --bundle $bundle --factors $factors --steps $steps --threads $threads --start $start_png --goal $goal_png" \
   > "$work/rounds.json"
 echo "(e) soak: $soak requests" >&2

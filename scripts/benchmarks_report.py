@@ -2,6 +2,8 @@
 import datetime
 import json
 import platform
+import random
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -68,6 +70,26 @@ def spread(rows, a, b, digits=3):
     return f"{lo:.{digits}f}-{hi:.{digits}f}"
 
 
+def interval(rows, a, b, resamples=4000):
+    """95 % percentile-bootstrap interval (lo, hi) of the median of the rounds' ratios of side a
+    over side b (rounds resampled with replacement; seeded, so a report is reproducible from its
+    raw data)."""
+    ratios = [r[a] / r[b] for r in rows]
+    rng = random.Random(0)
+    meds = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
+    return meds[int(0.025 * resamples)], meds[int(0.975 * resamples) - 1]
+
+
+def judged(value, lo, hi, target, at_most=True, digits=3, unit=""):
+    """Table cells `ratio | interval | target | verdict` for a ratio with its 95 % interval: the
+    verdict says 'within the noise' when the interval holds the target."""
+    ok, sure = (value <= target, hi <= target or lo > target) if at_most else \
+        (value >= target, lo >= target or hi < target)
+    mark = verdict(ok) + ("" if sure else ", within the noise")
+    bound = f"<= {target}" if at_most else f">= {target}{unit}"
+    return f"{value:.{digits}f}{unit} | {lo:.{digits}f}-{hi:.{digits}f}{unit} | {bound} | {mark}"
+
+
 o_rounds = overlap["rounds"]
 o_spread = lambda a, b: spread(o_rounds, a, b)
 p("## Overlapped denoisers vs one after the other (in-process, same run)\n")
@@ -99,13 +121,16 @@ inproc1, python1 = rounds["in_process_plan_seconds"], rounds["python_plan_second
 n_rounds = len(rounds["rounds"])
 r_spread = lambda a, b: spread(rounds["rounds"], a, b)
 p("## (c) End-to-end gRPC over the in-process sampler\n")
-p("| request | gRPC plan, c=1 (s) | in-process plan (s) | ratio | middle half of the rounds | target | |")
-p("| --- | --- | --- | --- | --- | --- | --- |")
-p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {ratio_c:.3f} | {r_spread('grpc', 'in_process')} | <= 1.02 | {verdict(ratio_c <= 1.02)} |")
-p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {ratio_c_quiet:.3f} | {r_spread('grpc_no_progress', 'in_process')} | <= 1.02 | {verdict(ratio_c_quiet <= 1.02)} |")
+r_interval = lambda a, b: interval(rounds["rounds"], a, b)
+r_judged = lambda a, b, value, target: judged(value, *r_interval(a, b), target)
+p("| request | gRPC plan, c=1 (s) | in-process plan (s) | middle half of the rounds | ratio | 95 % interval | target | |")
+p("| --- | --- | --- | --- | --- | --- | --- | --- |")
+p(f"| default: a `Progress` after every step | {grpc1:.4f} | {inproc1:.4f} | {r_spread('grpc', 'in_process')} | {r_judged('grpc', 'in_process', ratio_c, 1.02)} |")
+p(f"| `progress_every = 0`: the result only | {quiet1:.4f} | {inproc1:.4f} | {r_spread('grpc_no_progress', 'in_process')} | {r_judged('grpc_no_progress', 'in_process', ratio_c_quiet, 1.02)} |")
 progress_cost = rounds["grpc_over_grpc_no_progress"]
 p(f"\nThe cost of per-step progress events, per round (gRPC with them over gRPC without): "
-  f"{progress_cost:.3f}, middle half of the rounds {r_spread('grpc', 'grpc_no_progress')}.")
+  f"{progress_cost:.3f}, 95 % interval {'%.3f-%.3f' % r_interval('grpc', 'grpc_no_progress')}, middle half of the rounds "
+  f"{r_spread('grpc', 'grpc_no_progress')}.")
 orders = (f"each of the 24 orders of the four sides {n_rounds // 24}x, so that each side follows "
           "each other equally often" if n_rounds % 24 == 0 else "the sides in rotating orders")
 p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of the two images, the "
@@ -113,7 +138,10 @@ p("\nBoth sides run the same request: PNG decode/resize and tokenizer encode of 
   "events and the result, and the client (a tonic client in `cvp-bench`, on the same cores, reading "
   f"every event). {n_rounds} interleaved rounds (`cvp-bench --grpc`), each one in-process plan, one "
   f"gRPC plan of each request and one Python plan, 50 ms apart, {orders}; each ratio is the median "
-  "of the rounds' ratios, each time the median of its side, and the quartiles of the rounds' ratios show the spread. The "
+  "of the rounds' ratios, each time the median of its side, and the quartiles of the rounds' ratios show the spread. "
+  "The 95 %% interval is a percentile bootstrap of that median over the rounds (4,000 resamples): how far "
+  "the ratio could move in another run on this machine. A verdict whose interval holds the target "
+  "is within the noise of one run, either way. The "
   "machine's own noise in this run: the middle half of the in-process plans took "
   "%.3f-%.3f s, %.0f %% apart.\n" % (*quartiles([r["in_process"] for r in rounds["rounds"]]),
   100 * (lambda q: q[1] / q[0] - 1)(quartiles([r["in_process"] for r in rounds["rounds"]]))))
@@ -122,15 +150,16 @@ bursts = rounds["bursts"]
 burst_ratio = bursts["grpc_throughput_over_python"]
 burst_spread = spread(bursts["rounds"], "python", "grpc", 2)
 p("## (d) Rust server vs the Python reference sampler (same bundle, same request)\n")
-p("| metric | Rust server | Python reference | ratio | target | |")
-p("| --- | --- | --- | --- | --- | --- |")
-p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step | {grpc1:.4f} | {python1:.4f} | {lat_ratio:.3f} | <= 0.8 | {verdict(lat_ratio <= 0.8)} |")
-p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {lat_ratio_quiet:.3f} | <= 0.8 | {verdict(lat_ratio_quiet <= 0.8)} |")
+p("| metric | Rust server | Python reference | ratio | 95 % interval | target | |")
+p("| --- | --- | --- | --- | --- | --- | --- |")
+p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step | {grpc1:.4f} | {python1:.4f} | {r_judged('grpc', 'python', lat_ratio, 0.8)} |")
+p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {r_judged('grpc_no_progress', 'python', lat_ratio_quiet, 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s), interleaved rounds: {bursts['plans']} gRPC plans at once vs {bursts['plans']} Python plans back to back | "
-  f"{bursts['plans'] / bursts['grpc_seconds']:.3f} | {bursts['plans'] / bursts['python_seconds']:.3f} | {burst_ratio:.2f}x | >= 3x | {verdict(burst_ratio >= 3)} |")
-p(f"| guide, runs minutes apart: (a) at concurrency 8 / the Python throughput run | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | | |")
+  f"{bursts['plans'] / bursts['grpc_seconds']:.3f} | {bursts['plans'] / bursts['python_seconds']:.3f} | "
+  f"{judged(burst_ratio, *interval(bursts['rounds'], 'python', 'grpc'), 3, at_most=False, digits=2, unit='x')} |")
+p(f"| guide, runs minutes apart: (a) at concurrency 8 / the Python throughput run | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | | | |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
-p(f"| guide, back-to-back runs: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | |")
+p(f"| guide, back-to-back runs: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | | |")
 p(f"\nThe reference is plain PyTorch eager (`training/cvp_train/reference.py`, {python['threads']} threads) "
   "with no server around it and no batching: for throughput, 8 requests run back to back. The "
   f"throughput row comes from {len(bursts['rounds'])} rounds after the latency rounds, each 8 gRPC plans "

@@ -145,6 +145,26 @@ async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
         .unwrap()
         .into_inner();
     assert_eq!(r.actions.len(), 3);
+
+    // PlanOnce too: DEADLINE_EXCEEDED (tonic's own timer would say CANCELLED at the deadline).
+    let mut req = tonic::Request::new(long_request(6));
+    req.metadata_mut()
+        .insert("grpc-timeout", "150m".parse().unwrap());
+    let t0 = Instant::now();
+    let status = client.plan_once(req).await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("deadline 150 ms"), "{status:?}");
+    assert!(
+        t0.elapsed() < Duration::from_secs(3),
+        "took {:?}",
+        t0.elapsed()
+    );
+    let r = client
+        .plan_once(image_request(options(1, 2, 1)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.actions.len(), 3, "the slot is free again");
     srv.stop().await.unwrap();
 }
 
@@ -357,7 +377,16 @@ async fn every_accepted_request_ends_with_exactly_one_terminal_event() {
 async fn metrics_endpoint_has_the_named_series_after_plans() {
     let srv = server(&[]).await;
     let mut client = srv.client().await;
-    for seed in 0..3 {
+    // One streamed plan (progress events: time to first progress), two PlanOnce.
+    let mut stream = client
+        .plan(image_request(options(2, 6, 0)))
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(e) = stream.next().await {
+        e.unwrap();
+    }
+    for seed in 1..3 {
         tokio::time::timeout(
             Duration::from_secs(30),
             client.plan_once(image_request(options(2, 6, seed))),
@@ -475,6 +504,92 @@ async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving
         12
     );
     stopping.await.unwrap().unwrap();
+}
+
+#[tokio::test]
+async fn drain_past_its_grace_fails_in_flight_plans_with_unavailable_and_answers_new_connections() {
+    // Four long plans, two at a time (32 factors per batch): two run, two wait in the queue.
+    let srv = server(&["--drain-grace-seconds", "0.5", "--max-batch-factors", "32"]).await;
+    let mut streams = Vec::new();
+    for seed in 0..4 {
+        let mut client = srv.client().await;
+        let mut stream = client
+            .plan(long_request(20 + seed))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(matches!(
+            stream.next().await.unwrap().unwrap().event,
+            Some(Event::Accepted(_))
+        ));
+        streams.push(stream);
+    }
+    let url = srv.url.clone();
+    let stop_at = Instant::now();
+    let stopping = tokio::spawn(srv.stop());
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    // A connection made during the drain is served (NOT_SERVING), not left hanging.
+    let channel = tokio::time::timeout(
+        Duration::from_secs(1),
+        tonic::transport::Channel::from_shared(url)
+            .unwrap()
+            .connect(),
+    )
+    .await
+    .expect("a new connection during the drain is accepted at once")
+    .unwrap();
+    let status = tokio::time::timeout(
+        Duration::from_secs(1),
+        tonic_health::pb::health_client::HealthClient::new(channel).check(
+            tonic_health::pb::HealthCheckRequest {
+                service: String::new(),
+            },
+        ),
+    )
+    .await
+    .expect("health answers during the drain")
+    .unwrap()
+    .into_inner()
+    .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+    );
+    // Plans that outlive the grace period end with UNAVAILABLE, each its one terminal event.
+    let mut unavailable = 0;
+    for mut stream in streams {
+        let mut terminal = Vec::new();
+        while let Some(item) = stream.next().await {
+            match item {
+                Ok(e) => {
+                    if let Some(Event::Result(_)) = e.event {
+                        terminal.push(Ok(()));
+                    }
+                }
+                Err(status) => terminal.push(Err(status)),
+            }
+        }
+        assert_eq!(terminal.len(), 1, "{terminal:?}");
+        if let Err(status) = terminal.pop().unwrap() {
+            assert_eq!(status.code(), Code::Unavailable, "{status:?}");
+            assert!(
+                status.message().contains("drain grace period"),
+                "{status:?}"
+            );
+            unavailable += 1;
+        }
+    }
+    assert!(
+        unavailable >= 2,
+        "the queued plans at least: {unavailable} of 4"
+    );
+    assert!(stop_at.elapsed() >= Duration::from_millis(500));
+    stopping.await.unwrap().unwrap();
+    assert!(
+        stop_at.elapsed() < Duration::from_secs(10),
+        "{:?}",
+        stop_at.elapsed()
+    );
 }
 
 #[tokio::test]

@@ -136,12 +136,14 @@ pub(crate) struct OnlineThread {
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
-/// A submitted forward; `wait` gives its output and the time the thread spent on it.
-pub(crate) struct PendingForward<'a>(&'a mpsc::Receiver<Reply>);
+/// A submitted forward; `wait` gives its output and the time the thread spent on it. Dropped
+/// unwaited (the caller's step panicked), it still takes the reply, so that the next forward
+/// does not read this one's.
+pub(crate) struct PendingForward<'a>(Option<&'a mpsc::Receiver<Reply>>);
 
 impl PendingForward<'_> {
-    pub(crate) fn wait(self) -> (Result<Tensor>, Duration) {
-        match self.0.recv() {
+    pub(crate) fn wait(mut self) -> (Result<Tensor>, Duration) {
+        match self.0.take().expect("waited once").recv() {
             Ok((out, busy, _inputs)) => (out, busy),
             Err(_) => (
                 Err(PlannerError::Device(
@@ -149,6 +151,14 @@ impl PendingForward<'_> {
                 )),
                 Duration::ZERO,
             ),
+        }
+    }
+}
+
+impl Drop for PendingForward<'_> {
+    fn drop(&mut self) {
+        if let Some(replies) = self.0.take() {
+            let _ = replies.recv();
         }
     }
 }
@@ -164,8 +174,19 @@ impl OnlineThread {
                 tch::set_num_threads(intra_op_threads);
                 let _guard = tch::no_grad_guard();
                 for Job { inputs, release } in rx {
-                    let (out, busy) =
-                        crate::sampler::timed(device, || module.run(&[&inputs.x, &inputs.t]));
+                    // A panic in the forward (a tensor op's, e.g. out of memory) fails this
+                    // forward only; the thread stays up for the next.
+                    let (out, busy) = crate::sampler::timed(device, || {
+                        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                            module.run(&[&inputs.x, &inputs.t])
+                        }))
+                        .unwrap_or_else(|panic| {
+                            Err(PlannerError::Device(format!(
+                                "the online denoiser's forward panicked: {}",
+                                crate::panic_message(panic.as_ref())
+                            )))
+                        })
+                    });
                     if reply.send((out, busy, inputs)).is_err() {
                         return;
                     }
@@ -193,7 +214,7 @@ impl OnlineThread {
         };
         // A send error means the thread stopped; `wait` then reports it.
         let _ = self.jobs.as_ref().expect("open until drop").send(job);
-        PendingForward(&self.replies)
+        PendingForward(Some(&self.replies))
     }
 
     /// Drops `tensors` on this thread after its next forward.

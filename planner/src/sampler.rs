@@ -224,6 +224,12 @@ impl Sampler {
         }
     }
 
+    /// Back to the idle state after a step that did not finish (a panic in a tensor op, e.g. a
+    /// device out of memory): all the threads on the caller's, nothing left for the online one.
+    pub fn recover(&self) {
+        self.use_all_threads();
+    }
+
     /// The two denoiser forwards of a guided step on `x_in` (which requires grad): the EMA
     /// Tweedie estimate with its autograd graph, and the online one without (the EMA value
     /// again for a bundle with one denoiser). Adds to `timings`' forward and model-call times.

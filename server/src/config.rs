@@ -7,6 +7,11 @@ use std::path::{Path, PathBuf};
 use clap::Parser;
 use serde::Deserialize;
 
+/// Upper bounds on the operator's settings (past them a setting is a mistake, and would overflow
+/// a timer or the admission semaphore).
+pub const MAX_QUEUE_LIMIT: usize = 1 << 20;
+pub const MAX_DRAIN_GRACE_SECONDS: f64 = 86_400.0;
+
 #[derive(Debug, Clone, Default, Parser, Deserialize)]
 #[command(
     name = "cvp-server",
@@ -159,14 +164,19 @@ impl ServerArgs {
         );
         let drain = pick!(drain_grace_seconds).unwrap_or(30.0);
         anyhow::ensure!(
-            drain >= 0.0 && drain.is_finite(),
-            "--drain-grace-seconds must be >= 0"
+            (0.0..=MAX_DRAIN_GRACE_SECONDS).contains(&drain),
+            "--drain-grace-seconds must be in [0, {MAX_DRAIN_GRACE_SECONDS}], got {drain}"
         );
         let max_queue = pick!(max_queue).unwrap_or(64);
         let max_batch_factors = pick!(max_batch_factors).unwrap_or(32);
+        let max_factors = pick!(max_factors).unwrap_or(16);
         anyhow::ensure!(
-            max_queue >= 1 && max_batch_factors >= 1,
-            "--max-queue and --max-batch-factors must be >= 1"
+            (1..=MAX_QUEUE_LIMIT).contains(&max_queue),
+            "--max-queue must be in [1, {MAX_QUEUE_LIMIT}], got {max_queue}"
+        );
+        anyhow::ensure!(
+            max_batch_factors >= 1 && max_factors >= 1,
+            "--max-batch-factors and --max-factors must be >= 1"
         );
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
@@ -175,7 +185,7 @@ impl ServerArgs {
             metrics_listen,
             max_queue,
             max_batch_factors,
-            max_factors: pick!(max_factors).unwrap_or(16),
+            max_factors,
             max_image_pixels: pick!(max_image_pixels).unwrap_or(4096 * 4096),
             max_image_bytes: pick!(max_image_bytes).unwrap_or(16 << 20),
             max_message_bytes: pick!(max_message_bytes).unwrap_or(64 << 20),
@@ -215,5 +225,37 @@ mod tests {
             .resolve()
             .unwrap_err();
         assert!(err.to_string().contains("no_such_key"), "{err}");
+    }
+
+    #[test]
+    fn settings_out_of_range_are_refused_naming_the_flag_and_the_limit() {
+        for (flag, value, want) in [
+            (
+                "--max-queue",
+                "0",
+                "--max-queue must be in [1, 1048576], got 0",
+            ),
+            (
+                "--max-queue",
+                "99999999",
+                "--max-queue must be in [1, 1048576]",
+            ),
+            ("--max-factors", "0", "--max-factors must be >= 1"),
+            (
+                "--drain-grace-seconds",
+                "1e30",
+                "--drain-grace-seconds must be in [0, 86400]",
+            ),
+            (
+                "--drain-grace-seconds",
+                "-1",
+                "--drain-grace-seconds must be in [0, 86400]",
+            ),
+        ] {
+            let err = ServerArgs::parse_from(["cvp-server".to_string(), format!("{flag}={value}")])
+                .resolve()
+                .unwrap_err();
+            assert!(err.to_string().contains(want), "{flag} {value}: {err}");
+        }
     }
 }

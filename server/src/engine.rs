@@ -4,7 +4,7 @@
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -92,36 +92,49 @@ impl Job {
 #[derive(Clone)]
 pub struct EngineHandle {
     tx: mpsc::UnboundedSender<Job>,
-    queued: Arc<AtomicUsize>,
+    /// Set when the drain's grace period ends: the engine fails what it holds, within a step.
+    abort: Arc<AtomicBool>,
 }
 
 impl EngineHandle {
     pub fn submit(&self, job: Job) -> Result<(), ServiceError> {
-        self.queued.fetch_add(1, Ordering::SeqCst);
-        metrics::gauge!(m::QUEUE_DEPTH).set(self.queued.load(Ordering::SeqCst) as f64);
+        metrics::gauge!(m::QUEUE_DEPTH).increment(1.0);
         self.tx.send(job).map_err(|_| {
-            self.queued.fetch_sub(1, Ordering::SeqCst);
-            ServiceError::Unavailable
+            metrics::gauge!(m::QUEUE_DEPTH).decrement(1.0);
+            ServiceError::Unavailable("the engine has stopped".into())
         })
+    }
+
+    /// Fails every queued and running plan with UNAVAILABLE (after the current step), and every
+    /// plan submitted from now on.
+    pub fn abort_all(&self) {
+        self.abort.store(true, Ordering::SeqCst);
     }
 }
 
+/// A started engine (`start`).
+pub struct Started {
+    pub handle: EngineHandle,
+    /// The warm-up's findings once the engine is ready, or the load error.
+    pub ready: oneshot::Receiver<anyhow::Result<WarmUp>>,
+    /// Resolves (with an error: nothing is ever sent) when the engine thread ends, which before
+    /// every handle is dropped means it failed.
+    pub exited: oneshot::Receiver<()>,
+    pub thread: std::thread::JoinHandle<()>,
+}
+
 /// Starts the engine thread: it loads the bundle, warms every module up at the batch sizes it
-/// will use, then reports ready (or the load error) through the returned receiver.
-pub fn start(
-    config: EngineConfig,
-) -> (
-    EngineHandle,
-    oneshot::Receiver<anyhow::Result<WarmUp>>,
-    std::thread::JoinHandle<()>,
-) {
+/// will use, then reports ready (or the load error) through `Started::ready`.
+pub fn start(config: EngineConfig) -> Started {
     let (tx, rx) = mpsc::unbounded_channel();
     let (ready_tx, ready_rx) = oneshot::channel();
-    let queued = Arc::new(AtomicUsize::new(0));
-    let q = queued.clone();
+    let (alive, exited) = oneshot::channel::<()>();
+    let abort = Arc::new(AtomicBool::new(false));
+    let aborted = abort.clone();
     let thread = std::thread::Builder::new()
         .name("cvp-engine".into())
         .spawn(move || {
+            let _alive = alive; // dropped when this thread ends, however it ends
             let loaded = Bundle::load(&config.bundle, config.device)
                 .map(Sampler::new)
                 .map(|mut s| {
@@ -146,7 +159,7 @@ pub fn start(
                         memory,
                         sampler,
                         rx,
-                        queued: q,
+                        abort: aborted,
                         config,
                         pending: VecDeque::new(),
                         active: Vec::new(),
@@ -159,7 +172,12 @@ pub fn start(
             }
         })
         .expect("spawn engine thread");
-    (EngineHandle { tx, queued }, ready_rx, thread)
+    Started {
+        handle: EngineHandle { tx, abort },
+        ready: ready_rx,
+        exited,
+        thread,
+    }
 }
 
 /// What the warm-up found out about the device.
@@ -228,7 +246,7 @@ struct Active {
 struct Engine {
     sampler: Sampler,
     rx: mpsc::UnboundedReceiver<Job>,
-    queued: Arc<AtomicUsize>,
+    abort: Arc<AtomicBool>,
     config: EngineConfig,
     pending: VecDeque<Job>,
     active: Vec<Active>,
@@ -287,10 +305,28 @@ impl Engine {
             while let Ok(job) = self.rx.try_recv() {
                 self.pending.push_back(job);
             }
-            self.drop_gone(Instant::now());
-            self.admit();
-            if !self.active.is_empty() {
-                self.step();
+            if self.abort.load(Ordering::SeqCst) {
+                self.fail_all(|| {
+                    ServiceError::Unavailable(
+                        "the server stopped: its drain grace period ended before this plan finished"
+                            .into(),
+                    )
+                });
+            }
+            // A panic in a tensor op (e.g. the device out of memory) fails the requests of that
+            // batch, not the server.
+            let iteration = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                self.iterate();
+            }));
+            if let Err(panic) = iteration {
+                let what = cvp_planner::panic_message(panic.as_ref());
+                tracing::error!(error = %what, requests = self.active.len(), "the engine panicked; failing the requests of its batch");
+                self.sampler.recover();
+                for a in self.active.drain(..) {
+                    a.job.fail(ServiceError::Internal(format!(
+                        "the engine failed in this request's batch: {what}"
+                    )));
+                }
             }
             metrics::gauge!(m::ACTIVE_REQUESTS).set(self.active.len() as f64);
             if let Some(mem) = &mut self.memory {
@@ -299,9 +335,30 @@ impl Engine {
         }
     }
 
+    /// One iteration: requests leave, join, and the batch takes a step. A request the
+    /// iteration holds when it panics (being admitted or finished) drops its event sender, which
+    /// its stream reports as an INTERNAL error; those in `active` are failed by `run`.
+    fn iterate(&mut self) {
+        self.drop_gone(Instant::now());
+        self.admit();
+        if !self.active.is_empty() {
+            self.step();
+        }
+    }
+
     fn dequeued(&self, n: usize) {
-        let left = self.queued.fetch_sub(n, Ordering::SeqCst) - n;
-        metrics::gauge!(m::QUEUE_DEPTH).set(left as f64);
+        metrics::gauge!(m::QUEUE_DEPTH).decrement(n as f64);
+    }
+
+    fn fail_all(&mut self, error: impl Fn() -> ServiceError) {
+        self.dequeued(self.pending.len());
+        for job in self.pending.drain(..) {
+            job.fail(error());
+        }
+        for a in self.active.drain(..) {
+            a.job.fail(error());
+        }
+        self.sampler.recover();
     }
 
     /// Skips requests whose client went away (receiver closed) and fails expired ones.
@@ -368,7 +425,7 @@ impl Engine {
             let state = match state {
                 Ok(state) => state,
                 Err(e) => {
-                    job.fail(ServiceError::Internal(ServiceError::from(e).to_string()));
+                    job.fail(e.into());
                     continue;
                 }
             };
@@ -386,6 +443,10 @@ impl Engine {
     }
 
     fn step(&mut self) {
+        #[cfg(test)]
+        if tests::PANIC_IN_NEXT_STEP.swap(false, Ordering::SeqCst) {
+            panic!("a panic injected by the test");
+        }
         let step_span = tracing::debug_span!("batch_step", requests = self.active.len());
         for a in &self.active {
             step_span.follows_from(a.job.span.id());
@@ -428,11 +489,6 @@ impl Engine {
                     a.job.fail(e.into());
                 }
                 Ok(r) => {
-                    if !a.sent_progress {
-                        a.sent_progress = true;
-                        metrics::histogram!(m::FIRST_PROGRESS)
-                            .record(a.job.accepted_at.elapsed().as_secs_f64());
-                    }
                     let k = a.job.request.preview_every;
                     if k > 0 && r.step % k == 0 && r.step < r.total_steps {
                         if let Some(p) = preview(&self.sampler, &a.state, &r) {
@@ -442,6 +498,11 @@ impl Engine {
                     let k = a.job.request.progress_every;
                     if k > 0 && (r.step % k == 0 || r.step == r.total_steps) {
                         let _ = a.job.events.send(EngineEvent::Progress(progress(&r)));
+                        if !a.sent_progress {
+                            a.sent_progress = true;
+                            metrics::histogram!(m::FIRST_PROGRESS)
+                                .record(a.job.accepted_at.elapsed().as_secs_f64());
+                        }
                     }
                     if a.state.is_done() {
                         finished.push(a);
@@ -561,9 +622,13 @@ fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanRes
     }
 }
 
-/// Deadline from the `grpc-timeout` header (`<digits><unit>`, unit one of H M S m u n).
+/// Deadline from the `grpc-timeout` header (`<digits><unit>`: at most 8 ASCII digits, as the
+/// gRPC spec says, unit one of H M S m u n); anything else is ignored, as if absent.
 pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
+    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
     let n: u64 = digits.parse().ok()?;
     Some(match unit {
         "H" => Duration::from_secs(n * 3600),
@@ -580,6 +645,96 @@ pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
 mod tests {
     use super::*;
 
+    /// Makes the engine's next step panic, once.
+    pub(super) static PANIC_IN_NEXT_STEP: AtomicBool = AtomicBool::new(false);
+
+    fn job(seed: u64) -> (Job, mpsc::UnboundedReceiver<EngineEvent>) {
+        let numel = 4 * 4 * 4; // the demo bundle's latent frame [C=4, 4, 4]
+        let (events, rx) = mpsc::unbounded_channel();
+        let request = ValidPlanRequest {
+            request_id: format!("seed-{seed}"),
+            spec: PlanSpec {
+                method: Method::Compositional(cvp_planner::MessagePassing::SyncAsync),
+                factors: 2,
+                sampling_steps: 4,
+                guidance_weight: 0.6,
+                discount: 0.6,
+                seed,
+            },
+            start: Observation::Latent(vec![-0.5; numel]),
+            goal: Observation::Latent(vec![0.5; numel]),
+            preview_every: 0,
+            progress_every: 1,
+            return_frames: false,
+        };
+        let job = Job {
+            request,
+            accepted_at: Instant::now(),
+            deadline: None,
+            events,
+            span: tracing::Span::none(),
+        };
+        (job, rx)
+    }
+
+    /// The events up to and including the terminal one.
+    fn terminal(rx: &mut mpsc::UnboundedReceiver<EngineEvent>) -> EngineEvent {
+        loop {
+            let e = rx
+                .blocking_recv()
+                .expect("a terminal event before the sender drops");
+            if matches!(e, EngineEvent::Done(_) | EngineEvent::Failed(_)) {
+                return e;
+            }
+        }
+    }
+
+    #[test]
+    fn a_panic_in_a_step_fails_its_batch_and_the_engine_serves_on() {
+        let Started {
+            handle: engine,
+            ready,
+            thread,
+            ..
+        } = start(EngineConfig {
+            bundle: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bundles/demo"),
+            device: Device::Cpu,
+            max_batch_factors: 8,
+            threads: Some(2),
+            overlap_max_factors: None,
+        });
+        ready.blocking_recv().unwrap().unwrap();
+        PANIC_IN_NEXT_STEP.store(true, Ordering::SeqCst);
+        let (a, mut a_events) = job(1);
+        engine.submit(a).unwrap();
+        match terminal(&mut a_events) {
+            EngineEvent::Failed(ServiceError::Internal(m)) => {
+                assert!(m.contains("a panic injected by the test"), "{m}")
+            }
+            other => panic!("expected an INTERNAL failure, got {other:?}"),
+        }
+        assert!(
+            a_events.blocking_recv().is_none(),
+            "one terminal event, then nothing"
+        );
+        // The next request, overlapped denoisers and all, runs as if nothing happened.
+        let (b, mut b_events) = job(2);
+        engine.submit(b).unwrap();
+        assert!(matches!(terminal(&mut b_events), EngineEvent::Done(_)));
+        // Aborted: queued and new requests fail with UNAVAILABLE.
+        engine.abort_all();
+        let (c, mut c_events) = job(3);
+        engine.submit(c).unwrap();
+        match terminal(&mut c_events) {
+            EngineEvent::Failed(e @ ServiceError::Unavailable(_)) => {
+                assert!(e.to_string().contains("drain grace period"), "{e}")
+            }
+            other => panic!("expected UNAVAILABLE, got {other:?}"),
+        }
+        drop(engine);
+        thread.join().unwrap();
+    }
+
     #[test]
     fn grpc_timeout_header_parses() {
         assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
@@ -588,5 +743,13 @@ mod tests {
         assert_eq!(parse_grpc_timeout("x"), None);
         assert_eq!(parse_grpc_timeout(""), None);
         assert_eq!(parse_grpc_timeout("12"), None);
+        assert_eq!(
+            parse_grpc_timeout("99999999H"),
+            Some(Duration::from_secs(99_999_999 * 3600))
+        );
+        assert_eq!(parse_grpc_timeout("123456789S"), None, "more than 8 digits");
+        assert_eq!(parse_grpc_timeout("18446744073709551615S"), None);
+        assert_eq!(parse_grpc_timeout("+5S"), None);
+        assert_eq!(parse_grpc_timeout("S"), None);
     }
 }

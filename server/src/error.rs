@@ -16,8 +16,8 @@ pub enum ServiceError {
     DeadlineExceeded { elapsed_ms: u128, deadline_ms: u128 },
     #[error("request cancelled")]
     Cancelled,
-    #[error("server is shutting down")]
-    Unavailable,
+    #[error("unavailable: {0}")]
+    Unavailable(String),
     #[error("unauthenticated: {0}")]
     Unauthenticated(String),
     #[error("internal error: {0}")]
@@ -32,7 +32,7 @@ impl ServiceError {
             Self::ResourceExhausted(_) => "resource_exhausted",
             Self::DeadlineExceeded { .. } => "deadline_exceeded",
             Self::Cancelled => "cancelled",
-            Self::Unavailable => "unavailable",
+            Self::Unavailable(_) => "unavailable",
             Self::Unauthenticated(_) => "unauthenticated",
             Self::Internal(_) => "internal",
         }
@@ -44,7 +44,7 @@ impl ServiceError {
             Self::ResourceExhausted(_) => Code::ResourceExhausted,
             Self::DeadlineExceeded { .. } => Code::DeadlineExceeded,
             Self::Cancelled => Code::Cancelled,
-            Self::Unavailable => Code::Unavailable,
+            Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::Internal(_) => Code::Internal,
         }

@@ -91,7 +91,10 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
 fn bearer_check(
     token: Option<String>,
 ) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
-    move |req: Request<()>| {
+    move |mut req: Request<()>| {
+        // Here the body is not read yet: tonic's own `grpc-timeout` timer has just started.
+        req.extensions_mut()
+            .insert(service::Arrived(std::time::Instant::now()));
         let Some(want) = &token else { return Ok(req) };
         let got = req
             .metadata()
@@ -145,7 +148,12 @@ pub async fn serve(
     metrics::install(config.metrics_listen)?;
     let (limits, info) = limits_and_info(&config, &device_name)?;
 
-    let (engine, ready, _engine_thread) = engine::start(engine::EngineConfig {
+    let engine::Started {
+        handle: engine,
+        ready,
+        exited: engine_exited,
+        ..
+    } = engine::start(engine::EngineConfig {
         bundle: config.bundle.clone(),
         device,
         max_batch_factors: config.max_batch_factors,
@@ -196,6 +204,7 @@ pub async fn serve(
         });
     tokio::pin!(server);
     tokio::pin!(shutdown);
+    tokio::pin!(engine_exited);
 
     // Phase 1: load + warm-up (health NOT_SERVING).
     tokio::select! {
@@ -222,9 +231,15 @@ pub async fn serve(
             return Ok(());
         }
     }
-    // Phase 2: serving.
+    // Phase 2: serving. The engine thread ends only when every handle is gone, so before that
+    // its end is a failure: exit with an error (the supervisor restarts us) rather than stay up
+    // answering UNAVAILABLE with health SERVING.
     tokio::select! {
         r = &mut server => return r.context("gRPC server failed"),
+        _ = &mut engine_exited => {
+            set_health(&health, tonic_health::ServingStatus::NotServing).await;
+            anyhow::bail!("the engine thread stopped unexpectedly (see the panic above)");
+        }
         _ = &mut shutdown => {}
     }
     // Phase 3: drain.
@@ -236,17 +251,27 @@ pub async fn serve(
         grace_s = config.drain_grace.as_secs_f64(),
         "draining"
     );
-    let drained = tokio::time::timeout(config.drain_grace, async {
+    // The server keeps running meanwhile: streams in flight go on, and new connections get
+    // NOT_SERVING from health and UNAVAILABLE from the planner instead of hanging.
+    let all_done = || async {
         while shared.in_flight.load(Ordering::SeqCst) > 0 {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
-    })
-    .await;
-    if drained.is_err() {
-        tracing::warn!(
-            left = shared.in_flight.load(Ordering::SeqCst),
-            "grace period over; exiting with plans in flight"
-        );
+    };
+    tokio::select! {
+        r = &mut server => return r.context("gRPC server failed while draining"),
+        done = tokio::time::timeout(config.drain_grace, all_done()) => if done.is_err() {
+            tracing::warn!(
+                left = shared.in_flight.load(Ordering::SeqCst),
+                "grace period over; failing the plans in flight with UNAVAILABLE"
+            );
+            // Their terminal events go out within a step; then the streams end.
+            shared.engine.abort_all();
+            tokio::select! {
+                r = &mut server => return r.context("gRPC server failed while draining"),
+                _ = tokio::time::timeout(Duration::from_secs(5), all_done()) => {}
+            }
+        }
     }
     let _ = stop_tx.send(());
     let _ = tokio::time::timeout(Duration::from_secs(2), &mut server).await;

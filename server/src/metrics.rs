@@ -62,8 +62,7 @@ fn describe() {
     );
     describe_histogram!(
         FINAL_BOUNDARY_RESIDUAL,
-        Unit::Count,
-        "Boundary RMS of finished plans"
+        "Boundary RMS disagreement of finished plans, in latent units (dimensionless)"
     );
     describe_gauge!(BUNDLE_INFO, Unit::Count, "Loaded bundle (value 1)");
     describe_gauge!(DEVICE_MEMORY, Unit::Bytes, "CUDA memory in use");

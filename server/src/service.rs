@@ -4,7 +4,7 @@
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use cvp_planner::{MessagePassing, Method};
 use cvp_proto::v1::{self as pb, planner_server::Planner};
@@ -51,11 +51,23 @@ pub struct PlannerService {
     pub shared: Arc<Shared>,
 }
 
+/// When a request's headers arrived, stamped by the interceptor (`lib.rs`) before its body is
+/// read: the start of its deadline, as tonic's own `grpc-timeout` timer.
+#[derive(Debug, Clone, Copy)]
+pub struct Arrived(pub Instant);
+
+/// `PlanOnce` answers DEADLINE_EXCEEDED this long before the client's deadline: at the deadline
+/// itself tonic's timer drops the call with CANCELLED ("Timeout expired").
+const PLAN_ONCE_DEADLINE_MARGIN: Duration = Duration::from_millis(5);
+
 /// Lives as long as the response stream: holds the admission permit and records the outcome
-/// (a stream dropped before its terminal event counts as `cancelled`).
+/// (a stream dropped before its terminal event counts as `cancelled`). Taken before validation,
+/// so that requests being validated are bounded by the permits too.
 struct RequestGuard {
     method: &'static str,
     accepted_at: Instant,
+    /// Handed to the engine: only those count in the request-duration histogram.
+    submitted: bool,
     in_flight: Arc<AtomicUsize>,
     outcome: Option<&'static str>,
     _permit: OwnedSemaphorePermit,
@@ -65,8 +77,10 @@ impl Drop for RequestGuard {
     fn drop(&mut self) {
         let outcome = self.outcome.unwrap_or("cancelled");
         metrics::counter!(m::REQUESTS, "method" => self.method, "outcome" => outcome).increment(1);
-        metrics::histogram!(m::REQUEST_DURATION, "method" => self.method)
-            .record(self.accepted_at.elapsed().as_secs_f64());
+        if self.submitted {
+            metrics::histogram!(m::REQUEST_DURATION, "method" => self.method)
+                .record(self.accepted_at.elapsed().as_secs_f64());
+        }
         self.in_flight.fetch_sub(1, Ordering::SeqCst);
     }
 }
@@ -78,10 +92,14 @@ pub fn count_rejected(method: &'static str, e: &ServiceError) {
 struct Accepted {
     accepted: pb::Accepted,
     events: mpsc::UnboundedReceiver<EngineEvent>,
+    deadline: Option<Instant>,
     guard: RequestGuard,
 }
 
 impl PlannerService {
+    /// Admission (a permit at once, or RESOURCE_EXHAUSTED), then the server's state, validation
+    /// and submission to the engine. Every rejection is counted once: by its guard, or here when
+    /// there is no permit.
     /// `stream`: whether the caller streams events; `PlanOnce` does not, so its plan sends none.
     async fn accept(
         &self,
@@ -89,21 +107,73 @@ impl PlannerService {
         stream: bool,
     ) -> Result<Accepted, ServiceError> {
         let s = &self.shared;
-        if s.draining.load(Ordering::SeqCst) {
-            return Err(ServiceError::Unavailable);
+        let accepted_at = request
+            .extensions()
+            .get::<Arrived>()
+            .map_or_else(Instant::now, |a| a.0);
+        let Ok(permit) = s.admission.clone().try_acquire_owned() else {
+            let e = ServiceError::ResourceExhausted(format!(
+                "{} plan requests queued, running or being validated, limit {}; retry later",
+                s.max_in_flight, s.max_in_flight
+            ));
+            count_rejected("unknown", &e);
+            return Err(e);
+        };
+        // Counted before the drain is checked, so that a drain that starts now waits for it.
+        s.in_flight.fetch_add(1, Ordering::SeqCst);
+        let mut guard = RequestGuard {
+            method: "unknown",
+            accepted_at,
+            submitted: false,
+            in_flight: s.in_flight.clone(),
+            outcome: None,
+            _permit: permit,
+        };
+        match self.submit(request, stream, &mut guard).await {
+            Ok((accepted, events, deadline)) => Ok(Accepted {
+                accepted,
+                events,
+                deadline,
+                guard,
+            }),
+            Err(e) => {
+                guard.outcome = Some(e.error_type());
+                Err(e)
+            }
         }
-        if s.warm_up.get().is_none() {
-            return Err(ServiceError::Internal(
-                "engine is not ready (still warming up)".into(),
+    }
+
+    async fn submit(
+        &self,
+        request: Request<pb::PlanRequest>,
+        stream: bool,
+        guard: &mut RequestGuard,
+    ) -> Result<
+        (
+            pb::Accepted,
+            mpsc::UnboundedReceiver<EngineEvent>,
+            Option<Instant>,
+        ),
+        ServiceError,
+    > {
+        let s = &self.shared;
+        if s.draining.load(Ordering::SeqCst) {
+            return Err(ServiceError::Unavailable(
+                "the server is draining and accepts no new plans".into(),
             ));
         }
-        let accepted_at = Instant::now();
+        if s.warm_up.get().is_none() {
+            return Err(ServiceError::Unavailable(
+                "the engine is not ready (still warming up)".into(),
+            ));
+        }
+        // A deadline too far to represent is no deadline.
         let deadline = request
             .metadata()
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
-            .map(|d| accepted_at + d);
+            .and_then(|d| guard.accepted_at.checked_add(d));
         let limits = s.limits.clone();
         let body = request.into_inner();
         // Image decoding is CPU work: keep it off the async workers.
@@ -114,20 +184,7 @@ impl PlannerService {
             (valid.progress_every, valid.preview_every) = (0, 0);
         }
         let method = valid.spec.method.label();
-        let permit = s.admission.clone().try_acquire_owned().map_err(|_| {
-            ServiceError::ResourceExhausted(format!(
-                "{} plan requests queued or running, limit {}; retry later",
-                s.max_in_flight, s.max_in_flight
-            ))
-        })?;
-        s.in_flight.fetch_add(1, Ordering::SeqCst);
-        let guard = RequestGuard {
-            method,
-            accepted_at,
-            in_flight: s.in_flight.clone(),
-            outcome: None,
-            _permit: permit,
-        };
+        guard.method = method;
 
         let spec = &valid.spec;
         let (pm, pmp) = method_to_proto(spec.method);
@@ -156,25 +213,21 @@ impl PlannerService {
         let (tx, events) = mpsc::unbounded_channel();
         s.engine.submit(Job {
             request: valid,
-            accepted_at,
+            accepted_at: guard.accepted_at,
             deadline,
             events: tx,
             span,
         })?;
-        Ok(Accepted {
-            accepted,
-            events,
-            guard,
-        })
+        guard.submitted = true;
+        Ok((accepted, events, deadline))
     }
 
-    async fn accept_or_count(
+    async fn accept_or_log(
         &self,
         request: Request<pb::PlanRequest>,
         stream: bool,
     ) -> Result<Accepted, Status> {
         self.accept(request, stream).await.map_err(|e| {
-            count_rejected("unknown", &e);
             tracing::info!(error = %e, "plan request rejected");
             Status::from(e)
         })
@@ -214,7 +267,8 @@ impl Planner for PlannerService {
             accepted,
             events,
             guard,
-        } = self.accept_or_count(request, true).await?;
+            ..
+        } = self.accept_or_log(request, true).await?;
         let first = pb::PlanEvent {
             event: Some(pb::plan_event::Event::Accepted(accepted)),
         };
@@ -253,19 +307,41 @@ impl Planner for PlannerService {
         let Accepted {
             mut events,
             mut guard,
+            deadline,
             ..
-        } = self.accept_or_count(request, false).await?;
-        while let Some(e) = events.recv().await {
-            match to_event(e, &mut guard) {
-                Some(Ok(pb::PlanEvent {
-                    event: Some(pb::plan_event::Event::Result(r)),
-                })) => return Ok(Response::new(r)),
-                Some(Err(status)) => return Err(status),
-                _ => {}
+        } = self.accept_or_log(request, false).await?;
+        let result = async {
+            while let Some(e) = events.recv().await {
+                match to_event(e, &mut guard) {
+                    Some(Ok(pb::PlanEvent {
+                        event: Some(pb::plan_event::Event::Result(r)),
+                    })) => return Ok(r),
+                    Some(Err(status)) => return Err(status),
+                    _ => {}
+                }
             }
-        }
-        guard.outcome = Some("internal");
-        Err(Status::internal("engine stopped before the plan finished"))
+            guard.outcome = Some("internal");
+            Err(Status::internal("engine stopped before the plan finished"))
+        };
+        let result = match deadline {
+            None => result.await,
+            Some(d) => {
+                let answer_at = d.checked_sub(PLAN_ONCE_DEADLINE_MARGIN).unwrap_or(d);
+                match tokio::time::timeout_at(answer_at.into(), result).await {
+                    Ok(r) => r,
+                    Err(_) => {
+                        // `events` drops with this frame: the engine drops the plan next step.
+                        let e = ServiceError::DeadlineExceeded {
+                            elapsed_ms: guard.accepted_at.elapsed().as_millis(),
+                            deadline_ms: d.duration_since(guard.accepted_at).as_millis(),
+                        };
+                        guard.outcome = Some(e.error_type());
+                        Err(e.into())
+                    }
+                }
+            }
+        };
+        result.map(Response::new)
     }
 
     async fn get_model_info(

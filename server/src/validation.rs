@@ -152,7 +152,7 @@ impl Limits {
         if req.request_id.len() > 128 {
             return Err(invalid(
                 "request_id",
-                format!("{} characters, limit 128", req.request_id.len()),
+                format!("{} bytes of UTF-8, limit 128", req.request_id.len()),
             ));
         }
         let request_id = if req.request_id.is_empty() {

@@ -49,11 +49,7 @@ async fn full_queue_is_resource_exhausted_at_once_and_cancel_frees_the_slot() {
     let srv = server(&["--max-queue", "1", "--max-batch-factors", "16"]).await;
     let mut client = srv.client().await;
     // A: long plan; hold its stream after the first progress.
-    let mut a = client.plan(long_request(1)).await.unwrap().into_inner();
-    assert!(matches!(
-        a.next().await.unwrap().unwrap().event,
-        Some(Event::Accepted(_))
-    ));
+    let mut a = accepted_stream(&mut client, long_request(1)).await;
     assert!(matches!(
         a.next().await.unwrap().unwrap().event,
         Some(Event::Progress(_))
@@ -106,16 +102,45 @@ async fn full_queue_is_resource_exhausted_at_once_and_cancel_frees_the_slot() {
     srv.stop().await.unwrap();
 }
 
+/// A `Plan` stream, read up to its `Accepted` event.
+async fn accepted_stream(
+    client: &mut proto::planner_client::PlannerClient<tonic::transport::Channel>,
+    request: proto::PlanRequest,
+) -> tonic::Streaming<proto::PlanEvent> {
+    let mut stream = client.plan(request).await.unwrap().into_inner();
+    assert!(matches!(
+        stream.next().await.unwrap().unwrap().event,
+        Some(Event::Accepted(_))
+    ));
+    stream
+}
+
+/// `request` with only the `grpc-timeout` header (no client-side timer): the server enforces it.
+fn with_deadline(request: proto::PlanRequest, timeout: &str) -> tonic::Request<proto::PlanRequest> {
+    let mut req = tonic::Request::new(request);
+    req.metadata_mut()
+        .insert("grpc-timeout", timeout.parse().unwrap());
+    req
+}
+
+/// The server (`--max-queue 1`) has its slot free again: a small plan is accepted.
+async fn slot_is_free(
+    client: &mut proto::planner_client::PlannerClient<tonic::transport::Channel>,
+) {
+    let r = client
+        .plan_once(image_request(options(1, 2, 1)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.actions.len(), 3);
+}
+
 #[tokio::test]
 async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
     let srv = server(&["--max-queue", "1"]).await;
     let mut client = srv.client().await;
-    let mut req = tonic::Request::new(long_request(5));
-    // The header alone (no client-side timer): the server must enforce it.
-    req.metadata_mut()
-        .insert("grpc-timeout", "150m".parse().unwrap());
     let t0 = Instant::now();
-    let (events, status) = match client.plan(req).await {
+    let (events, status) = match client.plan(with_deadline(long_request(5), "150m")).await {
         Ok(s) => {
             let mut s = s.into_inner();
             let mut events = Vec::new();
@@ -138,20 +163,14 @@ async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
         "enforced near the deadline, took {:?}",
         t0.elapsed()
     );
-    // Slot released: the next request (max-queue 1) is accepted.
-    let r = client
-        .plan_once(image_request(options(1, 2, 1)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(r.actions.len(), 3);
+    slot_is_free(&mut client).await;
 
     // PlanOnce too: DEADLINE_EXCEEDED (tonic's own timer would say CANCELLED at the deadline).
-    let mut req = tonic::Request::new(long_request(6));
-    req.metadata_mut()
-        .insert("grpc-timeout", "150m".parse().unwrap());
     let t0 = Instant::now();
-    let status = client.plan_once(req).await.unwrap_err();
+    let status = client
+        .plan_once(with_deadline(long_request(6), "150m"))
+        .await
+        .unwrap_err();
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     assert!(status.message().contains("deadline 150 ms"), "{status:?}");
     assert!(
@@ -159,12 +178,7 @@ async fn client_deadline_is_deadline_exceeded_and_leaves_the_batch() {
         "took {:?}",
         t0.elapsed()
     );
-    let r = client
-        .plan_once(image_request(options(1, 2, 1)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(r.actions.len(), 3, "the slot is free again");
+    slot_is_free(&mut client).await;
     srv.stop().await.unwrap();
 }
 
@@ -447,15 +461,7 @@ async fn metrics_endpoint_has_the_named_series_after_plans() {
 async fn drain_finishes_in_flight_plans_refuses_new_ones_and_reports_not_serving() {
     let srv = server(&["--drain-grace-seconds", "30"]).await;
     let mut client = srv.client().await;
-    let mut stream = client
-        .plan(image_request(options(4, 400, 9)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(matches!(
-        stream.next().await.unwrap().unwrap().event,
-        Some(Event::Accepted(_))
-    ));
+    let mut stream = accepted_stream(&mut client, image_request(options(4, 400, 9))).await;
     let channel = tonic::transport::Channel::from_shared(srv.url.clone())
         .unwrap()
         .connect()
@@ -513,16 +519,7 @@ async fn drain_past_its_grace_fails_in_flight_plans_with_unavailable_and_answers
     let mut streams = Vec::new();
     for seed in 0..4 {
         let mut client = srv.client().await;
-        let mut stream = client
-            .plan(long_request(20 + seed))
-            .await
-            .unwrap()
-            .into_inner();
-        assert!(matches!(
-            stream.next().await.unwrap().unwrap().event,
-            Some(Event::Accepted(_))
-        ));
-        streams.push(stream);
+        streams.push(accepted_stream(&mut client, long_request(20 + seed)).await);
     }
     let url = srv.url.clone();
     let stop_at = Instant::now();

@@ -174,19 +174,17 @@ impl OnlineThread {
                 tch::set_num_threads(intra_op_threads);
                 let _guard = tch::no_grad_guard();
                 for Job { inputs, release } in rx {
-                    // A panic in the forward (a tensor op's, e.g. out of memory) fails this
-                    // forward only; the thread stays up for the next.
-                    let (out, busy) = crate::sampler::timed(device, || {
+                    // A panic in the forward or the device sync after it (a tensor op's, e.g.
+                    // out of memory) fails this forward only; the thread stays up for the next.
+                    let (out, busy) =
                         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                            module.run(&[&inputs.x, &inputs.t])
+                            crate::sampler::timed(device, || module.run(&[&inputs.x, &inputs.t]))
                         }))
                         .unwrap_or_else(|panic| {
-                            Err(PlannerError::Device(format!(
-                                "the online denoiser's forward panicked: {}",
-                                crate::panic_message(panic.as_ref())
-                            )))
-                        })
-                    });
+                            let message = crate::panic_message(panic.as_ref());
+                            let e = format!("the online denoiser's forward panicked: {message}");
+                            (Err(PlannerError::Device(e)), Duration::ZERO)
+                        });
                     if reply.send((out, busy, inputs)).is_err() {
                         return;
                     }
@@ -229,5 +227,36 @@ impl Drop for OnlineThread {
         if let Some(thread) = self.thread.take() {
             let _ = thread.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Bundle;
+
+    #[test]
+    fn a_forward_dropped_unwaited_does_not_answer_the_next_one() {
+        let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bundles/demo");
+        let bundle = Bundle::load(&demo, Device::Cpu).unwrap();
+        let online = bundle
+            .online
+            .clone()
+            .expect("the demo bundle has an online denoiser");
+        let mut shape = vec![1, bundle.manifest.denoiser.clip_frames as i64];
+        shape.extend(bundle.latent_shape());
+        let x = |v: f64| Tensor::full(&shape[..], v, (tch::Kind::Float, Device::Cpu));
+        let t = Tensor::from_slice(&[10i64]);
+        let want = {
+            let _guard = tch::no_grad_guard();
+            online.run(&[&x(0.25), &t]).unwrap()
+        };
+        let thread = OnlineThread::spawn(online, Device::Cpu, 1);
+        drop(thread.submit(&x(-1.0), &t)); // as when the caller's step panics before `wait`
+        let (got, _) = thread.submit(&x(0.25), &t).wait();
+        assert!(
+            got.unwrap().equal(&want),
+            "the reply to the second forward, not the first"
+        );
     }
 }

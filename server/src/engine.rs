@@ -625,6 +625,9 @@ fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanRes
 /// Deadline from the `grpc-timeout` header (`<digits><unit>`: at most 8 ASCII digits, as the
 /// gRPC spec says, unit one of H M S m u n); anything else is ignored, as if absent.
 pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
+    if !value.is_ascii() {
+        return None;
+    }
     let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
     if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
         return None;
@@ -751,5 +754,6 @@ mod tests {
         assert_eq!(parse_grpc_timeout("18446744073709551615S"), None);
         assert_eq!(parse_grpc_timeout("+5S"), None);
         assert_eq!(parse_grpc_timeout("S"), None);
+        assert_eq!(parse_grpc_timeout("5é"), None);
     }
 }

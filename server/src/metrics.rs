@@ -33,17 +33,17 @@ fn describe() {
     describe_histogram!(
         REQUEST_DURATION,
         Unit::Seconds,
-        "Plan request duration, accept to terminal event"
+        "Plan request duration, arrival (request headers) to terminal event"
     );
     describe_histogram!(
         QUEUE_DURATION,
         Unit::Seconds,
-        "Time from accept to the first engine step"
+        "Time from arrival to the first engine step"
     );
     describe_histogram!(
         FIRST_PROGRESS,
         Unit::Seconds,
-        "Time from accept to the first progress event"
+        "Time from arrival to the first progress event"
     );
     describe_histogram!(
         STEP_DURATION,

@@ -1,6 +1,7 @@
 //! The gRPC `Planner` service: admission (semaphore permit per response stream), validation at
 //! the edge, and translation of engine events into the streamed API.
 
+use std::future::Future;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -56,26 +57,55 @@ pub struct PlannerService {
 #[derive(Debug, Clone, Copy)]
 pub struct Arrived(pub Instant);
 
-/// `PlanOnce` answers DEADLINE_EXCEEDED this long before the client's deadline: at the deadline
-/// itself tonic's timer drops the call with CANCELLED ("Timeout expired").
-const PLAN_ONCE_DEADLINE_MARGIN: Duration = Duration::from_millis(5);
+/// A call still in its handler (all of `PlanOnce`, a `Plan` until its response) answers
+/// DEADLINE_EXCEEDED this long before the client's deadline: at the deadline itself tonic's own
+/// timer drops the call with CANCELLED ("Timeout expired").
+const DEADLINE_MARGIN: Duration = Duration::from_millis(5);
+
+const DRAINING: &str = "the server is draining and accepts no new plans";
+
+/// When a request arrived and its deadline (`grpc-timeout` from then; one too far to represent
+/// is none).
+fn arrival_and_deadline(request: &Request<pb::PlanRequest>) -> (Instant, Option<Instant>) {
+    let arrived = request
+        .extensions()
+        .get::<Arrived>()
+        .map_or_else(Instant::now, |a| a.0);
+    let deadline = request
+        .metadata()
+        .get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(parse_grpc_timeout)
+        .and_then(|d| arrived.checked_add(d));
+    (arrived, deadline)
+}
 
 /// Lives as long as the response stream: holds the admission permit and records the outcome
-/// (a stream dropped before its terminal event counts as `cancelled`). Taken before validation,
-/// so that requests being validated are bounded by the permits too.
+/// (a stream dropped before its terminal event counts as `cancelled`, or `deadline_exceeded`
+/// when dropped at its deadline). Taken before validation, so that requests being validated are
+/// bounded by the permits too.
 struct RequestGuard {
     method: &'static str,
     accepted_at: Instant,
+    deadline: Option<Instant>,
     /// Handed to the engine: only those count in the request-duration histogram.
     submitted: bool,
     in_flight: Arc<AtomicUsize>,
     outcome: Option<&'static str>,
-    _permit: OwnedSemaphorePermit,
+    /// Shared with the request's image decode, which outlives a dropped call.
+    permit: Arc<OwnedSemaphorePermit>,
 }
 
 impl Drop for RequestGuard {
     fn drop(&mut self) {
-        let outcome = self.outcome.unwrap_or("cancelled");
+        let past_deadline = self
+            .deadline
+            .is_some_and(|d| Instant::now() + DEADLINE_MARGIN >= d);
+        let outcome = self.outcome.unwrap_or(if past_deadline {
+            "deadline_exceeded"
+        } else {
+            "cancelled"
+        });
         metrics::counter!(m::REQUESTS, "method" => self.method, "outcome" => outcome).increment(1);
         if self.submitted {
             metrics::histogram!(m::REQUEST_DURATION, "method" => self.method)
@@ -92,14 +122,13 @@ pub fn count_rejected(method: &'static str, e: &ServiceError) {
 struct Accepted {
     accepted: pb::Accepted,
     events: mpsc::UnboundedReceiver<EngineEvent>,
-    deadline: Option<Instant>,
     guard: RequestGuard,
 }
 
 impl PlannerService {
-    /// Admission (a permit at once, or RESOURCE_EXHAUSTED), then the server's state, validation
-    /// and submission to the engine. Every rejection is counted once: by its guard, or here when
-    /// there is no permit.
+    /// Admission (a draining server says UNAVAILABLE; a permit at once, or RESOURCE_EXHAUSTED),
+    /// then the server's state, validation and submission to the engine. Every rejection is
+    /// counted once: by its guard, or here when there is no permit.
     /// `stream`: whether the caller streams events; `PlanOnce` does not, so its plan sends none.
     async fn accept(
         &self,
@@ -107,10 +136,13 @@ impl PlannerService {
         stream: bool,
     ) -> Result<Accepted, ServiceError> {
         let s = &self.shared;
-        let accepted_at = request
-            .extensions()
-            .get::<Arrived>()
-            .map_or_else(Instant::now, |a| a.0);
+        let (accepted_at, deadline) = arrival_and_deadline(&request);
+        if s.draining.load(Ordering::SeqCst) {
+            // Before the permit: a client fails over on UNAVAILABLE, not on a full queue.
+            let e = ServiceError::Unavailable(DRAINING.into());
+            count_rejected("unknown", &e);
+            return Err(e);
+        }
         let Ok(permit) = s.admission.clone().try_acquire_owned() else {
             let e = ServiceError::ResourceExhausted(format!(
                 "{} plan requests queued, running or being validated, limit {}; retry later",
@@ -124,16 +156,16 @@ impl PlannerService {
         let mut guard = RequestGuard {
             method: "unknown",
             accepted_at,
+            deadline,
             submitted: false,
             in_flight: s.in_flight.clone(),
             outcome: None,
-            _permit: permit,
+            permit: Arc::new(permit),
         };
         match self.submit(request, stream, &mut guard).await {
-            Ok((accepted, events, deadline)) => Ok(Accepted {
+            Ok((accepted, events)) => Ok(Accepted {
                 accepted,
                 events,
-                deadline,
                 guard,
             }),
             Err(e) => {
@@ -148,38 +180,28 @@ impl PlannerService {
         request: Request<pb::PlanRequest>,
         stream: bool,
         guard: &mut RequestGuard,
-    ) -> Result<
-        (
-            pb::Accepted,
-            mpsc::UnboundedReceiver<EngineEvent>,
-            Option<Instant>,
-        ),
-        ServiceError,
-    > {
+    ) -> Result<(pb::Accepted, mpsc::UnboundedReceiver<EngineEvent>), ServiceError> {
         let s = &self.shared;
+        // Again after the in-flight count: a drain that started in between waits for none.
         if s.draining.load(Ordering::SeqCst) {
-            return Err(ServiceError::Unavailable(
-                "the server is draining and accepts no new plans".into(),
-            ));
+            return Err(ServiceError::Unavailable(DRAINING.into()));
         }
         if s.warm_up.get().is_none() {
             return Err(ServiceError::Unavailable(
                 "the engine is not ready (still warming up)".into(),
             ));
         }
-        // A deadline too far to represent is no deadline.
-        let deadline = request
-            .metadata()
-            .get("grpc-timeout")
-            .and_then(|v| v.to_str().ok())
-            .and_then(parse_grpc_timeout)
-            .and_then(|d| guard.accepted_at.checked_add(d));
         let limits = s.limits.clone();
         let body = request.into_inner();
-        // Image decoding is CPU work: keep it off the async workers.
-        let mut valid = tokio::task::spawn_blocking(move || limits.validate(body))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))??;
+        // Image decoding is CPU work: keep it off the async workers. It holds the permit too, so
+        // that a call dropped meanwhile does not free its slot while the decode still runs.
+        let permit = guard.permit.clone();
+        let mut valid = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            limits.validate(body)
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("validation task failed: {e}")))??;
         if !stream {
             (valid.progress_every, valid.preview_every) = (0, 0);
         }
@@ -214,12 +236,12 @@ impl PlannerService {
         s.engine.submit(Job {
             request: valid,
             accepted_at: guard.accepted_at,
-            deadline,
+            deadline: guard.deadline,
             events: tx,
             span,
         })?;
         guard.submitted = true;
-        Ok((accepted, events, deadline))
+        Ok((accepted, events))
     }
 
     async fn accept_or_log(
@@ -232,6 +254,28 @@ impl PlannerService {
             Status::from(e)
         })
     }
+}
+
+/// `work` (a handler's part before its response), answered DEADLINE_EXCEEDED just before the
+/// deadline: at the deadline tonic's own timer would drop the call with CANCELLED.
+async fn within_deadline<T>(
+    arrived: Instant,
+    deadline: Option<Instant>,
+    work: impl Future<Output = Result<T, Status>>,
+) -> Result<T, Status> {
+    let Some(d) = deadline else {
+        return work.await;
+    };
+    let answer_at = d.checked_sub(DEADLINE_MARGIN).unwrap_or(d);
+    tokio::time::timeout_at(answer_at.into(), work)
+        .await
+        .unwrap_or_else(|_| {
+            Err(ServiceError::DeadlineExceeded {
+                elapsed_ms: arrived.elapsed().as_millis(),
+                deadline_ms: d.duration_since(arrived).as_millis(),
+            }
+            .into())
+        })
 }
 
 /// Engine event -> API event; `None` for events the client does not see.
@@ -263,12 +307,12 @@ impl Planner for PlannerService {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<PlanStream>, Status> {
+        let (arrived, deadline) = arrival_and_deadline(&request);
         let Accepted {
             accepted,
             events,
             guard,
-            ..
-        } = self.accept_or_log(request, true).await?;
+        } = within_deadline(arrived, deadline, self.accept_or_log(request, true)).await?;
         let first = pb::PlanEvent {
             event: Some(pb::plan_event::Event::Accepted(accepted)),
         };
@@ -304,13 +348,13 @@ impl Planner for PlannerService {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResult>, Status> {
-        let Accepted {
-            mut events,
-            mut guard,
-            deadline,
-            ..
-        } = self.accept_or_log(request, false).await?;
-        let result = async {
+        let (arrived, deadline) = arrival_and_deadline(&request);
+        let plan = async {
+            let Accepted {
+                mut events,
+                mut guard,
+                ..
+            } = self.accept_or_log(request, false).await?;
             while let Some(e) = events.recv().await {
                 match to_event(e, &mut guard) {
                     Some(Ok(pb::PlanEvent {
@@ -323,25 +367,11 @@ impl Planner for PlannerService {
             guard.outcome = Some("internal");
             Err(Status::internal("engine stopped before the plan finished"))
         };
-        let result = match deadline {
-            None => result.await,
-            Some(d) => {
-                let answer_at = d.checked_sub(PLAN_ONCE_DEADLINE_MARGIN).unwrap_or(d);
-                match tokio::time::timeout_at(answer_at.into(), result).await {
-                    Ok(r) => r,
-                    Err(_) => {
-                        // `events` drops with this frame: the engine drops the plan next step.
-                        let e = ServiceError::DeadlineExceeded {
-                            elapsed_ms: guard.accepted_at.elapsed().as_millis(),
-                            deadline_ms: d.duration_since(guard.accepted_at).as_millis(),
-                        };
-                        guard.outcome = Some(e.error_type());
-                        Err(e.into())
-                    }
-                }
-            }
-        };
-        result.map(Response::new)
+        // Validation included: dropping `plan` at the deadline drops its guard (counted
+        // `deadline_exceeded`) and its event receiver, and the engine drops the plan next step.
+        within_deadline(arrived, deadline, plan)
+            .await
+            .map(Response::new)
     }
 
     async fn get_model_info(

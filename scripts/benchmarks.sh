@@ -49,7 +49,8 @@ for c in 1 4 8 16; do
   bench --concurrency "$c" --requests "$n" --json "$work/conc_$c.json" >/dev/null
 done
 echo "(b, c) in-process sampler and model floor" >&2
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 15 --threads "$threads" \
+# 45 plans, each step followed by a floor step: the median of the plans' ratios and its interval.
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 45 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
 echo "(b) overlapped vs sequential denoisers" >&2
 ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 24 --threads "$threads" \

@@ -43,20 +43,46 @@ for c, r in conc.items():
 p("\nConcurrency 1 is the sequential baseline (one plan at a time). In-process, "
   f"{inproc['batch']} requests stepped as one batch take {inproc['batched_plans_seconds']:.3f} s vs "
   f"{inproc['in_process_plan_seconds'] * inproc['batch']:.3f} s one after another ({inproc['batched_speedup']:.2f}x).\n")
+def interval(ratios, resamples=4000):
+    """95 % percentile-bootstrap interval (lo, hi) of the median of `ratios` (resampled with
+    replacement; seeded, so a report is reproducible from its raw data)."""
+    rng = random.Random(0)
+    meds = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
+    return meds[int(0.025 * resamples)], meds[int(0.975 * resamples) - 1]
+
+
+def round_ratios(rows, a, b):
+    """The rounds' ratios of side a over side b."""
+    return [r[a] / r[b] for r in rows]
+
+
+def judged(value, lo, hi, target, at_most=True, digits=3, unit=""):
+    """Table cells `ratio | interval | target | verdict` for a ratio with its 95 % interval: the
+    verdict says 'within the noise' when the interval holds the target."""
+    ok, sure = (value <= target, hi <= target or lo > target) if at_most else \
+        (value >= target, lo >= target or hi < target)
+    mark = verdict(ok) + ("" if sure else ", within the noise")
+    bound = f"<= {target}" if at_most else f">= {target}{unit}"
+    return f"{value:.{digits}f}{unit} | {lo:.{digits}f}-{hi:.{digits}f}{unit} | {bound} | {mark}"
+
+
 over_floor = inproc["sampler_over_floor"]
 p("## (b) Sampler over the model floor\n")
 per_step = inproc["sampler_steps_seconds"] / int(steps)
 outside = inproc["sampler_outside_model_seconds_per_step"]
 in_run = per_step / (per_step - outside)
-p("| measurement | sampler | model calls | ratio | target | |")
-p("| --- | --- | --- | --- | --- | --- |")
-p(f"| floor timed alone, step by step: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {over_floor:.3f} | <= 1.05 | {verdict(over_floor <= 1.05)} |")
-p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | <= 1.05 | {verdict(in_run <= 1.05)} |")
+per_plan = inproc.get("sampler_over_floor_per_plan")
+floor_cells = (judged(over_floor, *interval(per_plan), 1.05) if per_plan else
+               f"{over_floor:.3f} | n/a | <= 1.05 | {verdict(over_floor <= 1.05)}")
+p("| measurement | sampler | model calls | ratio | 95 % interval | target | |")
+p("| --- | --- | --- | --- | --- | --- | --- |")
+p(f"| floor timed alone, step by step: {steps} steps (s) | {inproc['sampler_steps_seconds']:.4f} | {inproc['model_floor_seconds']:.4f} | {floor_cells} |")
+p(f"| inside the same runs: per step (ms) | {per_step * 1e3:.3f} | {(per_step - outside) * 1e3:.3f} | {in_run:.3f} | | <= 1.05 | {verdict(in_run <= 1.05)} |")
 p("\nFloor: the same batched EMA forward with autograd, online forward (overlapped as in the sampler) and backward, "
   f"on a `[{factors},T,C,h,w]` batch, with nothing else, and its graph freed as the sampler frees it (`cvp-bench`). "
   f"Each of the sampler's steps is followed by one floor step, so that each is timed milliseconds from the step it is "
   f"compared with; per plan, the sampler's {steps} steps over the {steps} floor steps, and the ratio is the median of "
-  f"{inproc['repeats']} plans' ratios, the seconds medians. The second row splits the sampler's own steps: the model calls as timed inside the "
+  f"{inproc['repeats']} plans' ratios (its 95 % interval a bootstrap over the plans), the seconds medians. The second row splits the sampler's own steps: the model calls as timed inside the "
   "sampler (the timed backward is the model's vector-Jacobian product), "
   f"and everything else ({outside * 1e6:.0f} µs per step: batching, the losses and their "
   "closed-form gradient, DDIM means, noise, DSG and the per-step checks). It has no run-to-run "
@@ -68,26 +94,6 @@ def spread(rows, a, b, digits=3):
     """The middle half of the rounds' ratios of side a over side b."""
     lo, hi = quartiles([r[a] / r[b] for r in rows])
     return f"{lo:.{digits}f}-{hi:.{digits}f}"
-
-
-def interval(rows, a, b, resamples=4000):
-    """95 % percentile-bootstrap interval (lo, hi) of the median of the rounds' ratios of side a
-    over side b (rounds resampled with replacement; seeded, so a report is reproducible from its
-    raw data)."""
-    ratios = [r[a] / r[b] for r in rows]
-    rng = random.Random(0)
-    meds = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
-    return meds[int(0.025 * resamples)], meds[int(0.975 * resamples) - 1]
-
-
-def judged(value, lo, hi, target, at_most=True, digits=3, unit=""):
-    """Table cells `ratio | interval | target | verdict` for a ratio with its 95 % interval: the
-    verdict says 'within the noise' when the interval holds the target."""
-    ok, sure = (value <= target, hi <= target or lo > target) if at_most else \
-        (value >= target, lo >= target or hi < target)
-    mark = verdict(ok) + ("" if sure else ", within the noise")
-    bound = f"<= {target}" if at_most else f">= {target}{unit}"
-    return f"{value:.{digits}f}{unit} | {lo:.{digits}f}-{hi:.{digits}f}{unit} | {bound} | {mark}"
 
 
 o_rounds = overlap["rounds"]
@@ -121,7 +127,7 @@ inproc1, python1 = rounds["in_process_plan_seconds"], rounds["python_plan_second
 n_rounds = len(rounds["rounds"])
 r_spread = lambda a, b: spread(rounds["rounds"], a, b)
 p("## (c) End-to-end gRPC over the in-process sampler\n")
-r_interval = lambda a, b: interval(rounds["rounds"], a, b)
+r_interval = lambda a, b: interval(round_ratios(rounds["rounds"], a, b))
 r_judged = lambda a, b, value, target: judged(value, *r_interval(a, b), target)
 p("| request | gRPC plan, c=1 (s) | in-process plan (s) | middle half of the rounds | ratio | 95 % interval | target | |")
 p("| --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -156,7 +162,7 @@ p(f"| latency at concurrency 1 (s), rounds as in (c), progress after every step 
 p(f"| latency at concurrency 1 (s), rounds as in (c), `progress_every = 0` | {quiet1:.4f} | {python1:.4f} | {r_judged('grpc_no_progress', 'python', lat_ratio_quiet, 0.8)} |")
 p(f"| throughput at concurrency 8 (plans/s), interleaved rounds: {bursts['plans']} gRPC plans at once vs {bursts['plans']} Python plans back to back | "
   f"{bursts['plans'] / bursts['grpc_seconds']:.3f} | {bursts['plans'] / bursts['python_seconds']:.3f} | "
-  f"{judged(burst_ratio, *interval(bursts['rounds'], 'python', 'grpc'), 3, at_most=False, digits=2, unit='x')} |")
+  f"{judged(burst_ratio, *interval(round_ratios(bursts['rounds'], 'python', 'grpc')), 3, at_most=False, digits=2, unit='x')} |")
 p(f"| guide, runs minutes apart: (a) at concurrency 8 / the Python throughput run | {conc[8]['throughput_plans_per_s']:.3f} | {python['throughput_plans_per_s']:.3f} | {thr_ratio:.2f}x | | | |")
 bound = inproc["model_floor_seconds"] / python["latency_p50_seconds"]
 p(f"| guide, back-to-back runs: model floor alone / Python latency | {inproc['model_floor_seconds']:.4f} | {python['latency_p50_seconds']:.4f} | {bound:.3f} | | | |")

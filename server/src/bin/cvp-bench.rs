@@ -339,7 +339,7 @@ fn main() -> anyhow::Result<()> {
     };
 
     let (plan, steps, floor) = (median(plan_s), median(steps_s), median(floor_s));
-    let ratio = median(ratios);
+    let ratio = median(ratios.clone());
     let outside_model = median(outside_model_s);
     let [ema_forward, online_forward, backward, model_calls] = parts_s.map(median);
     println!(
@@ -347,7 +347,7 @@ fn main() -> anyhow::Result<()> {
         serde_json::json!({
             "bundle": a.bundle.display().to_string(), "device": a.device, "factors": a.factors, "steps": a.steps,
             "repeats": a.repeats, "in_process_plan_seconds": plan, "sampler_steps_seconds": steps,
-            "model_floor_seconds": floor, "sampler_over_floor": ratio,
+            "model_floor_seconds": floor, "sampler_over_floor": ratio, "sampler_over_floor_per_plan": ratios,
             "batch": a.batch, "batched_plans_seconds": batched, "batched_speedup": plan * a.batch as f64 / batched,
             "batch_invariance_relative_difference": invariance,
             "sampler_outside_model_seconds_per_step": outside_model,

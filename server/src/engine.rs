@@ -524,7 +524,18 @@ impl Engine {
             .iter()
             .map(|a| a.job.request.return_frames)
             .collect();
-        match self.sampler.finish(&states, &decode) {
+        let outcome = self.sampler.finish(&states, &decode);
+        #[cfg(test)]
+        let outcome = tests::inject_finish_failure(&states, outcome);
+        match outcome {
+            // One request's failure (decoding its frames, say) fails that request only: the
+            // others finish again one by one (their frames then decoded alone).
+            Err(e) if finished.len() > 1 => {
+                tracing::warn!(error = %e, requests = finished.len(), "batched finish failed; finishing each plan alone");
+                for a in finished {
+                    self.finish(vec![a]);
+                }
+            }
             Err(e) => {
                 for a in &finished {
                     a.job.fail(ServiceError::Internal(format!(
@@ -650,6 +661,22 @@ mod tests {
 
     /// Makes the engine's next step panic, once.
     pub(super) static PANIC_IN_NEXT_STEP: AtomicBool = AtomicBool::new(false);
+    /// Fails `Sampler::finish` of any batch holding the request with this seed.
+    static FAIL_FINISH_OF_SEED: std::sync::atomic::AtomicU64 =
+        std::sync::atomic::AtomicU64::new(u64::MAX);
+
+    pub(super) fn inject_finish_failure<T>(
+        states: &[&PlanState],
+        outcome: cvp_planner::Result<T>,
+    ) -> cvp_planner::Result<T> {
+        let seed = FAIL_FINISH_OF_SEED.load(Ordering::SeqCst);
+        match states.iter().any(|s| s.spec.seed == seed) {
+            true => Err(cvp_planner::PlannerError::Device(format!(
+                "an injected finish failure (seed {seed})"
+            ))),
+            false => outcome,
+        }
+    }
 
     fn job(seed: u64) -> (Job, mpsc::UnboundedReceiver<EngineEvent>) {
         let numel = 4 * 4 * 4; // the demo bundle's latent frame [C=4, 4, 4]
@@ -734,6 +761,48 @@ mod tests {
             }
             other => panic!("expected UNAVAILABLE, got {other:?}"),
         }
+        drop(engine);
+        thread.join().unwrap();
+    }
+
+    #[test]
+    fn a_failure_finishing_one_plan_fails_it_alone() {
+        let Started {
+            handle: engine,
+            ready,
+            thread,
+            ..
+        } = start(EngineConfig {
+            bundle: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bundles/demo"),
+            device: Device::Cpu,
+            max_batch_factors: 8,
+            threads: Some(2),
+            overlap_max_factors: None,
+        });
+        ready.blocking_recv().unwrap().unwrap();
+        FAIL_FINISH_OF_SEED.store(7, Ordering::SeqCst);
+        // A long plan keeps the engine stepping, so that 7 and 8 wait for the same step
+        // boundary, join together, and finish in the same step.
+        let (mut long, mut long_events) = job(6);
+        long.request.spec.sampling_steps = 200;
+        engine.submit(long).unwrap();
+        assert!(matches!(
+            long_events.blocking_recv(),
+            Some(EngineEvent::Started)
+        ));
+        let (a, mut a_events) = job(7);
+        let (b, mut b_events) = job(8);
+        engine.submit(a).unwrap();
+        engine.submit(b).unwrap();
+        match terminal(&mut a_events) {
+            EngineEvent::Failed(ServiceError::Internal(m)) => {
+                assert!(m.contains("an injected finish failure (seed 7)"), "{m}")
+            }
+            other => panic!("expected an INTERNAL failure, got {other:?}"),
+        }
+        assert!(matches!(terminal(&mut b_events), EngineEvent::Done(_)));
+        assert!(matches!(terminal(&mut long_events), EngineEvent::Done(_)));
+        FAIL_FINISH_OF_SEED.store(u64::MAX, Ordering::SeqCst);
         drop(engine);
         thread.join().unwrap();
     }

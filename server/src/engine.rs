@@ -444,9 +444,7 @@ impl Engine {
 
     fn step(&mut self) {
         #[cfg(test)]
-        if tests::PANIC_IN_NEXT_STEP.swap(false, Ordering::SeqCst) {
-            panic!("a panic injected by the test");
-        }
+        tests::inject_panic(self.active.iter().map(|a| a.state.spec.seed));
         let step_span = tracing::debug_span!("batch_step", requests = self.active.len());
         for a in &self.active {
             step_span.follows_from(a.job.span.id());
@@ -659,8 +657,18 @@ pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
 mod tests {
     use super::*;
 
-    /// Makes the engine's next step panic, once.
-    pub(super) static PANIC_IN_NEXT_STEP: AtomicBool = AtomicBool::new(false);
+    /// Makes the next step holding the request with this seed panic, once (keyed by seed, as
+    /// tests run side by side in one process).
+    static PANIC_IN_STEP_OF_SEED: std::sync::atomic::AtomicU64 =
+        std::sync::atomic::AtomicU64::new(u64::MAX);
+
+    pub(super) fn inject_panic(mut seeds: impl Iterator<Item = u64>) {
+        let seed = PANIC_IN_STEP_OF_SEED.load(Ordering::SeqCst);
+        if seeds.any(|s| s == seed) {
+            PANIC_IN_STEP_OF_SEED.store(u64::MAX, Ordering::SeqCst);
+            panic!("a panic injected by the test");
+        }
+    }
     /// Fails `Sampler::finish` of any batch holding the request with this seed.
     static FAIL_FINISH_OF_SEED: std::sync::atomic::AtomicU64 =
         std::sync::atomic::AtomicU64::new(u64::MAX);
@@ -719,10 +727,10 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_panic_in_a_step_fails_its_batch_and_the_engine_serves_on() {
+    /// An engine on the demo bundle (the denoisers overlapped), once it is ready.
+    fn demo_engine() -> (EngineHandle, std::thread::JoinHandle<()>) {
         let Started {
-            handle: engine,
+            handle,
             ready,
             thread,
             ..
@@ -734,7 +742,13 @@ mod tests {
             overlap_max_factors: None,
         });
         ready.blocking_recv().unwrap().unwrap();
-        PANIC_IN_NEXT_STEP.store(true, Ordering::SeqCst);
+        (handle, thread)
+    }
+
+    #[test]
+    fn a_panic_in_a_step_fails_its_batch_and_the_engine_serves_on() {
+        let (engine, thread) = demo_engine();
+        PANIC_IN_STEP_OF_SEED.store(1, Ordering::SeqCst);
         let (a, mut a_events) = job(1);
         engine.submit(a).unwrap();
         match terminal(&mut a_events) {
@@ -767,19 +781,7 @@ mod tests {
 
     #[test]
     fn a_failure_finishing_one_plan_fails_it_alone() {
-        let Started {
-            handle: engine,
-            ready,
-            thread,
-            ..
-        } = start(EngineConfig {
-            bundle: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bundles/demo"),
-            device: Device::Cpu,
-            max_batch_factors: 8,
-            threads: Some(2),
-            overlap_max_factors: None,
-        });
-        ready.blocking_recv().unwrap().unwrap();
+        let (engine, thread) = demo_engine();
         FAIL_FINISH_OF_SEED.store(7, Ordering::SeqCst);
         // A long plan keeps the engine stepping, so that 7 and 8 wait for the same step
         // boundary, join together, and finish in the same step.

@@ -11,6 +11,8 @@ use serde::Deserialize;
 /// a timer or the admission semaphore).
 pub const MAX_QUEUE_LIMIT: usize = 1 << 20;
 pub const MAX_DRAIN_GRACE_SECONDS: f64 = 86_400.0;
+pub const MAX_FACTORS_LIMIT: u32 = 1024;
+pub const MAX_BATCH_FACTORS_LIMIT: usize = 1 << 16;
 
 #[derive(Debug, Clone, Default, Parser, Deserialize)]
 #[command(
@@ -37,13 +39,14 @@ pub struct ServerArgs {
     /// Prometheus /metrics listen address [default: 0.0.0.0:9400]; "off" disables it.
     #[arg(long, env = "CVP_METRICS_LISTEN")]
     pub metrics_listen: Option<String>,
-    /// Plan requests queued or running at once; past it RESOURCE_EXHAUSTED [default: 64].
+    /// Plan requests queued, running or being validated at once, 1 ..= 1048576; past it
+    /// RESOURCE_EXHAUSTED [default: 64].
     #[arg(long, env = "CVP_MAX_QUEUE")]
     pub max_queue: Option<usize>,
-    /// Most factors stepped together in one batched model call [default: 32].
+    /// Most factors stepped together in one batched model call, 1 ..= 65536 [default: 32].
     #[arg(long, env = "CVP_MAX_BATCH_FACTORS")]
     pub max_batch_factors: Option<usize>,
-    /// Most factors one request may ask for [default: 16].
+    /// Most factors one request may ask for, 1 ..= 1024 [default: 16].
     #[arg(long, env = "CVP_MAX_FACTORS")]
     pub max_factors: Option<u32>,
     /// Largest accepted image, in pixels (decompression-bomb guard) [default: 16777216].
@@ -55,7 +58,8 @@ pub struct ServerArgs {
     /// Largest gRPC message, in bytes, both directions [default: 67108864].
     #[arg(long, env = "CVP_MAX_MESSAGE_BYTES")]
     pub max_message_bytes: Option<usize>,
-    /// On SIGTERM/SIGINT, how long in-flight plans may run before exit [default: 30].
+    /// On SIGTERM/SIGINT, how long in-flight plans may run before they get UNAVAILABLE and the
+    /// server exits, 0 ..= 86400 [default: 30].
     #[arg(long, env = "CVP_DRAIN_GRACE_SECONDS")]
     pub drain_grace_seconds: Option<f64>,
     /// libtorch's CPU threads [default: libtorch's choice, one per core].
@@ -175,8 +179,12 @@ impl ServerArgs {
             "--max-queue must be in [1, {MAX_QUEUE_LIMIT}], got {max_queue}"
         );
         anyhow::ensure!(
-            max_batch_factors >= 1 && max_factors >= 1,
-            "--max-batch-factors and --max-factors must be >= 1"
+            (1..=MAX_FACTORS_LIMIT).contains(&max_factors),
+            "--max-factors must be in [1, {MAX_FACTORS_LIMIT}], got {max_factors}"
+        );
+        anyhow::ensure!(
+            (1..=MAX_BATCH_FACTORS_LIMIT).contains(&max_batch_factors),
+            "--max-batch-factors must be in [1, {MAX_BATCH_FACTORS_LIMIT}], got {max_batch_factors}"
         );
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
@@ -240,7 +248,21 @@ mod tests {
                 "99999999",
                 "--max-queue must be in [1, 1048576]",
             ),
-            ("--max-factors", "0", "--max-factors must be >= 1"),
+            (
+                "--max-factors",
+                "0",
+                "--max-factors must be in [1, 1024], got 0",
+            ),
+            (
+                "--max-factors",
+                "5000",
+                "--max-factors must be in [1, 1024]",
+            ),
+            (
+                "--max-batch-factors",
+                "0",
+                "--max-batch-factors must be in [1, 65536]",
+            ),
             (
                 "--drain-grace-seconds",
                 "1e30",

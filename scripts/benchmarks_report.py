@@ -92,7 +92,7 @@ quartiles = lambda v: (sorted(v)[len(v) // 4], sorted(v)[(3 * len(v)) // 4])
 
 def spread(rows, a, b, digits=3):
     """The middle half of the rounds' ratios of side a over side b."""
-    lo, hi = quartiles([r[a] / r[b] for r in rows])
+    lo, hi = quartiles(round_ratios(rows, a, b))
     return f"{lo:.{digits}f}-{hi:.{digits}f}"
 
 

@@ -7,9 +7,9 @@
 #
 # Writes .gpu-pack/part-NN (git-ignored) and prints the device calls: one per part, back to back
 # (a warm machine keeps its files), the last also running the check:
-#   run(carry=[".gpu-pack/part-00"], command="bash scripts/gpu-check.sh --receive")
+#   run(carry=[".gpu-pack/part-00", ".gpu-pack/SHA256SUMS"], command="bash scripts/gpu-check.sh --receive")
 #   ...
-#   run(carry=[".gpu-pack/part-NN"], command="bash scripts/gpu-check.sh --receive --run")
+#   run(carry=[".gpu-pack/part-NN", ".gpu-pack/SHA256SUMS"], command="bash scripts/gpu-check.sh --receive --run")
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"

@@ -321,12 +321,11 @@ impl Engine {
             if let Err(panic) = iteration {
                 let what = cvp_planner::panic_message(panic.as_ref());
                 tracing::error!(error = %what, requests = self.active.len(), "the engine panicked; failing the requests of its batch");
-                self.sampler.recover();
-                for a in self.active.drain(..) {
-                    a.job.fail(ServiceError::Internal(format!(
+                self.fail_active(|| {
+                    ServiceError::Internal(format!(
                         "the engine failed in this request's batch: {what}"
-                    )));
-                }
+                    ))
+                });
             }
             metrics::gauge!(m::ACTIVE_REQUESTS).set(self.active.len() as f64);
             if let Some(mem) = &mut self.memory {
@@ -350,11 +349,17 @@ impl Engine {
         metrics::gauge!(m::QUEUE_DEPTH).decrement(n as f64);
     }
 
+    /// Fails every queued and running request.
     fn fail_all(&mut self, error: impl Fn() -> ServiceError) {
         self.dequeued(self.pending.len());
         for job in self.pending.drain(..) {
             job.fail(error());
         }
+        self.fail_active(error);
+    }
+
+    /// Fails the running requests (the batch), and puts the sampler back in its idle state.
+    fn fail_active(&mut self, error: impl Fn() -> ServiceError) {
         for a in self.active.drain(..) {
             a.job.fail(error());
         }
@@ -458,11 +463,9 @@ impl Engine {
             Ok(r) => r,
             Err(e) => {
                 tracing::error!(error = %e, "batched step failed; failing every request in the batch");
-                for a in self.active.drain(..) {
-                    a.job.fail(ServiceError::Internal(format!(
-                        "batched model call failed: {e}"
-                    )));
-                }
+                self.fail_active(|| {
+                    ServiceError::Internal(format!("batched model call failed: {e}"))
+                });
                 return;
             }
         };

@@ -65,19 +65,27 @@ const DEADLINE_MARGIN: Duration = Duration::from_millis(5);
 const DRAINING: &str = "the server is draining and accepts no new plans";
 
 /// When a request arrived and its deadline (`grpc-timeout` from then; one too far to represent
-/// is none).
-fn arrival_and_deadline(request: &Request<pb::PlanRequest>) -> (Instant, Option<Instant>) {
-    let arrived = request
-        .extensions()
-        .get::<Arrived>()
-        .map_or_else(Instant::now, |a| a.0);
-    let deadline = request
-        .metadata()
-        .get("grpc-timeout")
-        .and_then(|v| v.to_str().ok())
-        .and_then(parse_grpc_timeout)
-        .and_then(|d| arrived.checked_add(d));
-    (arrived, deadline)
+/// is none), read once per call by its handler.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    arrived: Instant,
+    deadline: Option<Instant>,
+}
+
+impl Timing {
+    fn of(request: &Request<pb::PlanRequest>) -> Self {
+        let arrived = request
+            .extensions()
+            .get::<Arrived>()
+            .map_or_else(Instant::now, |a| a.0);
+        let deadline = request
+            .metadata()
+            .get("grpc-timeout")
+            .and_then(|v| v.to_str().ok())
+            .and_then(parse_grpc_timeout)
+            .and_then(|d| arrived.checked_add(d));
+        Self { arrived, deadline }
+    }
 }
 
 /// Lives as long as the response stream: holds the admission permit and records the outcome
@@ -133,10 +141,10 @@ impl PlannerService {
     async fn accept(
         &self,
         request: Request<pb::PlanRequest>,
+        timing: Timing,
         stream: bool,
     ) -> Result<Accepted, ServiceError> {
         let s = &self.shared;
-        let (accepted_at, deadline) = arrival_and_deadline(&request);
         if s.draining.load(Ordering::SeqCst) {
             // Before the permit: a client fails over on UNAVAILABLE, not on a full queue.
             let e = ServiceError::Unavailable(DRAINING.into());
@@ -155,8 +163,8 @@ impl PlannerService {
         s.in_flight.fetch_add(1, Ordering::SeqCst);
         let mut guard = RequestGuard {
             method: "unknown",
-            accepted_at,
-            deadline,
+            accepted_at: timing.arrived,
+            deadline: timing.deadline,
             submitted: false,
             in_flight: s.in_flight.clone(),
             outcome: None,
@@ -247,9 +255,10 @@ impl PlannerService {
     async fn accept_or_log(
         &self,
         request: Request<pb::PlanRequest>,
+        timing: Timing,
         stream: bool,
     ) -> Result<Accepted, Status> {
-        self.accept(request, stream).await.map_err(|e| {
+        self.accept(request, timing, stream).await.map_err(|e| {
             tracing::info!(error = %e, "plan request rejected");
             Status::from(e)
         })
@@ -259,10 +268,10 @@ impl PlannerService {
 /// `work` (a handler's part before its response), answered DEADLINE_EXCEEDED just before the
 /// deadline: at the deadline tonic's own timer would drop the call with CANCELLED.
 async fn within_deadline<T>(
-    arrived: Instant,
-    deadline: Option<Instant>,
+    timing: Timing,
     work: impl Future<Output = Result<T, Status>>,
 ) -> Result<T, Status> {
+    let Timing { arrived, deadline } = timing;
     let Some(d) = deadline else {
         return work.await;
     };
@@ -307,12 +316,12 @@ impl Planner for PlannerService {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<PlanStream>, Status> {
-        let (arrived, deadline) = arrival_and_deadline(&request);
+        let timing = Timing::of(&request);
         let Accepted {
             accepted,
             events,
             guard,
-        } = within_deadline(arrived, deadline, self.accept_or_log(request, true)).await?;
+        } = within_deadline(timing, self.accept_or_log(request, timing, true)).await?;
         let first = pb::PlanEvent {
             event: Some(pb::plan_event::Event::Accepted(accepted)),
         };
@@ -348,13 +357,13 @@ impl Planner for PlannerService {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResult>, Status> {
-        let (arrived, deadline) = arrival_and_deadline(&request);
+        let timing = Timing::of(&request);
         let plan = async {
             let Accepted {
                 mut events,
                 mut guard,
                 ..
-            } = self.accept_or_log(request, false).await?;
+            } = self.accept_or_log(request, timing, false).await?;
             while let Some(e) = events.recv().await {
                 match to_event(e, &mut guard) {
                     Some(Ok(pb::PlanEvent {
@@ -369,9 +378,7 @@ impl Planner for PlannerService {
         };
         // Validation included: dropping `plan` at the deadline drops its guard (counted
         // `deadline_exceeded`) and its event receiver, and the engine drops the plan next step.
-        within_deadline(arrived, deadline, plan)
-            .await
-            .map(Response::new)
+        within_deadline(timing, plan).await.map(Response::new)
     }
 
     async fn get_model_info(

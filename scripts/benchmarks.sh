@@ -69,5 +69,8 @@ client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --con
 rss > "$work/rss_warm"
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --mix-methods --json "$work/soak.json" >/dev/null
 rss > "$work/rss_end"
+# The sections other scripts write (scripts/bench-execution.sh) are kept.
+kept=$(sed -n '/<!-- execution:begin -->/,/<!-- execution:end -->/p' docs/benchmarks.md 2>/dev/null || true)
 "$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" "$threads" | tee docs/benchmarks.md
+[ -n "$kept" ] && printf '\n%s\n' "$kept" >> docs/benchmarks.md
 if [ -n "${CVP_BENCH_RAW:-}" ]; then mkdir -p "$CVP_BENCH_RAW"; cp "$work"/* "$CVP_BENCH_RAW"/; fi

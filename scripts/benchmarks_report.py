@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bench_stats import interval
+
 work, bundle, factors, steps, soak, threads = Path(sys.argv[1]), *sys.argv[2:7]
 load = lambda name: json.loads((work / name).read_text())
 conc = {c: load(f"conc_{c}.json") for c in (1, 4, 8, 16)}
@@ -43,12 +45,6 @@ for c, r in conc.items():
 p("\nConcurrency 1 is the sequential baseline (one plan at a time). In-process, "
   f"{inproc['batch']} requests stepped as one batch take {inproc['batched_plans_seconds']:.3f} s vs "
   f"{inproc['in_process_plan_seconds'] * inproc['batch']:.3f} s one after another ({inproc['batched_speedup']:.2f}x).\n")
-def interval(ratios, resamples=4000):
-    """95 % percentile-bootstrap interval (lo, hi) of the median of `ratios` (resampled with
-    replacement; seeded, so a report is reproducible from its raw data)."""
-    rng = random.Random(0)
-    meds = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
-    return meds[int(0.025 * resamples)], meds[int(0.975 * resamples) - 1]
 
 
 def round_ratios(rows, a, b):

@@ -78,16 +78,18 @@ for steps in 50 300; do
   c=$(run cpu "$steps" 1)
   rows+=("$steps|$g|$c")
 done
-report=$("$py" - "$gpu" "$fwd_flops" "${rows[@]}" <<'PY'
+# Replay-exact vs fast execution on the device: 8 requests of 3 factors, alone vs batched.
+modes=$("$bench_bin" --bundle "$bundle" --device "$device" --factors 3 --steps 50 --repeats 3 --batch 8 --compare-execution) || modes='{}'
+report=$("$py" - "$gpu" "$fwd_flops" "$modes" "${rows[@]}" <<'PY'
 import json, sys
-gpu, fwd = sys.argv[1], float(sys.argv[2])
+gpu, fwd, modes = sys.argv[1], float(sys.argv[2]), json.loads(sys.argv[3])
 # Dense float32 (non-tensor-core) peaks, TFLOP/s, from the vendors' data sheets.
 peaks = {"H100": 67.0, "H200": 67.0, "L40S": 91.6, "A100": 19.5}
 peak = next((v for k, v in peaks.items() if k in gpu), float("nan"))
 print(f"GPU check on {gpu}: 5 factors, compositional sync+async, float32")
 print("| steps | cuda plan (s) | cuda steps (s) | cpu plan (s) | speed-up | model TFLOP/s | of fp32 peak | cuda alone vs batched of 8 (rel. diff) |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-for row in sys.argv[3:]:
+for row in sys.argv[4:]:
     steps, g, c = row.split("|", 2)
     g, c = json.loads(g), json.loads(c)
     flops = int(steps) * 4 * fwd  # EMA fwd + online fwd + backward (~2 fwd) per step
@@ -95,6 +97,15 @@ for row in sys.argv[3:]:
     print(f"| {steps} | {g['in_process_plan_seconds']:.3f} | {g['sampler_steps_seconds']:.3f} | {c['in_process_plan_seconds']:.3f} | "
           f"{c['in_process_plan_seconds'] / g['in_process_plan_seconds']:.1f}x | {tf:.3f} | {100 * tf / peak:.2f} % | "
           f"{g['batch_invariance_relative_difference']:.3g} |")
+if modes:
+    print(f"\nExecution modes on {gpu}: 3 factors, 50 steps, {modes['batch']} requests batched")
+    print("| execution | start-up check | alone vs batched (rel. diff) | latency c=1 (s) | batch of 8 (s) |")
+    print("| --- | --- | --- | --- | --- |")
+    for m in ("replay_exact", "fast"):
+        print(f"| {m.replace('_', '-')} | {'pass' if modes[m + '_check'] else 'FAIL'} | {modes[m + '_alone_vs_batched']:.3g} | "
+              f"{modes[m + '_seconds']:.3f} | {modes[m + '_batch_seconds']:.3f} |")
+    print(f"replay-exact over fast: latency {modes['replay_exact_over_fast_latency']:.3f}, "
+          f"throughput {modes['replay_exact_over_fast_throughput']:.3f}")
 PY
 )
 echo "$report"

@@ -37,8 +37,9 @@ class Decoder(nn.Module):
 class Denoiser(nn.Module):
     """x0-predictor (x_t [B,T,C,h,w], t [B] int64) -> x0, mixing frames so gradients cross frames."""
 
-    def __init__(self, clip_frames: int, frame_numel: int, train_steps: int, hidden: int = 64):
+    def __init__(self, clip_frames: int, frame_numel: int, train_steps: int, hidden: int = 64, silu: bool = False):
         super().__init__()
+        self.act = nn.SiLU() if silu else nn.Tanh()
         self.numel = clip_frames * frame_numel
         self.train_steps = train_steps
         self.inp = nn.Linear(self.numel, hidden)
@@ -51,7 +52,7 @@ class Denoiser(nn.Module):
         u = t.to(torch.float32).unsqueeze(1) / float(self.train_steps)
         freqs = torch.arange(4, dtype=torch.float32, device=x_t.device).unsqueeze(0) + 1.0
         emb = torch.cat([torch.sin(u * freqs * math.pi), torch.cos(u * freqs * math.pi)], dim=1)
-        h = torch.tanh(self.inp(flat) + self.time(emb))
+        h = self.act(self.inp(flat) + self.time(emb))
         x0 = 0.5 * flat + 0.5 * torch.tanh(self.out(h))
         return x0.reshape(x_t.shape)
 
@@ -79,6 +80,8 @@ def main() -> None:
     p.add_argument("--train-steps", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--separate-online", action="store_true", default=True)
+    p.add_argument("--denoiser", choices=["mlp-tanh-scripted", "mlp-silu-traced"], default="mlp-tanh-scripted",
+                   help="the denoisers' activation and how they are exported (TorchScript script or trace)")
     a = p.parse_args()
 
     torch.manual_seed(a.seed)
@@ -107,13 +110,19 @@ latent_scale = 0.5
     else:
         tok = '[tokenizer]\nkind = "none"\n'
 
-    ema = Denoiser(a.clip_frames, frame_numel, a.train_steps)
-    online = Denoiser(a.clip_frames, frame_numel, a.train_steps)
+    silu = a.denoiser == "mlp-silu-traced"
+    ema = Denoiser(a.clip_frames, frame_numel, a.train_steps, silu=silu)
+    online = Denoiser(a.clip_frames, frame_numel, a.train_steps, silu=silu)
     with torch.no_grad():  # online = EMA plus a small perturbation, as after training
         for po, pe in zip(online.parameters(), ema.parameters()):
             po.copy_(pe + 0.01 * torch.randn_like(pe))
-    torch.jit.script(ema).save(str(out / "denoiser/ema.jit"))
-    torch.jit.script(online).save(str(out / "denoiser/online.jit"))
+    for name, m in (("ema", ema), ("online", online)):
+        if silu:
+            example = (torch.randn(2, a.clip_frames, *lat), torch.tensor([1, 2]))
+            exported = torch.jit.trace(m, example)
+        else:
+            exported = torch.jit.script(m)
+        exported.save(str(out / f"denoiser/{name}.jit"))
     torch.jit.script(InverseDynamics(frame_numel, action_dim)).save(str(out / "idm.jit"))
 
     (out / "bundle.toml").write_text(f"""name = "random-{a.tokenizer}"

@@ -228,13 +228,13 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     srv.stop().await.unwrap();
 }
 
-/// The probe's merged plan alone, then beside four others of other sizes, methods (the last
+/// The probe's result alone, then beside four others of other sizes, methods (the last
 /// compositional one with async message passing only, so guided requests mix), guidance weights
 /// and step counts that overlap it in the batch.
 async fn alone_and_beside_others(
     srv: &TestServer,
     probe: proto::PlanRequest,
-) -> (Vec<f32>, Vec<f32>) {
+) -> (proto::PlanResult, proto::PlanResult) {
     let mut client = srv.client().await;
     let alone = client.plan_once(probe.clone()).await.unwrap().into_inner();
     let mut others = Vec::new();
@@ -263,50 +263,102 @@ async fn alone_and_beside_others(
     for o in others {
         o.await.unwrap().unwrap();
     }
-    (
-        alone.latent_plan.unwrap().data,
-        together.latent_plan.unwrap().data,
-    )
+    (alone, together)
 }
 
-/// Batch invariance, on a random-weight bundle and on the trained demo bundle, whose guided
-/// sampler turns a 1e-7 difference in one step into percent-level differences of the plan:
-/// with the start-up check passing (MKL strict mode on the CPU), plans are bit-identical. The
-/// last case overlaps the denoisers (one thread each) when the request runs alone (3 factors)
-/// but not in the batch (2 threads for both, one after the other).
+fn plan_data(r: &proto::PlanResult) -> &[f32] {
+    &r.latent_plan.as_ref().unwrap().data
+}
+
+/// Replay-exact execution (the default), on a random-weight bundle and on the trained demo
+/// bundle, whose guided sampler turns a 1e-7 difference in one step into percent-level
+/// differences of the plan: a plan alone and beside others is bit-identical, with one lane (the
+/// denoisers one after the other) and with two (side by side), and the same on both; with
+/// fixed-shape blocks (the default) and with one call per request. The tests
+/// run with MKL's reproducibility mode relaxed (`.cargo/config.toml`: MKL_CBWR=AUTO), where the
+/// fast execution's batched calls are batch-dependent on Intel CPUs as on AMD ones: the mode
+/// leans on no vendor setting.
 #[tokio::test]
-async fn plans_are_batch_invariant() {
-    let overlapped = ["--threads", "2", "--overlap-max-factors", "4"];
-    for (bundle, steps, extra) in [
-        (random_bundle("cosmos"), 60, &[][..]),
-        (repo_root().join("bundles/demo"), 50, &[][..]),
-        (repo_root().join("bundles/demo"), 50, &overlapped[..]),
+async fn replay_exact_plans_are_bit_identical_alone_batched_and_on_one_or_two_lanes() {
+    for (bundle, steps) in [
+        (random_bundle("cosmos"), 60),
+        (repo_root().join("bundles/demo"), 50),
     ] {
-        let mut args = vec!["--max-batch-factors", "64"];
-        args.extend_from_slice(extra);
-        let srv = server_on(&bundle, &args).await;
-        let info = model_info(&mut srv.client().await).await;
-        assert!(
-            info.batch_invariant,
-            "start-up check failed for {} {extra:?}",
+        let mut alone_plans = Vec::new();
+        for extra in [
+            &["--threads", "1"][..],
+            &["--threads", "2"],
+            &["--threads", "2", "--replay-block-factors", "0"],
+        ] {
+            let mut args = vec!["--max-batch-factors", "64"];
+            args.extend_from_slice(extra);
+            let srv = server_on(&bundle, &args).await;
+            let info = model_info(&mut srv.client().await).await;
+            let what = format!("{} {extra:?}", bundle.display());
+            // 12 (the default) unless the blocks failed their start-up check on this CPU.
+            eprintln!("{what}: replay_block_factors {}", info.replay_block_factors);
+            assert_eq!(info.execution, "replay-exact", "{what}");
+            assert!(info.batch_invariant, "start-up check failed for {what}");
+            assert_eq!(info.overlap_max_factors, 0, "{what}");
+            let probe = image_request(options(3, steps, 42));
+            let (events, status) = collect_plan(&mut srv.client().await, probe.clone())
+                .await
+                .unwrap();
+            assert!(status.is_none(), "{what}: {status:?}");
+            assert!(accepted_of(&events).replay_exact, "{what}");
+            let (alone, together) = alone_and_beside_others(&srv, probe).await;
+            assert!(alone.stats.as_ref().unwrap().replay_exact, "{what}");
+            let d = max_rel_diff(plan_data(&alone), plan_data(&together));
+            assert_eq!(d, 0.0, "{what}: relative difference {d} alone vs batched");
+            assert_eq!(alone.actions, together.actions, "{what}: actions");
+            alone_plans.push((info.replay_block_factors, alone));
+            srv.stop().await.unwrap();
+        }
+        // The same blocks give the same bits on one lane and on two.
+        assert_eq!(alone_plans[0].0, alone_plans[1].0);
+        assert_eq!(
+            plan_data(&alone_plans[0].1),
+            plan_data(&alone_plans[1].1),
+            "{}: one lane vs two",
             bundle.display()
         );
-        assert_eq!(info.max_batch_factors, 64);
-        assert_eq!(
-            info.overlap_max_factors,
-            if extra.is_empty() { 0 } else { 4 }
-        );
-        let (alone, together) =
-            alone_and_beside_others(&srv, image_request(options(3, steps, 42))).await;
-        let d = max_rel_diff(&alone, &together);
-        assert_eq!(
-            d,
-            0.0,
-            "{} {extra:?}: relative difference {d} alone vs batched",
-            bundle.display()
-        );
-        srv.stop().await.unwrap();
     }
+}
+
+/// Fast execution promises less and says so: the same request alone twice gives the same bits,
+/// no plan claims to be replay-exact, and GetModelInfo names the execution and the thread plan.
+#[tokio::test]
+async fn fast_execution_asserts_only_what_it_guarantees() {
+    let overlapped = [
+        "--execution",
+        "fast",
+        "--threads",
+        "2",
+        "--overlap-max-factors",
+        "4",
+    ];
+    let srv = server(&overlapped).await;
+    let info = model_info(&mut srv.client().await).await;
+    assert_eq!(info.execution, "fast");
+    assert_eq!(info.overlap_max_factors, 4);
+    let probe = image_request(options(3, 30, 42));
+    let (events, _) = collect_plan(&mut srv.client().await, probe.clone())
+        .await
+        .unwrap();
+    assert!(!accepted_of(&events).replay_exact);
+    let (first, beside) = alone_and_beside_others(&srv, probe.clone()).await;
+    let again = srv
+        .client()
+        .await
+        .plan_once(probe)
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(plan_data(&first), plan_data(&again), "alone twice");
+    assert!(!first.stats.as_ref().unwrap().replay_exact);
+    // Batched, the plan may or may not differ (MKL and the CPU decide); it is still a plan.
+    assert_eq!(plan_data(&beside).len(), plan_data(&first).len());
+    srv.stop().await.unwrap();
 }
 
 #[tokio::test]

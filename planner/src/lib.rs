@@ -6,6 +6,7 @@
 pub mod batch;
 pub mod bundle;
 pub mod error;
+pub mod execution;
 pub mod guidance;
 pub mod noise;
 pub mod observation;
@@ -15,20 +16,27 @@ pub mod schedule;
 
 pub use bundle::{Bundle, Manifest, Precision};
 pub use error::{PlannerError, Result};
+pub use execution::{configure_thread, Execution};
 pub use online_thread::ThreadPlan;
 pub use sampler::{
     FinishedPlan, MessagePassing, Method, PlanSpec, PlanState, Sampler, StepReport, StepTimings,
 };
 pub use tch::Device;
 
-/// Asks MKL (libtorch's CPU BLAS) for conditional numerical reproducibility in strict mode,
-/// unless `MKL_CBWR` is already set: with it a GEMM row's result does not depend on how many
-/// rows share the call, which keeps plans batch-invariant on the CPU (docs/sampler.md). MKL
-/// reads the variable when it first runs, so call this before any tensor op and before other
-/// threads start.
-pub fn configure_cpu_reproducibility() {
-    if std::env::var_os("MKL_CBWR").is_none() {
-        std::env::set_var("MKL_CBWR", "AUTO,STRICT");
+/// Environment for reproducible kernels, each unless already set: MKL's conditional numerical
+/// reproducibility in strict mode (`MKL_CBWR=AUTO,STRICT`: on Intel CPUs a GEMM row's result then
+/// does not depend on how many rows share the call, which helps fast execution there; replay-exact
+/// execution does not need it), and cuBLAS's fixed workspace (`CUBLAS_WORKSPACE_CONFIG=:4096:8`,
+/// which its deterministic mode requires). The libraries read them when they first run, so call
+/// this before any tensor op and before other threads start (docs/sampler.md).
+pub fn configure_reproducibility() {
+    for (name, value) in [
+        ("MKL_CBWR", "AUTO,STRICT"),
+        ("CUBLAS_WORKSPACE_CONFIG", ":4096:8"),
+    ] {
+        if std::env::var_os(name).is_none() {
+            std::env::set_var(name, value);
+        }
     }
 }
 

@@ -107,13 +107,32 @@ pub fn raw_image(
     Ok(RgbImage::from_raw(width, height, rgb8).expect("length checked"))
 }
 
+/// `image::imageops::resize` filters columns first, into a `w_in x h_out` buffer of RGBA float
+/// pixels (16 bytes each): for a very wide image (16777216 x 1, 49 kB as a PNG) that is 17 GB.
+/// Past this size the image is resized transposed instead (the same separable filter, its two
+/// passes in the other order, `h_in x w_out`), so that memory stays within the decoded image's
+/// own size plus this, and the work within a few passes over the input.
+const MAX_RESIZE_BUFFER_BYTES: u64 = 64 << 20;
+
+/// Triangle-filter resize to `width x height`, bounded in memory (`MAX_RESIZE_BUFFER_BYTES`).
+pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let columns_first = img.width() as u64 * height as u64 * 16;
+    let rows_first = img.height() as u64 * width as u64 * 16;
+    if columns_first <= MAX_RESIZE_BUFFER_BYTES || columns_first <= rows_first {
+        return image::imageops::resize(img, width, height, FilterType::Triangle);
+    }
+    let transposed = image::imageops::rotate90(img);
+    let resized = image::imageops::resize(&transposed, height, width, FilterType::Triangle);
+    image::imageops::rotate270(&resized)
+}
+
 /// Resizes to the tokenizer's input size and maps uint8 to [-1, 1] (`2x/255 - 1`), CHW order.
 pub fn to_pixels(img: &RgbImage, height: u32, width: u32) -> Observation {
     let resized;
     let img = if img.width() == width && img.height() == height {
         img
     } else {
-        resized = image::imageops::resize(img, width, height, FilterType::Triangle);
+        resized = resize(img, width, height);
         &resized
     };
     let plane = (width * height) as usize;
@@ -148,6 +167,37 @@ pub fn frame_to_png(frame: &Tensor) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_very_wide_image_resizes_transposed_to_the_same_pixels() {
+        // Columns-first would need 1_048_576 x 64 x 16 bytes = 1 GiB of buffer.
+        let wide = RgbImage::from_fn(1 << 20, 1, |x, _| image::Rgb([(x >> 12) as u8, 7, 200]));
+        let small = resize(&wide, 64, 64);
+        assert_eq!(small.dimensions(), (64, 64));
+        // The same filter in the other order: within one level of the columns-first result,
+        // checked on a wide image small enough for both.
+        let modest = RgbImage::from_fn(4096, 3, |x, y| {
+            image::Rgb([(x % 251) as u8, (y * 90) as u8, 3])
+        });
+        let direct = image::imageops::resize(&modest, 64, 64, FilterType::Triangle);
+        let transposed = image::imageops::rotate270(&image::imageops::resize(
+            &image::imageops::rotate90(&modest),
+            64,
+            64,
+            FilterType::Triangle,
+        ));
+        for (a, b) in direct.pixels().zip(transposed.pixels()) {
+            for c in 0..3 {
+                assert!((a.0[c] as i32 - b.0[c] as i32).abs() <= 1, "{a:?} vs {b:?}");
+            }
+        }
+        // Ordinary images take the library's path unchanged.
+        let photo = RgbImage::from_fn(640, 480, |x, y| image::Rgb([x as u8, y as u8, 9]));
+        assert_eq!(
+            resize(&photo, 64, 64),
+            image::imageops::resize(&photo, 64, 64, FilterType::Triangle)
+        );
+    }
 
     const LIMITS: ImageLimits = ImageLimits {
         max_pixels: 64 * 64,

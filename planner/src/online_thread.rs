@@ -14,6 +14,7 @@ use tch::{Device, Tensor};
 
 use crate::bundle::TorchModule;
 use crate::error::{PlannerError, Result};
+use crate::execution::{Execution, Lanes};
 
 /// How a sampler shares libtorch's CPU threads (`Sampler::share_threads`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -22,8 +23,14 @@ pub struct ThreadPlan {
     pub threads: i32,
     /// Guided steps of at most this many factors run the online forward on its own thread
     /// beside the EMA forward, each thread with half of `threads`; larger steps and everything
-    /// else use all of them on the caller's thread (0: never overlap).
+    /// else use all of them on the caller's thread (0: never overlap). Fast execution only.
     pub overlap_max_factors: usize,
+    /// Replay-exact: every request's calls on their own, `threads` lanes of one libtorch
+    /// thread each (and one on the caller's); fast: the batched calls and the overlap above.
+    pub execution: Execution,
+    /// Replay-exact: the factors of one fixed-shape model call (the step's factors in blocks of
+    /// this many, padded); 0: one call per request.
+    pub replay_block_factors: usize,
 }
 
 impl ThreadPlan {
@@ -32,20 +39,28 @@ impl ThreadPlan {
     }
 }
 
-/// A sampler's thread plan at work: its online thread, and the caller thread's libtorch thread
-/// count as last set here (set only when it changes).
+/// A sampler's thread plan at work: its online thread (fast) or its lanes (replay-exact), and
+/// the caller thread's libtorch thread count as last set here (set only when it changes).
 pub(crate) struct ThreadSharing {
     plan: ThreadPlan,
     online: Option<OnlineThread>,
+    lanes: Option<Lanes>,
+    /// `plan.replay_block_factors` as in use: 0 after a failed start-up check of the blocks.
+    block: Cell<usize>,
     now: Cell<i32>,
 }
 
 impl ThreadSharing {
-    /// No overlap (and no thread) without an online module.
+    /// No overlap (and no thread) without an online module; no overlap in replay-exact.
     pub(crate) fn new(plan: ThreadPlan, online: Option<&Arc<TorchModule>>, device: Device) -> Self {
+        let replay = plan.execution == Execution::ReplayExact;
         let online = online
-            .filter(|_| plan.overlap_max_factors > 0)
+            .filter(|_| plan.overlap_max_factors > 0 && !replay)
             .map(|m| OnlineThread::spawn(m.clone(), device, plan.half()));
+        if replay && device != Device::Cpu {
+            crate::execution::deterministic_device_kernels();
+        }
+        let lanes = replay.then(|| Lanes::new(plan.threads.max(1) as usize));
         let plan = ThreadPlan {
             overlap_max_factors: if online.is_some() {
                 plan.overlap_max_factors
@@ -57,6 +72,8 @@ impl ThreadSharing {
         let me = Self {
             plan,
             online,
+            lanes,
+            block: Cell::new(plan.replay_block_factors),
             now: Cell::new(0),
         };
         me.use_all();
@@ -64,7 +81,19 @@ impl ThreadSharing {
     }
 
     pub(crate) fn plan(&self) -> ThreadPlan {
-        self.plan
+        ThreadPlan {
+            replay_block_factors: self.block.get(),
+            ..self.plan
+        }
+    }
+
+    /// Replay-exact calls per request from now on (the blocks failed their check).
+    pub(crate) fn unblock(&self) {
+        self.block.set(0);
+    }
+
+    pub(crate) fn lanes(&self) -> Option<&Lanes> {
+        self.lanes.as_ref()
     }
 
     fn set(&self, n: i32) {
@@ -73,11 +102,16 @@ impl ThreadSharing {
         }
     }
 
-    /// All the threads on the caller's: everything but an overlapped step. Also frees what the
-    /// last overlapped step left for the online thread (a plan ends, or requests arrive), so
-    /// that nothing waits there for a step that may not come.
+    /// All the threads on the caller's: everything but an overlapped step (replay-exact: one,
+    /// so that encoding and finishing a plan do not depend on `threads` either). Also frees
+    /// what the last overlapped step left for the online thread (a plan ends, or requests
+    /// arrive), so that nothing waits there for a step that may not come.
     pub(crate) fn use_all(&self) {
-        self.set(self.plan.threads);
+        self.set(if self.lanes.is_some() {
+            1
+        } else {
+            self.plan.threads
+        });
         if let Some(thread) = &self.online {
             drop(thread.released.take());
         }
@@ -171,7 +205,7 @@ impl OnlineThread {
         let thread = std::thread::Builder::new()
             .name("cvp-online".into())
             .spawn(move || {
-                tch::set_num_threads(intra_op_threads);
+                crate::execution::configure_thread(intra_op_threads);
                 let _guard = tch::no_grad_guard();
                 for Job { inputs, release } in rx {
                     // A panic in the forward or the device sync after it (a tensor op's, e.g.

@@ -13,9 +13,12 @@ use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
 
+use rayon::prelude::*;
+
 use crate::batch::{per_factor_sums, FactorBatch};
-use crate::bundle::Bundle;
+use crate::bundle::{Bundle, TorchModule};
 use crate::error::{PlannerError, Result};
+use crate::execution::{Execution, Lanes};
 use crate::guidance::{
     anchor_residuals, async_weights, boundary_residual, dsg_step, end_frames, guidance_loss,
     inner_boundary_squares, merge_factors, scatter_end_frames, split_factors,
@@ -23,6 +26,7 @@ use crate::guidance::{
 use crate::noise;
 use crate::observation::Observation;
 use crate::online_thread::{ThreadPlan, ThreadSharing};
+use crate::schedule::CosineSchedule;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessagePassing {
@@ -106,6 +110,10 @@ impl PlanState {
     pub fn factors(&self) -> usize {
         self.spec.factors
     }
+    /// Compositional (guided by message passing), as opposed to a baseline.
+    pub fn is_guided(&self) -> bool {
+        matches!(self.spec.method, Method::Compositional(_))
+    }
     /// The merged Tweedie estimate `[L,C,h,w]` after the last step.
     pub fn merged_tweedie(&self) -> Option<Tensor> {
         match (&self.tweedie, &self.factor_tweedie) {
@@ -172,6 +180,29 @@ fn cat_factors(mut parts: Vec<Tensor>) -> Tensor {
     } else {
         Tensor::cat(&parts, 0)
     }
+}
+
+/// A step's timings, counted for `states`, and a report slot for each.
+fn step_outputs(states: &[&mut PlanState]) -> (StepTimings, Vec<Option<Result<StepReport>>>) {
+    let timings = StepTimings {
+        factors: states.iter().map(|s| s.spec.factors).sum(),
+        requests: states.len(),
+        ..Default::default()
+    };
+    (timings, (0..states.len()).map(|_| None).collect())
+}
+
+/// States with their indices, split into those `first` picks and the rest.
+type Indexed<'a> = Vec<(usize, &'a mut PlanState)>;
+fn split_states<'a>(
+    states: &'a mut [&mut PlanState],
+    first: impl Fn(&PlanState) -> bool,
+) -> (Indexed<'a>, Indexed<'a>) {
+    states
+        .iter_mut()
+        .map(|s| &mut **s)
+        .enumerate()
+        .partition(|(_, s)| first(s))
 }
 
 pub(crate) fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
@@ -373,28 +404,29 @@ impl Sampler {
         })
     }
 
-    fn factor_view(&self, state: &PlanState) -> Tensor {
-        if state.spec.method == Method::DiffCollage {
-            split_factors(
-                &state.x,
-                state.spec.factors as i64,
-                self.bundle.clip_frames() as i64,
-            )
-        } else {
-            state.x.shallow_clone()
+    /// What a step needs of the bundle (no tensors, so the replay lanes can share it).
+    fn models(&self) -> StepModels<'_> {
+        StepModels {
+            ema: &self.bundle.ema,
+            online: self.bundle.online.as_deref(),
+            schedule: &self.bundle.schedule,
+            frame_numel: self.frame_numel(),
+            frame_shape: self.bundle.latent_shape(),
+            clip_frames: self.bundle.clip_frames() as i64,
+            device: self.device(),
         }
     }
 
-    fn timestep_rows(&self, states: &[&mut PlanState]) -> Tensor {
-        let rows: Vec<i64> = states
-            .iter()
-            .flat_map(|s| std::iter::repeat_n(s.timesteps[s.step], s.spec.factors))
-            .collect();
-        Tensor::from_slice(&rows).to_device(self.device())
+    /// How this sampler executes its steps (`share_threads`; fast until then).
+    pub fn execution(&self) -> Execution {
+        self.threads
+            .as_ref()
+            .map_or(Execution::Fast, |t| t.plan().execution)
     }
 
     /// One diffusion step for every state (none may be done). The outer error is a failure of
-    /// the whole batch (a model call failed); the inner ones fail single requests (NaN/Inf).
+    /// the whole batch (a model call failed); the inner ones fail single requests (NaN/Inf, and
+    /// in replay-exact execution a failed model call too).
     pub fn step(
         &self,
         states: &mut [&mut PlanState],
@@ -403,29 +435,92 @@ impl Sampler {
             states.iter().all(|s| !s.is_done()),
             "step() on a finished plan"
         );
-        let mut timings = StepTimings {
-            factors: states.iter().map(|s| s.spec.factors).sum(),
-            requests: states.len(),
-            ..Default::default()
-        };
-        let mut reports: Vec<Option<Result<StepReport>>> =
-            (0..states.len()).map(|_| None).collect();
-        let (mut guided, mut plain): (Vec<(usize, &mut PlanState)>, Vec<(usize, &mut PlanState)>) =
-            states
-                .iter_mut()
-                .map(|s| &mut **s)
-                .enumerate()
-                .partition(|(_, s)| matches!(s.spec.method, Method::Compositional(_)));
+        match self.threads.as_ref().and_then(ThreadSharing::lanes) {
+            Some(lanes) => Ok(self.step_each(lanes, states)),
+            None => self.step_batched(states),
+        }
+    }
+
+    /// Replay-exact: guided requests' model calls on fixed-shape blocks (`BlockForwards`) and
+    /// their DSG request by request; baselines, and every request without blocks, each on its
+    /// own (`StepModels::step_alone`), spread over the lanes.
+    fn step_each(
+        &self,
+        lanes: &Lanes,
+        states: &mut [&mut PlanState],
+    ) -> (Vec<Result<StepReport>>, StepTimings) {
+        let models = self.models();
+        let block = self.thread_plan().map_or(0, |p| p.replay_block_factors);
+        let t0 = Instant::now();
+        let (mut timings, mut reports) = step_outputs(states);
+        let (mut guided, mut alone) = split_states(states, |s| block > 0 && s.is_guided());
         if !guided.is_empty() {
             let mut group: Vec<&mut PlanState> = guided.iter_mut().map(|(_, s)| &mut **s).collect();
-            let out = self.guided_step(&mut group, &mut timings)?;
+            let factors: Vec<usize> = group.iter().map(|s| s.spec.factors).collect();
+            let batch = FactorBatch::new(&factors, models.frame_numel, models.device);
+            let forwards = BlockForwards {
+                models: &models,
+                lanes,
+                block,
+                graphs: RefCell::default(),
+            };
+            match models.guided_step(&forwards, &batch, &mut group, &mut timings) {
+                Ok(out) => {
+                    for ((i, _), r) in guided.iter().zip(out) {
+                        reports[*i] = Some(r);
+                    }
+                }
+                Err(e) => {
+                    let e = e.to_string();
+                    for (i, _) in &guided {
+                        reports[*i] = Some(Err(PlannerError::Device(format!(
+                            "a batched model call failed: {e}"
+                        ))));
+                    }
+                }
+            }
+        }
+        let each: Vec<(Result<StepReport>, StepTimings)> = lanes.install(|| {
+            alone
+                .par_iter_mut()
+                .map(|(_, s)| models.step_alone(s))
+                .collect()
+        });
+        for ((i, _), (report, t)) in alone.iter().zip(each) {
+            timings.ema_forward += t.ema_forward;
+            timings.online_forward += t.online_forward;
+            timings.backward += t.backward;
+            reports[*i] = Some(report);
+        }
+        // The lanes' model calls overlap: the step's wall time stands for them.
+        timings.model_calls = t0.elapsed();
+        let reports = reports
+            .into_iter()
+            .map(|r| r.expect("every state stepped"))
+            .collect();
+        (reports, timings)
+    }
+
+    /// Fast: the factors of all guided requests in one batch, all plain ones in another.
+    fn step_batched(
+        &self,
+        states: &mut [&mut PlanState],
+    ) -> Result<(Vec<Result<StepReport>>, StepTimings)> {
+        let models = self.models();
+        let (mut timings, mut reports) = step_outputs(states);
+        let (mut guided, mut plain) = split_states(states, PlanState::is_guided);
+        if !guided.is_empty() {
+            let mut group: Vec<&mut PlanState> = guided.iter_mut().map(|(_, s)| &mut **s).collect();
+            let batch = self.layout(&group);
+            let out = models.guided_step(self, &batch, &mut group, &mut timings)?;
             for ((i, _), r) in guided.iter().zip(out) {
                 reports[*i] = Some(r);
             }
         }
         if !plain.is_empty() {
             let mut group: Vec<&mut PlanState> = plain.iter_mut().map(|(_, s)| &mut **s).collect();
-            let out = self.plain_step(&mut group, &mut timings)?;
+            let batch = self.layout(&group);
+            let out = models.plain_step(&batch, &mut group, &mut timings)?;
             for ((i, _), r) in plain.iter().zip(out) {
                 reports[*i] = Some(r);
             }
@@ -439,201 +534,16 @@ impl Sampler {
         ))
     }
 
-    /// Checks a request's step and commits it. `inner_squares` is the sum of squared inner-boundary
-    /// mismatches of its Tweedie estimate; `finite` whether `x_new` is finite.
-    fn advance(
-        &self,
-        state: &mut PlanState,
-        x_new: Tensor,
-        inner_squares: f64,
-        finite: bool,
-        loss: f64,
-    ) -> Result<StepReport> {
-        let n = state.spec.factors;
-        let boundary_numel = (n.saturating_sub(1) * self.frame_numel()) as f64;
-        let report = StepReport {
-            step: state.step + 1,
-            total_steps: state.timesteps.len(),
-            timestep: state.timesteps[state.step],
-            boundary_residual: if n < 2 {
-                0.0
-            } else {
-                (inner_squares / boundary_numel).sqrt()
-            },
-            loss,
-        };
-        if !finite || !loss.is_finite() {
-            return Err(PlannerError::NonFinite(format!(
-                "non-finite values at step {} (t = {}); the request's inputs or the model diverged",
-                report.step, report.timestep
-            )));
-        }
-        state.x = x_new;
-        state.step += 1;
-        Ok(report)
-    }
-
-    /// Per request, whether its factors of `x_new` `[F, ...]` are all finite (one device -> host
-    /// copy of the per-factor sums).
-    fn finite_requests(batch: &FactorBatch, x_new: &Tensor) -> Result<Vec<bool>> {
-        let sums = Vec::<f32>::try_from(per_factor_sums(x_new))?;
-        Ok(batch
-            .ranges()
-            .map(|range| sums[range].iter().all(|v| v.is_finite()))
-            .collect())
-    }
-
-    fn coefficients(&self, state: &PlanState) -> crate::schedule::DdimCoefficients {
-        let t = state.timesteps[state.step];
-        let t_prev = state.timesteps.get(state.step + 1).copied().unwrap_or(-1);
-        self.bundle.schedule.ddim(t, t_prev)
-    }
-
-    /// Compositional requests: EMA forward with autograd, online forward without, the losses and
-    /// their closed-form gradient on the host, one backward through the EMA model, then DSG of all
-    /// requests as batched tensor ops and the checks (`FactorBatch`).
-    fn guided_step(
-        &self,
-        states: &mut [&mut PlanState],
-        timings: &mut StepTimings,
-    ) -> Result<Vec<Result<StepReport>>> {
-        let device = self.device();
-        let batch = self.layout(states);
-        let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
-        let x_in = x_t.detach().set_requires_grad(true);
-        let t_in = self.timestep_rows(states);
-        let (x0, x0_target) = self.denoise(&x_in, &t_in, timings)?;
-        let passing: Vec<MessagePassing> = states
-            .iter()
-            .map(|s| match s.spec.method {
-                Method::Compositional(mp) => mp,
-                _ => unreachable!("guided_step on a baseline request"),
-            })
-            .collect();
-        let _guard = tch::no_grad_guard();
-        // The losses' values and their gradient w.r.t. the Tweedie estimates' end frames, on the
-        // host in closed form (guidance.rs); the model's vector-Jacobian product takes it back
-        // to `x_t`.
-        let x0_value = x0.detach();
-        let ends = end_frames(&x0_value)?;
-        let anchors: Vec<f32> = states
-            .iter()
-            .flat_map(|s| s.anchors.iter().copied())
-            .collect();
-        let row_weights: Vec<f32> = states
-            .iter()
-            .flat_map(|s| s.async_weights.iter().copied())
-            .collect();
-        let (losses, ends_grad) = guidance_loss(
-            &batch,
-            &passing,
-            &ends,
-            &end_frames(&x0_target)?,
-            &anchors,
-            &row_weights,
-        );
-        let vjp = scatter_end_frames(&ends_grad, &x0_value);
-        let (grad, d) = timed(device, || {
-            let objective = tch::with_grad(|| (&x0 * &vjp).sum(Kind::Float));
-            Tensor::f_run_backward(&[&objective], &[&x_in], false, false)
-        });
-        timings.backward += d;
-        timings.model_calls += d;
-        let grad = grad?.pop().expect("one input");
-
-        drop(vjp);
-        self.release(vec![x0, x_in], batch.total_factors());
-        let x0 = x0_value;
-        let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
-        let eps = cat_factors(
-            states
-                .iter()
-                .map(|s| noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device))
-                .collect(),
-        );
-        let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
-        let x_new = dsg_step(
-            &batch,
-            &coefficients,
-            &x_t,
-            &x0,
-            &grad,
-            &eps,
-            &guidance_weights,
-        )?;
-        let finite = Self::finite_requests(&batch, &x_new)?;
-        let inner = inner_boundary_squares(&batch, &ends);
-        let mut out = Vec::with_capacity(states.len());
-        for (i, s) in states.iter_mut().enumerate() {
-            s.factor_tweedie = Some(batch.slice(&x0, i));
-            out.push(self.advance(s, batch.slice(&x_new, i), inner[i], finite[i], losses[i]));
-        }
-        Ok(out)
-    }
-
-    /// Unguided and DiffCollage requests: one EMA forward without autograd.
-    fn plain_step(
-        &self,
-        states: &mut [&mut PlanState],
-        timings: &mut StepTimings,
-    ) -> Result<Vec<Result<StepReport>>> {
-        let device = self.device();
-        let _guard = tch::no_grad_guard();
-        let x_in = cat_factors(states.iter().map(|s| self.factor_view(s)).collect());
-        let t_in = self.timestep_rows(states);
-        let (x0, d) = timed(device, || self.bundle.ema.run(&[&x_in, &t_in]));
-        let x0 = x0?;
-        timings.ema_forward += d;
-        timings.model_calls += d;
-        let batch = self.layout(states);
-        let mut x_news = Vec::with_capacity(states.len());
-        for (i, s) in states.iter_mut().enumerate() {
-            let x0_i = batch.slice(&x0, i);
-            let c = self.coefficients(s);
-            let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
-            let x_new = if s.spec.method == Method::DiffCollage {
-                // Averaged overlaps (score averaging on shared frames), then start/goal inpainting.
-                let merged = merge_factors(&x0_i);
-                let l = merged.size()[0];
-                let inpainted = Tensor::cat(
-                    &[
-                        s.start.unsqueeze(0),
-                        merged.narrow(0, 1, l - 2),
-                        s.goal.unsqueeze(0),
-                    ],
-                    0,
-                );
-                let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
-                s.tweedie = Some(inpainted);
-                x_new
-            } else {
-                c.mean(&s.x, &x0_i) + &eps * c.sigma
-            };
-            s.factor_tweedie = Some(x0_i);
-            x_news.push(x_new);
-        }
-        // Residuals and finiteness as for guided requests; no loss.
-        let inner = inner_boundary_squares(&batch, &end_frames(&x0)?);
-        let clip_frames = self.bundle.clip_frames() as i64;
-        let x_factors = cat_factors(
-            (states.iter().zip(&x_news))
-                .map(|(s, x)| match s.spec.method {
-                    Method::DiffCollage => split_factors(x, s.spec.factors as i64, clip_frames),
-                    _ => x.shallow_clone(),
-                })
-                .collect(),
-        );
-        let finite = Self::finite_requests(&batch, &x_factors)?;
-        Ok(states
-            .iter_mut()
-            .zip(x_news)
-            .enumerate()
-            .map(|(i, (s, x_new))| self.advance(s, x_new, inner[i], finite[i], 0.0))
-            .collect())
-    }
-
-    /// Merged plan, actions (one batched inverse-dynamics call) and optional decoded frames.
+    /// Merged plan, actions and optional decoded frames: one batched inverse-dynamics call
+    /// (fast), or one per plan (replay-exact, so that its actions are its own too).
     pub fn finish(&self, states: &[&PlanState], decode: &[bool]) -> Result<Vec<FinishedPlan>> {
+        if self.execution() == Execution::ReplayExact && states.len() > 1 {
+            let mut out = Vec::with_capacity(states.len());
+            for (s, d) in states.iter().zip(decode) {
+                out.extend(self.finish(&[*s], &[*d])?);
+            }
+            return Ok(out);
+        }
         self.use_all_threads();
         let _guard = tch::no_grad_guard();
         let device = self.device();
@@ -682,12 +592,12 @@ impl Sampler {
                 s.factor_tweedie
                     .as_ref()
                     .map(|t| t.shallow_clone())
-                    .unwrap_or_else(|| self.factor_view(s))
+                    .unwrap_or_else(|| self.models().factor_view(s))
             } else {
                 s.x.shallow_clone()
             };
             let (start_residual, goal_residual) =
-                anchor_residuals(&self.factor_view(s), &s.start, &s.goal);
+                anchor_residuals(&self.models().factor_view(s), &s.start, &s.goal);
             out.push(FinishedPlan {
                 latent_plan: plan.to_device(Device::Cpu),
                 actions: rows,
@@ -717,45 +627,49 @@ impl Sampler {
             .collect()
     }
 
-    /// Whether the denoisers give bit-identical rows for the first factors at batch sizes 1, 2
-    /// and `max_factors` on this device: the EMA forward and its input gradient (the guidance
-    /// backward), and the online forward. The condition for plans that do not depend on what
-    /// else shares their batch (the rest of a step is per-request by construction).
+    /// The start-up check of the configured execution. Fast: whether the denoisers give
+    /// bit-identical rows for the first factors at batch sizes 1, 2 and `max_factors` on this
+    /// device (the EMA forward, its input gradient for a fixed vector-Jacobian product, and the
+    /// online forward), the condition for plans that do not depend on what else shares their
+    /// batch (the rest of a fast step is per-request by construction). Replay-exact: whether
+    /// the same calls for requests of 1, 2 and 3 factors give the same bits run one at a time
+    /// and all at once on the lanes (the condition for per-request calls to replay: a call's
+    /// bits depend on its own shape and inputs only, not on the lane or what runs beside it).
     pub fn denoiser_is_batch_invariant(&self, max_factors: usize) -> Result<bool> {
-        let device = self.device();
-        let mut shape = vec![max_factors as i64, self.bundle.clip_frames() as i64];
-        shape.extend(self.frame_shape());
-        let numel: i64 = shape.iter().product();
-        // Deterministic, varied inputs (no generator state touched).
-        let x = (Tensor::arange(numel, (Kind::Float, device)) * 0.37)
-            .sin()
-            .view(shape.as_slice());
-        let train_steps = self.bundle.schedule.train_steps() as i64;
-        let t = (Tensor::arange(max_factors as i64, (Kind::Int64, device)) * 97 + 13)
-            .remainder(train_steps);
-        // Outputs of every checked call on the first `n` factors, flattened.
-        let rows = |n: i64| -> Result<Vec<Tensor>> {
-            let (x, t) = (
-                x.narrow(0, 0, n).detach().set_requires_grad(true),
-                t.narrow(0, 0, n),
-            );
-            // Both forwards as the steps run them (on the online thread when they overlap).
-            let (out, online_out) = self.denoise(&x, &t, &mut StepTimings::default())?;
-            let w = (out.sin() * 0.5).detach(); // a fixed, varied vector-Jacobian product
-            let grad =
-                Tensor::f_run_backward(&[&(&out * &w).sum(Kind::Float)], &[&x], false, false)?
-                    .pop()
-                    .expect("one input");
-            let mut v = vec![out.detach(), grad];
-            if self.bundle.online.is_some() {
-                v.push(online_out);
+        let models = self.models();
+        if let Some((sharing, lanes)) = (self.threads.as_ref()).and_then(|t| Some((t, t.lanes()?)))
+        {
+            let block = sharing.plan().replay_block_factors;
+            if block > 0 && !models.blocks_are_position_invariant(lanes, block)? {
+                tracing::warn!(
+                    block,
+                    "replay-exact execution: a factor's bits depend on its position in a block \
+                     of this many factors on this device; every request's calls run on their \
+                     own instead (--replay-block-factors 0)"
+                );
+                sharing.unblock();
             }
-            Ok(v)
-        };
-        let full = rows(max_factors as i64)?;
-        for n in [1, 2].into_iter().filter(|&n| n < max_factors as i64) {
-            for (part, all) in rows(n)?.iter().zip(&full) {
-                if !part.equal(&all.narrow(0, 0, n)) {
+            let sizes = [1usize, 2, 3];
+            let alone: Vec<Vec<Tensor>> = sizes
+                .iter()
+                .map(|&n| lanes.install(|| models.check_rows(&models, n)))
+                .collect::<Result<_>>()?;
+            let together: Vec<Vec<Tensor>> = lanes.install(|| {
+                sizes
+                    .par_iter()
+                    .map(|&n| models.check_rows(&models, n))
+                    .collect::<Result<_>>()
+            })?;
+            return Ok(alone
+                .iter()
+                .flatten()
+                .zip(together.iter().flatten())
+                .all(|(a, b)| a.equal(b)));
+        }
+        let full = models.check_rows(self, max_factors)?;
+        for n in [1, 2].into_iter().filter(|&n| n < max_factors) {
+            for (part, all) in models.check_rows(self, n)?.iter().zip(&full) {
+                if !part.equal(&all.narrow(0, 0, n as i64)) {
                     return Ok(false);
                 }
             }
@@ -779,5 +693,544 @@ impl Sampler {
             reports.pop().expect("one report")?;
         }
         Ok(self.finish(&[&state], &[decode])?.pop().expect("one plan"))
+    }
+}
+
+/// How a guided step runs its two denoiser forwards and frees the EMA forward's graph: batched
+/// (`Sampler`: the thread plan's overlap) or for one request on the replay lanes (`StepModels`).
+trait Forwards {
+    fn denoise(
+        &self,
+        x_in: &Tensor,
+        t_in: &Tensor,
+        timings: &mut StepTimings,
+    ) -> Result<(Tensor, Tensor)>;
+    fn release(&self, tensors: Vec<Tensor>, factors: usize);
+    /// The input gradient `d(sum(x0 * vjp))/d x_in` through the EMA forward's graph.
+    fn backward(
+        &self,
+        x0: &Tensor,
+        vjp: &Tensor,
+        x_in: &Tensor,
+        device: Device,
+        timings: &mut StepTimings,
+    ) -> Result<Tensor> {
+        let (grad, d) = timed(device, || {
+            let objective = tch::with_grad(|| (x0 * vjp).sum(Kind::Float));
+            Tensor::f_run_backward(&[&objective], &[x_in], false, false)
+        });
+        timings.backward += d;
+        timings.model_calls += d;
+        Ok(grad?.pop().expect("one input"))
+    }
+    /// Whether the DSG update runs request by request (replay-exact) or batched.
+    fn per_request_dsg(&self) -> bool {
+        false
+    }
+}
+
+impl Forwards for Sampler {
+    fn denoise(
+        &self,
+        x_in: &Tensor,
+        t_in: &Tensor,
+        timings: &mut StepTimings,
+    ) -> Result<(Tensor, Tensor)> {
+        Sampler::denoise(self, x_in, t_in, timings)
+    }
+    fn release(&self, tensors: Vec<Tensor>, factors: usize) {
+        Sampler::release(self, tensors, factors)
+    }
+}
+
+/// What a step needs of the bundle: the denoisers, the schedule and the shapes. Holds no
+/// tensor, so that the replay lanes share it.
+struct StepModels<'a> {
+    ema: &'a TorchModule,
+    online: Option<&'a TorchModule>,
+    schedule: &'a CosineSchedule,
+    /// `D = C*h*w`.
+    frame_numel: usize,
+    /// `[C, h, w]`.
+    frame_shape: [i64; 3],
+    clip_frames: i64,
+    device: Device,
+}
+
+/// For one request on the lanes: the EMA forward (with autograd) and the online forward side by
+/// side when a lane is free (`rayon::join`), each with the lane's one libtorch thread, so that
+/// the bits are the same wherever and beside whatever they run.
+impl Forwards for StepModels<'_> {
+    fn denoise(
+        &self,
+        x_in: &Tensor,
+        t_in: &Tensor,
+        timings: &mut StepTimings,
+    ) -> Result<(Tensor, Tensor)> {
+        let (device, ema, online) = (self.device, self.ema, self.online);
+        let (x_ema, t_ema) = (x_in.shallow_clone(), t_in.shallow_clone());
+        let (x_online, t_online) = (x_in.detach(), t_in.shallow_clone());
+        let t0 = Instant::now();
+        let ((x0, d), online) = rayon::join(
+            move || timed(device, || tch::with_grad(|| ema.run(&[&x_ema, &t_ema]))),
+            move || {
+                online.map(|m| timed(device, || tch::no_grad(|| m.run(&[&x_online, &t_online]))))
+            },
+        );
+        timings.ema_forward += d;
+        timings.model_calls += t0.elapsed();
+        let x0 = x0?;
+        let target = match online {
+            Some((out, d)) => {
+                timings.online_forward += d;
+                out?
+            }
+            None => x0.detach(),
+        };
+        Ok((x0, target))
+    }
+    fn release(&self, tensors: Vec<Tensor>, _factors: usize) {
+        drop(tensors);
+    }
+}
+
+/// Replay-exact model calls on fixed-shape blocks: the step's factors, in order, cut into
+/// blocks of `block` factors (the last one padded with zeros), every block a fresh `[block, T, C,
+/// h, w]` tensor whose calls run on a lane with one thread. Every call then has the same shape
+/// whatever the batch, and the start-up check has shown that a factor's bits do not depend on its
+/// position in a block (the models treat batch rows independently, and a kernel's arithmetic
+/// for a row does not depend on the row's index; `Sampler::denoiser_is_batch_invariant`).
+struct BlockForwards<'a> {
+    models: &'a StepModels<'a>,
+    lanes: &'a Lanes,
+    block: usize,
+    /// Each block's input and EMA output (with its graph), from `denoise` to `backward`.
+    graphs: RefCell<Vec<(Tensor, Tensor)>>,
+}
+
+impl BlockForwards<'_> {
+    /// `x [F, ...]` as blocks of `block` rows, zero-padded, each its own allocation.
+    fn blocks(&self, x: &Tensor) -> Vec<Tensor> {
+        let f = x.size()[0];
+        let b = self.block as i64;
+        (0..(f + b - 1) / b)
+            .map(|k| {
+                let rows = x.narrow(0, k * b, b.min(f - k * b));
+                let mut pad = rows.size();
+                pad[0] = b - pad[0];
+                Tensor::cat(
+                    &[
+                        &rows,
+                        &Tensor::zeros(&pad[..], (rows.kind(), rows.device())),
+                    ],
+                    0,
+                )
+            })
+            .collect()
+    }
+
+    /// Block outputs back to `[F, ...]`.
+    fn unblock(parts: &[Tensor], f: i64) -> Tensor {
+        Tensor::cat(parts, 0).narrow(0, 0, f)
+    }
+}
+
+impl Forwards for BlockForwards<'_> {
+    fn denoise(
+        &self,
+        x_in: &Tensor,
+        t_in: &Tensor,
+        timings: &mut StepTimings,
+    ) -> Result<(Tensor, Tensor)> {
+        let f = x_in.size()[0];
+        let inputs: Vec<(Tensor, Tensor)> = self
+            .blocks(&x_in.detach())
+            .into_iter()
+            .zip(self.blocks(t_in))
+            .map(|(x, t)| (x.set_requires_grad(true), t))
+            .collect();
+        let models = self.models;
+        let t0 = Instant::now();
+        type Out = (Tensor, Result<(Tensor, Tensor)>, StepTimings);
+        let outputs: Vec<Out> = self.lanes.install(|| {
+            inputs
+                .into_par_iter()
+                .map(|(x, t)| {
+                    let mut timings = StepTimings::default();
+                    let out = models.denoise(&x, &t, &mut timings);
+                    (x, out, timings)
+                })
+                .collect()
+        });
+        timings.model_calls += t0.elapsed();
+        let (mut graphs, mut values, mut targets) = (vec![], vec![], vec![]);
+        for (x, out, t) in outputs {
+            timings.ema_forward += t.ema_forward;
+            timings.online_forward += t.online_forward;
+            let (x0, target) = out?;
+            values.push(x0.detach());
+            targets.push(target);
+            graphs.push((x, x0));
+        }
+        *self.graphs.borrow_mut() = graphs;
+        Ok((Self::unblock(&values, f), Self::unblock(&targets, f)))
+    }
+
+    fn backward(
+        &self,
+        _x0: &Tensor,
+        vjp: &Tensor,
+        _x_in: &Tensor,
+        device: Device,
+        timings: &mut StepTimings,
+    ) -> Result<Tensor> {
+        let f = vjp.size()[0];
+        let graphs = self.graphs.take();
+        let jobs: Vec<((Tensor, Tensor), Tensor)> =
+            graphs.into_iter().zip(self.blocks(vjp)).collect();
+        let t0 = Instant::now();
+        let grads: Vec<Result<Tensor>> = self.lanes.install(|| {
+            jobs.into_par_iter()
+                .map(|((x, x0), vjp)| {
+                    let objective = tch::with_grad(|| (&x0 * &vjp).sum(Kind::Float));
+                    let grad = Tensor::f_run_backward(&[&objective], &[&x], false, false);
+                    sync(device);
+                    Ok(grad?.pop().expect("one input"))
+                })
+                .collect()
+        });
+        let d = t0.elapsed();
+        timings.backward += d;
+        timings.model_calls += d;
+        let grads = grads.into_iter().collect::<Result<Vec<_>>>()?;
+        Ok(Self::unblock(&grads, f))
+    }
+
+    fn release(&self, tensors: Vec<Tensor>, _factors: usize) {
+        drop(tensors);
+        drop(self.graphs.take());
+    }
+
+    fn per_request_dsg(&self) -> bool {
+        true
+    }
+}
+
+impl StepModels<'_> {
+    /// One request's step, alone (replay-exact): its tensors meet no other request's in any op,
+    /// so its shapes, and with one thread per call its bits, are its own.
+    fn step_alone(&self, state: &mut PlanState) -> (Result<StepReport>, StepTimings) {
+        let mut timings = StepTimings {
+            factors: state.spec.factors,
+            requests: 1,
+            ..Default::default()
+        };
+        let batch = FactorBatch::new(&[state.spec.factors], self.frame_numel, self.device);
+        let mut one = [state];
+        let out = match one[0].spec.method {
+            Method::Compositional(_) => self.guided_step(self, &batch, &mut one, &mut timings),
+            _ => self.plain_step(&batch, &mut one, &mut timings),
+        };
+        let report = out.and_then(|mut reports| reports.pop().expect("one report"));
+        (report, timings)
+    }
+
+    /// Deterministic, varied inputs of the start-up check: `n` factors (the first `n` of any
+    /// larger check's) and their timesteps.
+    fn check_inputs(&self, n: usize) -> (Tensor, Tensor) {
+        let mut shape = vec![n as i64, self.clip_frames];
+        shape.extend(self.frame_shape);
+        let numel: i64 = shape.iter().product();
+        let x = (Tensor::arange(numel, (Kind::Float, self.device)) * 0.37)
+            .sin()
+            .view(shape.as_slice());
+        let train_steps = self.schedule.train_steps() as i64;
+        let t =
+            (Tensor::arange(n as i64, (Kind::Int64, self.device)) * 97 + 13).remainder(train_steps);
+        (x, t)
+    }
+
+    /// The start-up check's calls on `n` factors (`check_inputs`).
+    fn check_rows(&self, forwards: &impl Forwards, n: usize) -> Result<Vec<Tensor>> {
+        let (x, t) = self.check_inputs(n);
+        self.check_calls(forwards, &x, &t)
+    }
+
+    /// The EMA forward, its input gradient for a vector-Jacobian product that follows the
+    /// output, and the online forward, both forwards as the steps run them.
+    fn check_calls(&self, forwards: &impl Forwards, x: &Tensor, t: &Tensor) -> Result<Vec<Tensor>> {
+        let x = x.copy().set_requires_grad(true);
+        let (out, online_out) = forwards.denoise(&x, t, &mut StepTimings::default())?;
+        let _guard = tch::no_grad_guard();
+        let w = (out.sin() * 0.5).detach();
+        let grad = forwards.backward(&out, &w, &x, self.device, &mut StepTimings::default())?;
+        let mut v = vec![out.detach(), grad];
+        if self.online.is_some() {
+            v.push(online_out);
+        }
+        Ok(v)
+    }
+
+    /// Whether a factor's bits in a block of `block` factors do not depend on its position:
+    /// the check's calls on a block and on the same block rotated by one factor, side by side
+    /// on the lanes, agree row for row (a rotation by one, passing for every row, covers every
+    /// position).
+    fn blocks_are_position_invariant(&self, lanes: &Lanes, block: usize) -> Result<bool> {
+        let (x, t) = self.check_inputs(block);
+        let inputs = vec![
+            (x.shallow_clone(), t.shallow_clone()),
+            (x.roll([1], [0]), t.roll([1], [0])),
+        ];
+        let out: Vec<Result<Vec<Tensor>>> = lanes.install(|| {
+            inputs
+                .into_par_iter()
+                .map(|(x, t)| self.check_calls(self, &x, &t))
+                .collect()
+        });
+        let mut out = out.into_iter();
+        let (plain, rotated) = (out.next().expect("two")?, out.next().expect("two")?);
+        Ok(plain
+            .iter()
+            .zip(&rotated)
+            .all(|(p, r)| p.roll([1], [0]).equal(r)))
+    }
+
+    fn factor_view(&self, state: &PlanState) -> Tensor {
+        if state.spec.method == Method::DiffCollage {
+            split_factors(&state.x, state.spec.factors as i64, self.clip_frames)
+        } else {
+            state.x.shallow_clone()
+        }
+    }
+
+    fn timestep_rows(&self, states: &[&mut PlanState]) -> Tensor {
+        let rows: Vec<i64> = states
+            .iter()
+            .flat_map(|s| std::iter::repeat_n(s.timesteps[s.step], s.spec.factors))
+            .collect();
+        Tensor::from_slice(&rows).to_device(self.device)
+    }
+
+    /// Checks a request's step and commits it. `inner_squares` is the sum of squared inner-boundary
+    /// mismatches of its Tweedie estimate; `finite` whether `x_new` is finite.
+    fn advance(
+        &self,
+        state: &mut PlanState,
+        x_new: Tensor,
+        inner_squares: f64,
+        finite: bool,
+        loss: f64,
+    ) -> Result<StepReport> {
+        let n = state.spec.factors;
+        let boundary_numel = (n.saturating_sub(1) * self.frame_numel) as f64;
+        let report = StepReport {
+            step: state.step + 1,
+            total_steps: state.timesteps.len(),
+            timestep: state.timesteps[state.step],
+            boundary_residual: if n < 2 {
+                0.0
+            } else {
+                (inner_squares / boundary_numel).sqrt()
+            },
+            loss,
+        };
+        if !finite || !loss.is_finite() {
+            return Err(PlannerError::NonFinite(format!(
+                "non-finite values at step {} (t = {}); the request's inputs or the model diverged",
+                report.step, report.timestep
+            )));
+        }
+        state.x = x_new;
+        state.step += 1;
+        Ok(report)
+    }
+
+    /// Per request, whether its factors of `x_new` `[F, ...]` are all finite (one device -> host
+    /// copy of the per-factor sums).
+    fn finite_requests(batch: &FactorBatch, x_new: &Tensor) -> Result<Vec<bool>> {
+        let sums = Vec::<f32>::try_from(per_factor_sums(x_new))?;
+        Ok(batch
+            .ranges()
+            .map(|range| sums[range].iter().all(|v| v.is_finite()))
+            .collect())
+    }
+
+    fn coefficients(&self, state: &PlanState) -> crate::schedule::DdimCoefficients {
+        let t = state.timesteps[state.step];
+        let t_prev = state.timesteps.get(state.step + 1).copied().unwrap_or(-1);
+        self.schedule.ddim(t, t_prev)
+    }
+
+    /// Compositional requests: EMA forward with autograd, online forward without, the losses and
+    /// their closed-form gradient on the host, one backward through the EMA model, then DSG of all
+    /// requests as batched tensor ops and the checks (`FactorBatch`).
+    fn guided_step(
+        &self,
+        forwards: &impl Forwards,
+        batch: &FactorBatch,
+        states: &mut [&mut PlanState],
+        timings: &mut StepTimings,
+    ) -> Result<Vec<Result<StepReport>>> {
+        let device = self.device;
+        let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
+        let x_in = x_t.detach().set_requires_grad(true);
+        let t_in = self.timestep_rows(states);
+        let (x0, x0_target) = forwards.denoise(&x_in, &t_in, timings)?;
+        let passing: Vec<MessagePassing> = states
+            .iter()
+            .map(|s| match s.spec.method {
+                Method::Compositional(mp) => mp,
+                _ => unreachable!("guided_step on a baseline request"),
+            })
+            .collect();
+        let _guard = tch::no_grad_guard();
+        // The losses' values and their gradient w.r.t. the Tweedie estimates' end frames, on the
+        // host in closed form (guidance.rs); the model's vector-Jacobian product takes it back
+        // to `x_t`.
+        let x0_value = x0.detach();
+        let ends = end_frames(&x0_value)?;
+        let anchors: Vec<f32> = states
+            .iter()
+            .flat_map(|s| s.anchors.iter().copied())
+            .collect();
+        let row_weights: Vec<f32> = states
+            .iter()
+            .flat_map(|s| s.async_weights.iter().copied())
+            .collect();
+        let (losses, ends_grad) = guidance_loss(
+            &batch,
+            &passing,
+            &ends,
+            &end_frames(&x0_target)?,
+            &anchors,
+            &row_weights,
+        );
+        let vjp = scatter_end_frames(&ends_grad, &x0_value);
+        let grad = forwards.backward(&x0, &vjp, &x_in, device, timings)?;
+
+        drop(vjp);
+        forwards.release(vec![x0, x_in], batch.total_factors());
+        let x0 = x0_value;
+        let inner = inner_boundary_squares(batch, &ends);
+        if forwards.per_request_dsg() {
+            // Each request's update on its own tensors (copies, so that no op sees another
+            // request's values or offsets), with the same ops as a batch of one.
+            let mut out = Vec::with_capacity(states.len());
+            for (i, s) in states.iter_mut().enumerate() {
+                let one = FactorBatch::new(&[s.spec.factors], self.frame_numel, device);
+                let (x0_i, grad_i) = (batch.slice(&x0, i).copy(), batch.slice(&grad, i).copy());
+                let update = self.dsg_update(&one, &mut [&mut **s], &x0_i, &grad_i);
+                let (x_new, finite) = match update {
+                    Ok((x_new, mut finite)) => (x_new, finite.pop().expect("one request")),
+                    Err(e) => {
+                        out.push(Err(e));
+                        continue;
+                    }
+                };
+                s.factor_tweedie = Some(x0_i);
+                out.push(self.advance(s, x_new, inner[i], finite, losses[i]));
+            }
+            return Ok(out);
+        }
+        let (x_new, finite) = self.dsg_update(batch, states, &x0, &grad)?;
+        let mut out = Vec::with_capacity(states.len());
+        for (i, s) in states.iter_mut().enumerate() {
+            s.factor_tweedie = Some(batch.slice(&x0, i));
+            out.push(self.advance(s, batch.slice(&x_new, i), inner[i], finite[i], losses[i]));
+        }
+        Ok(out)
+    }
+
+    /// DSG of `states` (laid out as `batch`) from their Tweedie estimates and guidance gradient,
+    /// and whether each request's new factors are finite.
+    fn dsg_update(
+        &self,
+        batch: &FactorBatch,
+        states: &mut [&mut PlanState],
+        x0: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Tensor, Vec<bool>)> {
+        let device = self.device;
+        let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
+        let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
+        let eps = cat_factors(
+            states
+                .iter()
+                .map(|s| noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device))
+                .collect(),
+        );
+        let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
+        let x_new = dsg_step(
+            batch,
+            &coefficients,
+            &x_t,
+            x0,
+            grad,
+            &eps,
+            &guidance_weights,
+        )?;
+        let finite = Self::finite_requests(batch, &x_new)?;
+        Ok((x_new, finite))
+    }
+
+    /// Unguided and DiffCollage requests: one EMA forward without autograd.
+    fn plain_step(
+        &self,
+        batch: &FactorBatch,
+        states: &mut [&mut PlanState],
+        timings: &mut StepTimings,
+    ) -> Result<Vec<Result<StepReport>>> {
+        let device = self.device;
+        let _guard = tch::no_grad_guard();
+        let x_in = cat_factors(states.iter().map(|s| self.factor_view(s)).collect());
+        let t_in = self.timestep_rows(states);
+        let (x0, d) = timed(device, || self.ema.run(&[&x_in, &t_in]));
+        let x0 = x0?;
+        timings.ema_forward += d;
+        timings.model_calls += d;
+        let mut x_news = Vec::with_capacity(states.len());
+        for (i, s) in states.iter_mut().enumerate() {
+            let x0_i = batch.slice(&x0, i);
+            let c = self.coefficients(s);
+            let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
+            let x_new = if s.spec.method == Method::DiffCollage {
+                // Averaged overlaps (score averaging on shared frames), then start/goal inpainting.
+                let merged = merge_factors(&x0_i);
+                let l = merged.size()[0];
+                let inpainted = Tensor::cat(
+                    &[
+                        s.start.unsqueeze(0),
+                        merged.narrow(0, 1, l - 2),
+                        s.goal.unsqueeze(0),
+                    ],
+                    0,
+                );
+                let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
+                s.tweedie = Some(inpainted);
+                x_new
+            } else {
+                c.mean(&s.x, &x0_i) + &eps * c.sigma
+            };
+            s.factor_tweedie = Some(x0_i);
+            x_news.push(x_new);
+        }
+        // Residuals and finiteness as for guided requests; no loss.
+        let inner = inner_boundary_squares(&batch, &end_frames(&x0)?);
+        let clip_frames = self.clip_frames;
+        let x_factors = cat_factors(
+            (states.iter().zip(&x_news))
+                .map(|(s, x)| match s.spec.method {
+                    Method::DiffCollage => split_factors(x, s.spec.factors as i64, clip_frames),
+                    _ => x.shallow_clone(),
+                })
+                .collect(),
+        );
+        let finite = Self::finite_requests(&batch, &x_factors)?;
+        Ok(states
+            .iter_mut()
+            .zip(x_news)
+            .enumerate()
+            .map(|(i, (s, x_new))| self.advance(s, x_new, inner[i], finite[i], 0.0))
+            .collect())
     }
 }

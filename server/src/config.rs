@@ -13,6 +13,11 @@ pub const MAX_QUEUE_LIMIT: usize = 1 << 20;
 pub const MAX_DRAIN_GRACE_SECONDS: f64 = 86_400.0;
 pub const MAX_FACTORS_LIMIT: u32 = 1024;
 pub const MAX_BATCH_FACTORS_LIMIT: usize = 1 << 16;
+/// Replay-exact blocks: on the demo bundle, 8 requests of 3 factors in blocks of 12 ran at the
+/// fast execution's throughput (1.04x) where blocks of 8 ran at 0.86x and of 16 at 0.96x; a lone
+/// request pays for the padding (latency 1.58x, 1.28x with 8; docs/benchmarks.md, "Replay-exact
+/// vs fast execution").
+pub const DEFAULT_REPLAY_BLOCK_FACTORS: usize = 12;
 
 #[derive(Debug, Clone, Default, Parser, Deserialize)]
 #[command(
@@ -70,6 +75,18 @@ pub struct ServerArgs {
     /// the CPU with at least 2 threads, else 0].
     #[arg(long, env = "CVP_OVERLAP_MAX_FACTORS")]
     pub overlap_max_factors: Option<usize>,
+    /// How steps run their model calls: replay-exact (every request's calls on their own, one
+    /// libtorch thread each, requests side by side on --threads lanes: a plan's bits depend only
+    /// on bundle, request, seed and device kind) or fast (one batched call per model and step,
+    /// the denoisers overlapped as --overlap-max-factors says; a plan's last bits may depend on
+    /// its batch) [default: replay-exact].
+    #[arg(long, env = "CVP_EXECUTION")]
+    pub execution: Option<cvp_planner::Execution>,
+    /// Replay-exact execution: guided steps run their model calls on fixed-shape blocks of this
+    /// many factors (padded), 0 ..= 1024; 0: one call per request. A replay-exact plan's bits
+    /// depend on this value [default: 12].
+    #[arg(long, env = "CVP_REPLAY_BLOCK_FACTORS")]
+    pub replay_block_factors: Option<usize>,
     /// Log format: plain or json [default: plain].
     #[arg(long, env = "CVP_LOG_FORMAT")]
     pub log_format: Option<String>,
@@ -102,6 +119,8 @@ pub struct ServerConfig {
     pub drain_grace: std::time::Duration,
     pub threads: Option<i32>,
     pub overlap_max_factors: Option<usize>,
+    pub execution: cvp_planner::Execution,
+    pub replay_block_factors: usize,
     pub json_logs: bool,
     pub tls: Option<TlsFiles>,
     pub auth_token: Option<String>,
@@ -186,6 +205,12 @@ impl ServerArgs {
             (1..=MAX_BATCH_FACTORS_LIMIT).contains(&max_batch_factors),
             "--max-batch-factors must be in [1, {MAX_BATCH_FACTORS_LIMIT}], got {max_batch_factors}"
         );
+        let replay_block_factors =
+            pick!(replay_block_factors).unwrap_or(DEFAULT_REPLAY_BLOCK_FACTORS);
+        anyhow::ensure!(
+            replay_block_factors <= MAX_FACTORS_LIMIT as usize,
+            "--replay-block-factors must be in [0, {MAX_FACTORS_LIMIT}], got {replay_block_factors}"
+        );
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
             device: pick!(device).unwrap_or_else(|| "cpu".into()),
@@ -200,6 +225,8 @@ impl ServerArgs {
             drain_grace: std::time::Duration::from_secs_f64(drain),
             threads: pick!(threads),
             overlap_max_factors: pick!(overlap_max_factors),
+            execution: pick!(execution).unwrap_or_default(),
+            replay_block_factors,
             json_logs: log_format == "json",
             tls,
             auth_token: pick!(auth_token),

@@ -10,7 +10,8 @@ use std::time::{Duration, Instant};
 
 use cvp_planner::observation::Observation;
 use cvp_planner::{
-    Bundle, Device, FinishedPlan, Method, PlanSpec, PlanState, Sampler, StepReport, ThreadPlan,
+    Bundle, Device, Execution, FinishedPlan, Method, PlanSpec, PlanState, Sampler, StepReport,
+    ThreadPlan,
 };
 use cvp_proto::v1 as pb;
 use tokio::sync::{mpsc, oneshot};
@@ -29,6 +30,10 @@ pub struct EngineConfig {
     pub threads: Option<i32>,
     /// `--overlap-max-factors` (None: the default, see `configure_threads`).
     pub overlap_max_factors: Option<usize>,
+    /// `--execution`.
+    pub execution: Execution,
+    /// `--replay-block-factors`.
+    pub replay_block_factors: usize,
 }
 
 /// Above this many factors a step runs the denoisers one after the other with all the threads:
@@ -36,13 +41,16 @@ pub struct EngineConfig {
 /// a median 0.96, 8 requests of 3 factors 1.04 (docs/benchmarks.md, "Run-to-run variation").
 pub const DEFAULT_OVERLAP_MAX_FACTORS: usize = 8;
 
-/// Hands `sampler` its thread plan: `threads` libtorch threads (default: libtorch's), and the
-/// denoisers overlapped in steps of at most `overlap_max_factors` factors (default: 8 on the CPU
-/// with at least 2 threads, else never). Returns the plan in use.
+/// Hands `sampler` its thread plan: `threads` libtorch threads (default: libtorch's), and, in
+/// fast execution, the denoisers overlapped in steps of at most `overlap_max_factors` factors
+/// (default: 8 on the CPU with at least 2 threads, else never); in replay-exact execution,
+/// `threads` lanes. Returns the plan in use.
 pub fn configure_threads(
     sampler: &mut Sampler,
     threads: Option<i32>,
     overlap_max_factors: Option<usize>,
+    execution: Execution,
+    replay_block_factors: usize,
 ) -> ThreadPlan {
     let threads = threads.unwrap_or_else(tch::get_num_threads).max(1);
     let overlap_max_factors =
@@ -54,6 +62,8 @@ pub fn configure_threads(
     sampler.share_threads(ThreadPlan {
         threads,
         overlap_max_factors,
+        execution,
+        replay_block_factors,
     })
 }
 
@@ -135,14 +145,23 @@ pub fn start(config: EngineConfig) -> Started {
         .name("cvp-engine".into())
         .spawn(move || {
             let _alive = alive; // dropped when this thread ends, however it ends
+                                // Before the bundle's first forward (its load validates each module).
+            cvp_planner::configure_thread(config.threads.unwrap_or_else(tch::get_num_threads));
             let loaded = Bundle::load(&config.bundle, config.device)
                 .map(Sampler::new)
                 .map(|mut s| {
-                    let plan =
-                        configure_threads(&mut s, config.threads, config.overlap_max_factors);
+                    let plan = configure_threads(
+                        &mut s,
+                        config.threads,
+                        config.overlap_max_factors,
+                        config.execution,
+                        config.replay_block_factors,
+                    );
                     tracing::info!(
                         threads = plan.threads,
                         overlap_max_factors = plan.overlap_max_factors,
+                        execution = %plan.execution,
+                        replay_block_factors = plan.replay_block_factors,
                         "libtorch threads"
                     );
                     s
@@ -154,6 +173,7 @@ pub fn start(config: EngineConfig) -> Started {
             match loaded {
                 Ok((sampler, report)) => {
                     let _ = ready_tx.send(Ok(report));
+                    let replay_exact = report.replay_exact();
                     let memory = DeviceMemory::new(config.device);
                     Engine {
                         memory,
@@ -163,6 +183,7 @@ pub fn start(config: EngineConfig) -> Started {
                         config,
                         pending: VecDeque::new(),
                         active: Vec::new(),
+                        replay_exact,
                     }
                     .run();
                 }
@@ -183,9 +204,20 @@ pub fn start(config: EngineConfig) -> Started {
 /// What the warm-up found out about the device.
 #[derive(Debug, Clone, Copy)]
 pub struct WarmUp {
+    /// The start-up check of `execution` passed (`Sampler::denoiser_is_batch_invariant`).
     pub batch_invariant: bool,
     /// The thread plan's `overlap_max_factors` (0: the denoisers never overlap).
     pub overlap_max_factors: usize,
+    pub execution: Execution,
+    /// The replay-exact blocks in use (0: one call per request, also after a failed check).
+    pub replay_block_factors: usize,
+}
+
+impl WarmUp {
+    /// Whether every plan is replay-exact: the execution guarantees it and its check passed.
+    pub fn replay_exact(&self) -> bool {
+        self.execution == Execution::ReplayExact && self.batch_invariant
+    }
 }
 
 /// One forward/backward of every module at the batch sizes it will see (the encoder on a
@@ -229,9 +261,14 @@ fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Result<W
         sampler.step(&mut [&mut b])?;
         sampler.finish(&[&a], &[sampler.bundle.tokenizer.is_some()])?;
     }
+    let batch_invariant = sampler.denoiser_is_batch_invariant(max_batch_factors.max(1))?;
     Ok(WarmUp {
-        batch_invariant: sampler.denoiser_is_batch_invariant(max_batch_factors.max(1))?,
+        batch_invariant,
         overlap_max_factors: sampler.thread_plan().map_or(0, |p| p.overlap_max_factors),
+        execution: sampler.execution(),
+        replay_block_factors: (sampler.thread_plan())
+            .filter(|p| p.execution == Execution::ReplayExact)
+            .map_or(0, |p| p.replay_block_factors),
     })
 }
 
@@ -251,6 +288,8 @@ struct Engine {
     pending: VecDeque<Job>,
     active: Vec<Active>,
     memory: Option<DeviceMemory>,
+    /// `WarmUp::replay_exact`, reported in every plan's stats.
+    replay_exact: bool,
 }
 
 /// `cvp_device_memory_used_bytes` from NVML (loaded at run time; absent on CPU-only machines).
@@ -546,7 +585,7 @@ impl Engine {
             }
             Ok(plans) => {
                 for (a, plan) in finished.into_iter().zip(plans) {
-                    let result = plan_result(&self.sampler, &a, plan);
+                    let result = plan_result(&self.sampler, &a, plan, self.replay_exact);
                     metrics::histogram!(m::FINAL_BOUNDARY_RESIDUAL, "method" => a.state.spec.method.label())
                         .record(result.stats.as_ref().map(|s| s.boundary_residual as f64).unwrap_or(0.0));
                     let _ = a.job.events.send(EngineEvent::Done(Box::new(result)));
@@ -589,7 +628,12 @@ fn preview(sampler: &Sampler, state: &PlanState, r: &StepReport) -> Option<pb::P
     })
 }
 
-fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanResult {
+fn plan_result(
+    sampler: &Sampler,
+    a: &Active,
+    plan: FinishedPlan,
+    replay_exact: bool,
+) -> pb::PlanResult {
     let spec = &a.state.spec;
     let rate = sampler.bundle.inverse_dynamics.control_rate_hz;
     let sampling_seconds = a.admitted_at.elapsed().as_secs_f64()
@@ -629,6 +673,7 @@ fn plan_result(sampler: &Sampler, a: &Active, plan: FinishedPlan) -> pb::PlanRes
             message_passing: message_passing as i32,
             sampling_steps: spec.sampling_steps as u32,
             factors: spec.factors as u32,
+            replay_exact,
         }),
         bundle_hash: sampler.bundle.hash.clone(),
     }
@@ -743,6 +788,8 @@ mod tests {
             max_batch_factors: 8,
             threads: Some(2),
             overlap_max_factors: None,
+            execution: Execution::Fast,
+            replay_block_factors: 0,
         });
         ready.blocking_recv().unwrap().unwrap();
         (handle, thread)

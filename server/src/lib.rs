@@ -80,9 +80,11 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         option_ranges: limits.option_ranges(),
         max_image_pixels: config.max_image_pixels,
         max_image_bytes: config.max_image_bytes,
-        // Both filled in after the warm-up.
+        // Filled in after the warm-up.
         batch_invariant: false,
         overlap_max_factors: 0,
+        execution: String::new(),
+        replay_block_factors: 0,
         max_batch_factors: config.max_batch_factors as u32,
     };
     Ok((limits, info))
@@ -159,6 +161,8 @@ pub async fn serve(
         max_batch_factors: config.max_batch_factors,
         threads: config.threads,
         overlap_max_factors: config.overlap_max_factors,
+        execution: config.execution,
+        replay_block_factors: config.replay_block_factors,
     });
     let shared = Arc::new(Shared {
         engine,
@@ -169,6 +173,9 @@ pub async fn serve(
         warm_up: std::sync::OnceLock::new(),
         draining: AtomicBool::new(false),
         in_flight: Arc::new(AtomicUsize::new(0)),
+        decode_slots: Arc::new(Semaphore::new(
+            std::thread::available_parallelism().map_or(2, |n| n.get()),
+        )),
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -215,11 +222,20 @@ pub async fn serve(
             ::metrics::gauge!(metrics::BATCH_INVARIANT).set(warm.batch_invariant as u8 as f64);
             ::metrics::gauge!(metrics::MAX_BATCH_FACTORS).set(config.max_batch_factors as f64);
             ::metrics::gauge!(metrics::MAX_QUEUE).set(config.max_queue as f64);
-            if !warm.batch_invariant {
-                tracing::warn!(
-                    "the denoiser's results depend on the batch size on this device: a plan may \
-                     differ with what shares its batch (on the CPU, MKL_CBWR=AUTO,STRICT fixes it)"
-                );
+            match (warm.execution, warm.batch_invariant) {
+                (cvp_planner::Execution::Fast, false) => tracing::warn!(
+                    "fast execution: the denoiser's results depend on the batch size on this \
+                     device, so a plan may differ with what shares its batch; \
+                     --execution replay-exact (CVP_EXECUTION, `execution` in the TOML file) \
+                     makes every plan replay-exact"
+                ),
+                (cvp_planner::Execution::ReplayExact, false) => tracing::warn!(
+                    "replay-exact execution: the same per-request model calls gave different \
+                     bits alone and side by side on this device (a nondeterministic kernel), so \
+                     plans are not reported replay-exact; --threads 1 (CVP_THREADS) runs them \
+                     one at a time"
+                ),
+                _ => {}
             }
             set_health(&health, tonic_health::ServingStatus::Serving).await;
             ::metrics::gauge!(metrics::BUNDLE_INFO, "name" => info.bundle_name.clone(), "hash" => info.bundle_hash.clone(), "device" => device_name.clone()).set(1.0);

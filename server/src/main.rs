@@ -14,7 +14,7 @@ async fn shutdown_signal() {
 
 fn main() -> std::process::ExitCode {
     // Before any thread exists: the variable is set in this process's environment.
-    cvp_planner::configure_cpu_reproducibility();
+    cvp_planner::configure_reproducibility();
     match tokio::runtime::Runtime::new() {
         Ok(runtime) => runtime.block_on(run()),
         Err(e) => {

@@ -45,6 +45,10 @@ pub struct Shared {
     pub warm_up: std::sync::OnceLock<WarmUp>,
     pub draining: AtomicBool,
     pub in_flight: Arc<AtomicUsize>,
+    /// Validations (image decodes) running at once: one per core. Their memory is bounded per
+    /// decode (`observation::decode_image`, `observation::resize`), so this bounds it in all,
+    /// whatever `--max-queue` admits; a request waits here under its deadline.
+    pub decode_slots: Arc<Semaphore>,
 }
 
 #[derive(Clone)]
@@ -204,8 +208,14 @@ impl PlannerService {
         // Image decoding is CPU work: keep it off the async workers. It holds the permit too, so
         // that a call dropped meanwhile does not free its slot while the decode still runs.
         let permit = guard.permit.clone();
+        let slot = s
+            .decode_slots
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ServiceError::Unavailable("the server is stopping".into()))?;
         let mut valid = tokio::task::spawn_blocking(move || {
-            let _permit = permit;
+            let _held = (permit, slot);
             limits.validate(body)
         })
         .await
@@ -237,6 +247,7 @@ impl PlannerService {
             bundle_hash: s.info.bundle_hash.clone(),
             merged_frames: spec.merged_frames(clip) as u32,
             action_count: (spec.merged_frames(clip) - 1) as u32,
+            replay_exact: s.warm_up.get().is_some_and(WarmUp::replay_exact),
         };
         let span = tracing::info_span!("plan", request_id = %valid.request_id, method, factors = spec.factors, steps = spec.sampling_steps);
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
@@ -389,6 +400,8 @@ impl Planner for PlannerService {
         Ok(Response::new(pb::ModelInfo {
             batch_invariant: warm.is_some_and(|w| w.batch_invariant),
             overlap_max_factors: warm.map_or(0, |w| w.overlap_max_factors as u32),
+            execution: warm.map_or(String::new(), |w| w.execution.label().into()),
+            replay_block_factors: warm.map_or(0, |w| w.replay_block_factors as u32),
             ..self.shared.info.clone()
         }))
     }

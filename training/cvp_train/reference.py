@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 
 # MKL strict reproducibility, as cvp-server sets it for itself (cvp_planner::
-# configure_cpu_reproducibility): GEMM rows then do not depend on how many rows share a call. Set
+# configure_reproducibility): GEMM rows then do not depend on how many rows share a call. Set
 # before torch is imported; MKL reads it on its first call, so it also holds for processes that
 # imported torch earlier but import the reference before running any model.
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
@@ -36,6 +36,17 @@ import tomllib  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+# TorchScript graph optimisation off, as cvp-server runs every module (cvp_planner::
+# configure_thread): optimised, the profiling executor swaps in autodiff subgraphs after the first
+# calls, whose input gradient rounds differently, so a call's bits would depend on the calls
+# before it. The switch is per thread: `ensure_executor_settings` sets it on other threads.
+torch._C._set_graph_executor_optimize(False)
+
+
+def ensure_executor_settings() -> None:
+    """The executor setting above, on the calling thread (call it on threads that run modules)."""
+    torch._C._set_graph_executor_optimize(False)
 
 MASK64 = (1 << 64) - 1
 

@@ -7,6 +7,7 @@ random-weight bundle with the demo interfaces; skipped when no binary is built.
 import os
 import socket
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -35,8 +36,20 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="module", params=["tiny-dit", "mlp-silu-traced"])
+def parity_bundle(request, tiny_bundle, tmp_path_factory):
+    """Two denoiser architectures: the demo's DiT (scripted) and a traced SiLU MLP."""
+    if request.param == "tiny-dit":
+        return tiny_bundle
+    out = str(tmp_path_factory.mktemp("mlp") / "bundle")
+    subprocess.run([sys.executable, os.path.join(REPO, "scripts", "make-random-bundle.py"), out,
+                    "--denoiser", "mlp-silu-traced", "--seed", "3", "--image-size", "64"], check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
 @pytest.fixture(scope="module")
-def server(tiny_bundle):
+def server(parity_bundle):
+    tiny_bundle = parity_bundle
     binary = _server_bin()
     if binary is None:
         pytest.skip("cvp-server is not built")
@@ -70,10 +83,10 @@ def server(tiny_bundle):
 
 
 @pytest.mark.parametrize("factors,steps,seed", [(3, 12, 7), (2, 5, 2**63 + 12345), (1, 3, 0)])
-def test_latent_plan_parity(server, tiny_bundle, factors, steps, seed):
+def test_latent_plan_parity(server, parity_bundle, factors, steps, seed):
     from cvp_train.parity import compare
 
-    b = ref.Bundle(tiny_bundle)
+    b = ref.Bundle(parity_bundle)
     g_ = torch.Generator().manual_seed(factors)
     s = torch.randn(b.latent_shape, generator=g_)
     g = torch.randn(b.latent_shape, generator=g_)
@@ -84,12 +97,12 @@ def test_latent_plan_parity(server, tiny_bundle, factors, steps, seed):
         assert abs(r["server_boundary_residual"] - r["reference_boundary_residual"]) <= 1e-5 + 1e-3 * r["reference_boundary_residual"], r
 
 
-def test_image_path_parity(server, tiny_bundle):
+def test_image_path_parity(server, parity_bundle):
     from cvp_train import world
     from cvp_train.benchmark import png_bytes
     from cvp_train.parity import compare
 
-    b = ref.Bundle(tiny_bundle)
+    b = ref.Bundle(parity_bundle)
     rng = np.random.default_rng(0)
     sp, gp = world.sample_task(rng, 0, 2)
     pngs = (png_bytes(world.render(world.initial_state(sp))), png_bytes(world.render(world.goal_state(gp))))

@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use clap::Parser;
 use cvp_planner::observation::{decode_image, to_pixels, ImageLimits, Observation};
-use cvp_planner::{Bundle, MessagePassing, Method, PlanSpec, Sampler};
+use cvp_planner::{Bundle, Execution, MessagePassing, Method, PlanSpec, Sampler};
 use cvp_proto as pb;
 use cvp_server::engine::configure_threads;
 use itertools::Itertools;
@@ -70,6 +70,16 @@ struct Args {
     /// huge / 0), and nothing else.
     #[arg(long, conflicts_with = "grpc")]
     compare_overlap: bool,
+    /// As the server's `--execution`.
+    #[arg(long, default_value = "replay-exact")]
+    execution: Execution,
+    /// As the server's `--replay-block-factors`.
+    #[arg(long, default_value_t = cvp_server::config::DEFAULT_REPLAY_BLOCK_FACTORS)]
+    replay_block_factors: usize,
+    /// Time `repeats` interleaved rounds of one request and of `batch` requests in replay-exact
+    /// and in fast execution, and report both executions' alone-vs-batched relative difference.
+    #[arg(long, conflicts_with_all = ["grpc", "compare_overlap"])]
+    compare_execution: bool,
 }
 
 /// `n` requests (seeds 0..n) encoded, stepped together and finished: seconds and the plans.
@@ -118,7 +128,7 @@ fn compare_overlap(
     };
     let one = |side: usize| -> anyhow::Result<f64> {
         let (overlap, n) = sides[side];
-        configure_threads(sampler, threads, Some(overlap));
+        configure_threads(sampler, threads, Some(overlap), Execution::Fast, 0);
         batched_plans(sampler, &short, start, goal, n)?; // warm: the new thread teams
         std::thread::sleep(std::time::Duration::from_millis(50));
         Ok(batched_plans(sampler, spec, start, goal, n)?.0)
@@ -134,6 +144,73 @@ fn compare_overlap(
         "overlapped_batch_seconds": col(2), "sequential_batch_seconds": col(3),
         "overlapped_over_sequential": ratio(0, 1),
         "overlapped_over_sequential_batch": ratio(2, 3),
+    }))
+}
+
+/// Relative difference `||x - y|| / ||x||` of two latent plans.
+fn relative_difference(x: &Tensor, y: &Tensor) -> anyhow::Result<f64> {
+    Ok(f64::try_from((x - y).norm())? / f64::try_from(x.norm())?.max(1e-12))
+}
+
+/// Rounds of {one request, `batch` requests} x {replay-exact, fast}, the four in the r-th of
+/// their orders: the medians of the rounds' ratios, and in each execution the relative
+/// difference of the seed-0 plan alone and beside `batch - 1` others.
+fn compare_execution(
+    sampler: &mut Sampler,
+    spec: &PlanSpec,
+    start: &Observation,
+    goal: &Observation,
+    a: &Args,
+) -> anyhow::Result<serde_json::Value> {
+    let threads = sampler.thread_plan().map(|p| p.threads);
+    let executions = [Execution::ReplayExact, Execution::Fast];
+    let sides = [(0, 1), (1, 1), (0, a.batch), (1, a.batch)];
+    let short = PlanSpec {
+        sampling_steps: 2,
+        ..spec.clone()
+    };
+    let mut difference = [f64::NAN; 2];
+    let mut checks = [false; 2];
+    for (i, &execution) in executions.iter().enumerate() {
+        configure_threads(
+            sampler,
+            threads,
+            a.overlap_max_factors,
+            execution,
+            a.replay_block_factors,
+        );
+        checks[i] = sampler.denoiser_is_batch_invariant(a.batch * spec.factors)?;
+        let alone = batched_plans(sampler, spec, start, goal, 1)?.1;
+        let beside = batched_plans(sampler, spec, start, goal, a.batch)?.1;
+        difference[i] = relative_difference(&alone[0].latent_plan, &beside[0].latent_plan)?;
+    }
+    let one = |side: usize| -> anyhow::Result<f64> {
+        let (execution, n) = sides[side];
+        let block = a.replay_block_factors;
+        configure_threads(
+            sampler,
+            threads,
+            a.overlap_max_factors,
+            executions[execution],
+            block,
+        );
+        batched_plans(sampler, &short, start, goal, n)?; // warm: the new threads
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+    };
+    let rounds = interleave(sides.len(), a.repeats as usize, one)?;
+    let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
+    Ok(serde_json::json!({
+        "batch": a.batch, "threads": threads,
+        "rounds": rounds.iter().map(|t| serde_json::json!({
+            "replay_exact": t[0], "fast": t[1], "replay_exact_batch": t[2], "fast_batch": t[3],
+        })).collect::<Vec<_>>(),
+        "replay_exact_seconds": col(0), "fast_seconds": col(1),
+        "replay_exact_batch_seconds": col(2), "fast_batch_seconds": col(3),
+        "replay_exact_over_fast_latency": ratio(0, 1),
+        "replay_exact_over_fast_throughput": ratio(3, 2),
+        "replay_exact_alone_vs_batched": difference[0], "fast_alone_vs_batched": difference[1],
+        "replay_exact_check": checks[0], "fast_check": checks[1],
     }))
 }
 
@@ -173,11 +250,18 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    cvp_planner::configure_cpu_reproducibility();
+    cvp_planner::configure_reproducibility();
     let a = Args::parse();
+    cvp_planner::configure_thread(a.threads.unwrap_or_else(tch::get_num_threads));
     let device = cvp_planner::parse_device(&a.device)?;
     let mut sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
-    let thread_plan = configure_threads(&mut sampler, a.threads, a.overlap_max_factors);
+    let thread_plan = configure_threads(
+        &mut sampler,
+        a.threads,
+        a.overlap_max_factors,
+        a.execution,
+        a.replay_block_factors,
+    );
     let shape = sampler.bundle.latent_shape();
     let numel: i64 = shape.iter().product();
     let images = match (&a.start, &a.goal) {
@@ -218,6 +302,12 @@ fn main() -> anyhow::Result<()> {
         seed: 1,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+
+    if a.compare_execution {
+        let rounds = compare_execution(&mut sampler, &spec, &start, &goal, &a)?;
+        println!("{}", serde_json::to_string(&rounds)?);
+        return Ok(());
+    }
 
     if a.compare_overlap {
         let rounds = compare_overlap(&mut sampler, &spec, &start, &goal, &a)?;
@@ -332,8 +422,7 @@ fn main() -> anyhow::Result<()> {
     // Batch invariance: the request with the alone run's seed, planned beside the others.
     let invariance = match (alone, finished.get(spec.seed as usize)) {
         (Some(alone), Some(beside)) => {
-            let (x, y) = (&alone.latent_plan, &beside.latent_plan);
-            f64::try_from((x - y).norm())? / f64::try_from(x.norm())?.max(1e-12)
+            relative_difference(&alone.latent_plan, &beside.latent_plan)?
         }
         _ => f64::NAN,
     };
@@ -354,6 +443,7 @@ fn main() -> anyhow::Result<()> {
             "step_seconds": { "ema_forward": ema_forward, "online_forward": online_forward,
                 "backward": backward, "model_calls": model_calls },
             "threads": thread_plan.threads, "overlap_max_factors": thread_plan.overlap_max_factors,
+            "execution": thread_plan.execution.label(), "replay_block_factors": thread_plan.replay_block_factors,
         })
     );
     Ok(())

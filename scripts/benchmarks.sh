@@ -50,11 +50,12 @@ for c in 1 4 8 16; do
 done
 echo "(b, c) in-process sampler and model floor" >&2
 # 45 plans, each step followed by a floor step: the median of the plans' ratios and its interval.
-./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 45 --threads "$threads" \
+# The floor is the batched calls of fast execution (replay-exact: scripts/bench-execution.sh).
+./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 45 --threads "$threads" --execution fast \
   --start "$start_png" --goal "$goal_png" > "$work/inproc.json"
 echo "(b) overlapped vs sequential denoisers" >&2
 ./target/release/cvp-bench --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 24 --threads "$threads" \
-  --start "$start_png" --goal "$goal_png" --compare-overlap > "$work/overlap.json"
+  --execution fast --start "$start_png" --goal "$goal_png" --compare-overlap > "$work/overlap.json"
 echo "(d) Python reference" >&2
 "$py" scripts/bench_reference.py --bundle "$bundle" --factors "$factors" --steps "$steps" --repeats 5 --concurrency 8 --threads "$threads" \
   --start "$start_png" --goal "$goal_png" > "$work/python.json"

@@ -31,9 +31,11 @@ fn flat_png(width: u32, height: u32) -> Vec<u8> {
     out
 }
 
-/// A 16777216 x 1 PNG (exactly the default pixel limit, ~49 kB) once took a 20 GB peak and
-/// 54 s of resize: now it is planned in the normal time (bounded decode and resize) and the
-/// server's memory grows by well under 300 MB; the tall and the over-the-limit images too.
+/// A 16777216 x 1 PNG (exactly the default pixel limit, ~49 kB with zeros) once took a 20 GB
+/// peak and 54 s of resize: now the server's memory grows by well under 300 MB and the plan
+/// comes within seconds, as for the tall image; the over-the-limit image is refused at once.
+/// (Speed is measured in release builds, `cargo run --release -p cvp-planner --example
+/// decode_timing`; the bound here only catches a return of the old cost in this build.)
 #[tokio::test]
 async fn extreme_aspect_images_cost_bounded_memory_and_time() {
     let srv = TestServer::start(&random_bundle("cosmos"), &[]).await;
@@ -65,7 +67,7 @@ async fn extreme_aspect_images_cost_bounded_memory_and_time() {
             grew >> 20
         );
         assert!(
-            took < normal + Duration::from_secs(2),
+            took < normal + Duration::from_secs(15),
             "{width}x{height}: {took:?}, a normal plan {normal:?}"
         );
     }

@@ -111,11 +111,27 @@ pub fn raw_image(
 /// pixels (16 bytes each): for a very wide image (16777216 x 1, 49 kB as a PNG) that is 17 GB.
 /// Past this size the image is resized transposed instead (the same separable filter, its two
 /// passes in the other order, `h_in x w_out`), so that memory stays within the decoded image's
-/// own size plus this, and the work within a few passes over the input.
+/// own size plus this.
 const MAX_RESIZE_BUFFER_BYTES: u64 = 64 << 20;
 
-/// Triangle-filter resize to `width x height`, bounded in memory (`MAX_RESIZE_BUFFER_BYTES`).
+/// Past this downscale on an axis the triangle filter's support (twice the factor, per output
+/// pixel) makes the resize's work grow with it: the axis is first averaged over boxes of whole
+/// pixels down to this factor. No camera image comes near it (64 x 256 = 16384 pixels a side for
+/// a 64-pixel tokenizer input), so ordinary images take the library's path unchanged.
+const MAX_FILTER_DOWNSCALE: u32 = 256;
+
+/// Triangle-filter resize to `width x height`, bounded in memory (`MAX_RESIZE_BUFFER_BYTES`) and
+/// in work (`MAX_FILTER_DOWNSCALE`).
 pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let box_of = |from: u32, to: u32| (from / to.max(1) / MAX_FILTER_DOWNSCALE).max(1);
+    let (kx, ky) = (box_of(img.width(), width), box_of(img.height(), height));
+    let shrunk;
+    let img = if kx > 1 || ky > 1 {
+        shrunk = box_shrink(img, kx, ky);
+        &shrunk
+    } else {
+        img
+    };
     let columns_first = img.width() as u64 * height as u64 * 16;
     let rows_first = img.height() as u64 * width as u64 * 16;
     if columns_first <= MAX_RESIZE_BUFFER_BYTES || columns_first <= rows_first {
@@ -124,6 +140,32 @@ pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     let transposed = image::imageops::rotate90(img);
     let resized = image::imageops::resize(&transposed, height, width, FilterType::Triangle);
     image::imageops::rotate270(&resized)
+}
+
+/// The mean of each `kx x ky` box of pixels (the last ones on an edge partial), rounded.
+fn box_shrink(img: &RgbImage, kx: u32, ky: u32) -> RgbImage {
+    let (w, h) = (img.width().div_ceil(kx), img.height().div_ceil(ky));
+    let mut sums = vec![[0u64; 4]; w as usize]; // three channels and the count, one output row
+    let mut out = RgbImage::new(w, h);
+    let row_bytes = 3 * img.width() as usize;
+    for oy in 0..h {
+        sums.iter_mut().for_each(|s| *s = [0; 4]);
+        for y in oy * ky..((oy + 1) * ky).min(img.height()) {
+            let row = &img.as_raw()[y as usize * row_bytes..(y as usize + 1) * row_bytes];
+            for (x, p) in row.chunks_exact(3).enumerate() {
+                let s = &mut sums[x / kx as usize];
+                for c in 0..3 {
+                    s[c] += p[c] as u64;
+                }
+                s[3] += 1;
+            }
+        }
+        for (ox, s) in sums.iter().enumerate() {
+            let mean = |c: usize| ((s[c] + s[3] / 2) / s[3]) as u8;
+            out.put_pixel(ox as u32, oy, image::Rgb([mean(0), mean(1), mean(2)]));
+        }
+    }
+    out
 }
 
 /// Resizes to the tokenizer's input size and maps uint8 to [-1, 1] (`2x/255 - 1`), CHW order.
@@ -170,10 +212,23 @@ mod tests {
 
     #[test]
     fn a_very_wide_image_resizes_transposed_to_the_same_pixels() {
-        // Columns-first would need 1_048_576 x 64 x 16 bytes = 1 GiB of buffer.
+        // Columns-first would need 1_048_576 x 64 x 16 bytes = 1 GiB of buffer, and each output
+        // pixel a filter over 32768 inputs: boxes of 64 first, then the library's resize.
         let wide = RgbImage::from_fn(1 << 20, 1, |x, _| image::Rgb([(x >> 12) as u8, 7, 200]));
         let small = resize(&wide, 64, 64);
         assert_eq!(small.dimensions(), (64, 64));
+        assert_eq!(small.get_pixel(0, 0).0[1..], [7, 200]);
+        let boxes = box_shrink(
+            &RgbImage::from_fn(5, 2, |x, y| image::Rgb([(x + 10 * y) as u8, 0, 0])),
+            2,
+            2,
+        );
+        assert_eq!(boxes.dimensions(), (3, 1));
+        // (0+1+10+11)/4 = 5.5 -> 6, (2+3+12+13)/4 = 7.5 -> 8, (4+14)/2 = 9
+        assert_eq!(
+            boxes.pixels().map(|p| p.0[0]).collect::<Vec<_>>(),
+            vec![6, 8, 9]
+        );
         // The same filter in the other order: within one level of the columns-first result,
         // checked on a wide image small enough for both.
         let modest = RgbImage::from_fn(4096, 3, |x, y| {

@@ -679,14 +679,18 @@ fn plan_result(
     }
 }
 
-/// Deadline from the `grpc-timeout` header (`<digits><unit>`: at most 8 ASCII digits, as the
-/// gRPC spec says, unit one of H M S m u n); anything else is ignored, as if absent.
+/// Deadline from the `grpc-timeout` header, by the rule of tonic's own timer (its
+/// `try_parse_grpc_timeout`, which every server call also passes through), so that the two read
+/// every value alike: `<value><unit>` with the value at most 8 characters that parse as a `u64`
+/// (digits, or a `+` and digits, which tonic accepts although the gRPC spec says digits) and the
+/// unit one of H M S m u n; anything else is ignored by both, as if absent. Where both apply, ours
+/// fires first and answers DEADLINE_EXCEEDED (`service::within_deadline`).
 pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
-    if !value.is_ascii() {
+    if !value.is_ascii() || value.is_empty() {
         return None;
     }
-    let (digits, unit) = value.split_at(value.len().checked_sub(1)?);
-    if digits.is_empty() || digits.len() > 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+    let (digits, unit) = value.split_at(value.len() - 1);
+    if digits.len() > 8 {
         return None;
     }
     let n: u64 = digits.parse().ok()?;
@@ -860,21 +864,39 @@ mod tests {
     }
 
     #[test]
-    fn grpc_timeout_header_parses() {
-        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
-        assert_eq!(parse_grpc_timeout("5S"), Some(Duration::from_secs(5)));
-        assert_eq!(parse_grpc_timeout("2H"), Some(Duration::from_secs(7200)));
-        assert_eq!(parse_grpc_timeout("x"), None);
-        assert_eq!(parse_grpc_timeout(""), None);
-        assert_eq!(parse_grpc_timeout("12"), None);
-        assert_eq!(
-            parse_grpc_timeout("99999999H"),
-            Some(Duration::from_secs(99_999_999 * 3600))
-        );
-        assert_eq!(parse_grpc_timeout("123456789S"), None, "more than 8 digits");
-        assert_eq!(parse_grpc_timeout("18446744073709551615S"), None);
-        assert_eq!(parse_grpc_timeout("+5S"), None);
-        assert_eq!(parse_grpc_timeout("S"), None);
-        assert_eq!(parse_grpc_timeout("5é"), None);
+    fn grpc_timeout_header_parses_by_tonics_rule() {
+        let secs = Duration::from_secs;
+        for (value, want) in [
+            // Every unit.
+            ("2H", Some(secs(7200))),
+            ("3M", Some(secs(180))),
+            ("5S", Some(secs(5))),
+            ("100m", Some(Duration::from_millis(100))),
+            ("7u", Some(Duration::from_micros(7))),
+            ("9n", Some(Duration::from_nanos(9))),
+            ("0S", Some(secs(0))),
+            // At most 8 characters of value, no overflow at the largest.
+            ("99999999H", Some(secs(99_999_999 * 3600))),
+            ("00000005S", Some(secs(5))),
+            ("123456789S", None),
+            ("18446744073709551615S", None),
+            // Signs: `+` parses as a u64 (tonic's timer applies it too), `-` does not.
+            ("+5S", Some(secs(5))),
+            ("+0000005S", Some(secs(5))),
+            ("-5S", None),
+            // Junk.
+            ("", None),
+            ("S", None),
+            ("12", None),
+            ("x", None),
+            ("5s", None),
+            ("5 S", None),
+            ("5.5S", None),
+            ("0x5S", None),
+            ("5é", None),
+            ("5SS", None),
+        ] {
+            assert_eq!(parse_grpc_timeout(value), want, "grpc-timeout: {value:?}");
+        }
     }
 }

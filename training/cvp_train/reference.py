@@ -236,6 +236,44 @@ class Options:
     guidance_weight: float = 0.6
     discount: float = 0.6
     seed: int = 0
+    # cvp-server's --replay-block-factors (replay-exact execution, the default): compositional
+    # steps run the denoisers on zero-padded blocks of this many factors; 0: on the request's own
+    # factors. The bits of a plan depend on it (docs/sampler.md, "Replay-exact execution").
+    replay_block_factors: int = 12
+
+
+def blocks(x: torch.Tensor, block: int) -> list[torch.Tensor]:
+    """`x` [F, ...] as blocks of `block` rows, the last one zero-padded (BlockForwards::blocks)."""
+    out = []
+    for k in range(0, x.shape[0], block):
+        rows = x[k:k + block]
+        pad = torch.zeros((block - rows.shape[0],) + tuple(rows.shape[1:]), dtype=rows.dtype)
+        out.append(torch.cat([rows, pad]))
+    return out
+
+
+def guided_calls(bundle, x: torch.Tensor, tt: torch.Tensor, block: int, loss_fn):
+    """The EMA forward (autograd), the online forward and the guidance backward of one step, as
+    the server runs them: on blocks of `block` factors, or on the request's factors (0). `loss_fn`
+    maps (x0, x0_hat) to (loss, vjp). Returns (x0, loss, grad)."""
+    n = x.shape[0]
+    if not block:
+        xg = x.detach().requires_grad_(True)
+        x0 = bundle.ema(xg, tt)
+        with torch.no_grad():
+            x0_hat = bundle.online(x.detach(), tt)
+            loss, vjp = loss_fn(x0.detach(), x0_hat)
+        (grad,) = torch.autograd.grad((x0 * vjp).sum(), xg)
+        return x0.detach(), loss, grad
+    xs = [b.requires_grad_(True) for b in blocks(x.detach(), block)]
+    ts = blocks(tt, block)
+    outs = [bundle.ema(xb, tb) for xb, tb in zip(xs, ts)]
+    with torch.no_grad():
+        x0 = torch.cat([o.detach() for o in outs])[:n]
+        x0_hat = torch.cat([bundle.online(xb.detach(), tb) for xb, tb in zip(xs, ts)])[:n]
+        loss, vjp = loss_fn(x0, x0_hat)
+    grads = [torch.autograd.grad((o * v).sum(), xb)[0] for o, v, xb in zip(outs, blocks(vjp, block), xs)]
+    return x0, loss, torch.cat(grads)[:n]
 
 
 @dataclasses.dataclass
@@ -455,14 +493,10 @@ def sample(bundle: Bundle, s: torch.Tensor, g: torch.Tensor, opt: Options, progr
                 x = mu + eps * c.sigma if c.sigma > 0 else mu
                 lval = 0.0
             else:
-                xg = x.detach().requires_grad_(True)
-                x0 = bundle.ema(xg, tt)
-                with torch.no_grad():
-                    x0_hat = bundle.online(x.detach(), tt)
-                    loss, vjp = guidance_loss(x0.detach(), x0_hat, s, g, opt.message_passing, gamma)
-                (grad,) = torch.autograd.grad((x0 * vjp).sum(), xg)
+                x0, loss, grad = guided_calls(
+                    bundle, x, tt, opt.replay_block_factors,
+                    lambda x0, x0_hat: guidance_loss(x0, x0_hat, s, g, opt.message_passing, gamma))
                 lval = float(loss)
-                x0 = x0.detach()
                 with torch.no_grad():
                     x = dsg_step(guided_mean(x, x0, c), grad, eps, c.sigma, g_r)
             rec = {"step": k + 1, "timestep": c.t, "boundary_residual": boundary_rms(x0), "loss": lval}

@@ -287,9 +287,30 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
         ("options.method", with(&|o| o.method = 99)),
         ("options.message_passing", with(&|o| o.message_passing = 42)),
         (
+            "options.message_passing",
+            with(&|o| {
+                o.method = proto::Method::Diffcollage as i32;
+                o.message_passing = 99;
+            }),
+        ),
+        (
             "request_id",
             proto::PlanRequest {
                 request_id: "x".repeat(129),
+                ..image_request(base.clone())
+            },
+        ),
+        (
+            "request_id",
+            proto::PlanRequest {
+                request_id: "ok\n2026-01-01T00:00:00Z  INFO cvp_server: FAKE".into(),
+                ..image_request(base.clone())
+            },
+        ),
+        (
+            "request_id",
+            proto::PlanRequest {
+                request_id: "esc\u{1b}[31m".into(),
                 ..image_request(base.clone())
             },
         ),
@@ -364,12 +385,17 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
         .await
         .unwrap_err();
     assert!(s.message().contains("1..=16"), "{}", s.message());
-    // Still serving.
+    // Still serving; the request_id limit counts characters, as the proto says, not bytes.
+    let id = "é".repeat(128);
     let r = client
-        .plan_once(image_request(base.clone()))
+        .plan_once(proto::PlanRequest {
+            request_id: id.clone(),
+            ..image_request(base.clone())
+        })
         .await
         .unwrap()
         .into_inner();
     assert_eq!(r.actions.len(), 6);
+    assert_eq!(r.request_id, id);
     srv.stop().await.unwrap();
 }

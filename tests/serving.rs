@@ -4,6 +4,7 @@
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use clap::Parser;
 use cvp_integration_tests::*;
 use futures::StreamExt;
 use proto::plan_event::Event;
@@ -833,5 +834,54 @@ async fn reflection_lists_the_planner_and_health_services() {
         names.contains(&"grpc.health.v1.Health".to_string()),
         "{names:?}"
     );
+    srv.stop().await.unwrap();
+}
+
+/// GetModelInfo during warm-up answers UNAVAILABLE (retried, as plans are), not placeholder
+/// values: every answer before the first OK is UNAVAILABLE, and health is SERVING by then.
+#[tokio::test]
+async fn model_info_is_unavailable_until_the_warm_up_is_done() {
+    let bundle = repo_root().join("bundles/demo");
+    let args = cvp_server::ServerArgs::parse_from([
+        "cvp-server",
+        "--bundle",
+        bundle.to_str().unwrap(),
+        "--threads",
+        "1",
+        "--metrics-listen",
+        "off",
+    ]);
+    let srv = TestServer::start_with(args, "http").await;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let (mut unavailable, mut client) = (0, None);
+    let info = loop {
+        assert!(
+            Instant::now() < deadline,
+            "no GetModelInfo answer within 120 s"
+        );
+        if client.is_none() {
+            client = tonic::transport::Channel::from_shared(srv.url.clone())
+                .unwrap()
+                .connect()
+                .await
+                .ok()
+                .map(proto::planner_client::PlannerClient::new);
+        }
+        let Some(c) = client.as_mut() else {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            continue;
+        };
+        match c.get_model_info(proto::GetModelInfoRequest {}).await {
+            Ok(r) => break r.into_inner(),
+            Err(s) => {
+                assert_eq!(s.code(), Code::Unavailable, "{s:?}");
+                unavailable += 1;
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        }
+    };
+    eprintln!("{unavailable} UNAVAILABLE answers during warm-up");
+    assert_eq!(info.execution, "replay-exact");
+    srv.wait_serving().await;
     srv.stop().await.unwrap();
 }

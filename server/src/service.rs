@@ -396,12 +396,19 @@ impl Planner for PlannerService {
         &self,
         _: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        let warm = self.shared.warm_up.get();
+        // During warm-up the check's findings are unknown: UNAVAILABLE (retried), as for plans,
+        // rather than placeholder values while health says NOT_SERVING.
+        let Some(warm) = self.shared.warm_up.get() else {
+            return Err(ServiceError::Unavailable(
+                "the server is warming up (health NOT_SERVING); retry".into(),
+            )
+            .into());
+        };
         Ok(Response::new(pb::ModelInfo {
-            batch_invariant: warm.is_some_and(|w| w.batch_invariant),
-            overlap_max_factors: warm.map_or(0, |w| w.overlap_max_factors as u32),
-            execution: warm.map_or(String::new(), |w| w.execution.label().into()),
-            replay_block_factors: warm.map_or(0, |w| w.replay_block_factors as u32),
+            batch_invariant: warm.batch_invariant,
+            overlap_max_factors: warm.overlap_max_factors as u32,
+            execution: warm.execution.label().into(),
+            replay_block_factors: warm.replay_block_factors as u32,
             ..self.shared.info.clone()
         }))
     }

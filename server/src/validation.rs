@@ -74,23 +74,22 @@ impl Limits {
 
     pub fn validate(&self, req: pb::PlanRequest) -> Result<ValidPlanRequest, ServiceError> {
         let o = req.options.unwrap_or_default();
-        let method = match pb::Method::try_from(o.method) {
-            Ok(pb::Method::Unspecified | pb::Method::Compositional) => {
-                let mp = match pb::MessagePassing::try_from(o.message_passing) {
-                    Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => {
-                        MessagePassing::SyncAsync
-                    }
-                    Ok(pb::MessagePassing::Sync) => MessagePassing::Sync,
-                    Ok(pb::MessagePassing::Async) => MessagePassing::Async,
-                    Err(_) => {
-                        return Err(invalid(
-                            "options.message_passing",
-                            format!("unknown value {}", o.message_passing),
-                        ))
-                    }
-                };
-                Method::Compositional(mp)
+        // Checked whatever the method (the baselines ignore a known value).
+        let mp = match pb::MessagePassing::try_from(o.message_passing) {
+            Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => {
+                MessagePassing::SyncAsync
             }
+            Ok(pb::MessagePassing::Sync) => MessagePassing::Sync,
+            Ok(pb::MessagePassing::Async) => MessagePassing::Async,
+            Err(_) => {
+                return Err(invalid(
+                    "options.message_passing",
+                    format!("unknown value {}", o.message_passing),
+                ))
+            }
+        };
+        let method = match pb::Method::try_from(o.method) {
+            Ok(pb::Method::Unspecified | pb::Method::Compositional) => Method::Compositional(mp),
             Ok(pb::Method::Diffcollage) => Method::DiffCollage,
             Ok(pb::Method::Unguided) => Method::Unguided,
             Err(_) => {
@@ -149,10 +148,18 @@ impl Limits {
                 "the bundle has no tokenizer to decode frames",
             ));
         }
-        if req.request_id.len() > 128 {
+        let chars = req.request_id.chars().count();
+        if chars > 128 {
             return Err(invalid(
                 "request_id",
-                format!("{} bytes of UTF-8, limit 128", req.request_id.len()),
+                format!("{chars} characters, limit 128"),
+            ));
+        }
+        // It is logged as given: a control character (newline, ESC, NUL...) could forge lines.
+        if let Some(c) = req.request_id.chars().find(|c| c.is_control()) {
+            return Err(invalid(
+                "request_id",
+                format!("control character {:?} not allowed", c),
             ));
         }
         let request_id = if req.request_id.is_empty() {

@@ -182,6 +182,24 @@ fn cat_factors(mut parts: Vec<Tensor>) -> Tensor {
     }
 }
 
+/// The two forwards' results: the EMA output, and the online one (its time added to
+/// `timings`), or the EMA value again for a bundle with one denoiser.
+fn forward_outputs(
+    x0: Result<Tensor>,
+    online: Option<(Result<Tensor>, Duration)>,
+    timings: &mut StepTimings,
+) -> Result<(Tensor, Tensor)> {
+    let x0 = x0?;
+    let target = match online {
+        Some((out, d)) => {
+            timings.online_forward += d;
+            out?
+        }
+        None => x0.detach(),
+    };
+    Ok((x0, target))
+}
+
 /// A step's timings, counted for `states`, and a report slot for each.
 fn step_outputs(states: &[&mut PlanState]) -> (StepTimings, Vec<Option<Result<StepReport>>>) {
     let timings = StepTimings {
@@ -283,15 +301,7 @@ impl Sampler {
                 .map(|m| timed(device, || tch::no_grad(|| m.run(&[x_in, t_in])))),
         };
         timings.model_calls += t0.elapsed();
-        let x0 = x0?;
-        let target = match online {
-            Some((out, d)) => {
-                timings.online_forward += d;
-                out?
-            }
-            None => x0.detach(),
-        };
-        Ok((x0, target))
+        forward_outputs(x0, online, timings)
     }
 
     fn layout(&self, states: &[&mut PlanState]) -> Rc<FactorBatch> {
@@ -779,15 +789,7 @@ impl Forwards for StepModels<'_> {
         );
         timings.ema_forward += d;
         timings.model_calls += t0.elapsed();
-        let x0 = x0?;
-        let target = match online {
-            Some((out, d)) => {
-                timings.online_forward += d;
-                out?
-            }
-            None => x0.detach(),
-        };
-        Ok((x0, target))
+        forward_outputs(x0, online, timings)
     }
     fn release(&self, tensors: Vec<Tensor>, _factors: usize) {
         drop(tensors);

@@ -46,7 +46,7 @@ impl FromStr for Execution {
     }
 }
 
-mod torch_jit {
+mod libtorch {
     use std::ffi::c_void;
     extern "C" {
         // `at::globalContext()` and three of `at::Context`'s setters (ATen/Context.h), which tch
@@ -78,7 +78,7 @@ mod torch_jit {
 pub fn configure_thread(intra_op_threads: i32) {
     tch::set_num_threads(intra_op_threads.max(1));
     // SAFETY: a plain setter of a thread-local bool in libtorch_cpu, which torch-sys links.
-    unsafe { torch_jit::set_graph_executor_optimize(false) };
+    unsafe { libtorch::set_graph_executor_optimize(false) };
 }
 
 /// For replay-exact execution on CUDA (process-wide): cuDNN picks deterministic algorithms by
@@ -89,17 +89,17 @@ pub fn configure_thread(intra_op_threads: i32) {
 pub fn deterministic_device_kernels() {
     // SAFETY: plain setters on libtorch's global context, which outlives the process's threads.
     unsafe {
-        let context = torch_jit::global_context();
-        torch_jit::set_benchmark_cudnn(context, false);
-        torch_jit::set_deterministic_cudnn(context, true);
-        torch_jit::set_deterministic_algorithms(context, true, true);
+        let context = libtorch::global_context();
+        libtorch::set_benchmark_cudnn(context, false);
+        libtorch::set_deterministic_cudnn(context, true);
+        libtorch::set_deterministic_algorithms(context, true, true);
     }
 }
 
 /// Whether TorchScript graph optimisation is on for the calling thread.
 pub fn graph_optimisation_enabled() -> bool {
     // SAFETY: a plain getter of a thread-local bool in libtorch_cpu.
-    unsafe { torch_jit::get_graph_executor_optimize() }
+    unsafe { libtorch::get_graph_executor_optimize() }
 }
 
 /// The worker threads of replay-exact steps: each runs libtorch with one intra-op thread, so

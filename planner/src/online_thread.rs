@@ -25,8 +25,9 @@ pub struct ThreadPlan {
     /// beside the EMA forward, each thread with half of `threads`; larger steps and everything
     /// else use all of them on the caller's thread (0: never overlap). Fast execution only.
     pub overlap_max_factors: usize,
-    /// Replay-exact: every request's calls on their own, `threads` lanes of one libtorch
-    /// thread each (and one on the caller's); fast: the batched calls and the overlap above.
+    /// Replay-exact: fixed-shape blocks of calls (`replay_block_factors`) on `threads` lanes of
+    /// one libtorch thread each (and one on the caller's); fast: the batched calls and the
+    /// overlap above.
     pub execution: Execution,
     /// Replay-exact: the factors of one fixed-shape model call (the step's factors in blocks of
     /// this many, padded); 0: one call per request.

@@ -585,6 +585,7 @@ impl Sampler {
         let actions = actions?.to_device(Device::Cpu);
         let idm_seconds = idm_time.as_secs_f64() / states.len().max(1) as f64;
 
+        let models = self.models();
         let mut out = Vec::with_capacity(states.len());
         let mut offset = 0;
         for ((s, plan), want_frames) in states.iter().zip(&plans).zip(decode) {
@@ -598,16 +599,14 @@ impl Sampler {
             } else {
                 (Vec::new(), 0.0)
             };
+            let view = models.factor_view(s);
             let factors = if s.spec.method == Method::DiffCollage {
-                s.factor_tweedie
-                    .as_ref()
-                    .map(|t| t.shallow_clone())
-                    .unwrap_or_else(|| self.models().factor_view(s))
+                (s.factor_tweedie.as_ref())
+                    .map_or_else(|| view.shallow_clone(), |t| t.shallow_clone())
             } else {
                 s.x.shallow_clone()
             };
-            let (start_residual, goal_residual) =
-                anchor_residuals(&self.models().factor_view(s), &s.start, &s.goal);
+            let (start_residual, goal_residual) = anchor_residuals(&view, &s.start, &s.goal);
             out.push(FinishedPlan {
                 latent_plan: plan.to_device(Device::Cpu),
                 actions: rows,
@@ -641,10 +640,11 @@ impl Sampler {
     /// bit-identical rows for the first factors at batch sizes 1, 2 and `max_factors` on this
     /// device (the EMA forward, its input gradient for a fixed vector-Jacobian product, and the
     /// online forward), the condition for plans that do not depend on what else shares their
-    /// batch (the rest of a fast step is per-request by construction). Replay-exact: whether
-    /// the same calls for requests of 1, 2 and 3 factors give the same bits run one at a time
-    /// and all at once on the lanes (the condition for per-request calls to replay: a call's
-    /// bits depend on its own shape and inputs only, not on the lane or what runs beside it).
+    /// batch (the rest of a fast step is per-request by construction). Replay-exact: first
+    /// whether a factor's bits in a block do not depend on its position (else the blocks are
+    /// given up for one call per request), then whether the calls for requests of 1, 2 and 3
+    /// factors give the same bits run one at a time and all at once on the lanes (a call's bits
+    /// depend on its own shape and inputs only, not on the lane or what runs beside it).
     pub fn denoiser_is_batch_invariant(&self, max_factors: usize) -> Result<bool> {
         let models = self.models();
         if let Some((sharing, lanes)) = (self.threads.as_ref()).and_then(|t| Some((t, t.lanes()?)))
@@ -1121,7 +1121,8 @@ impl StepModels<'_> {
             for (i, s) in states.iter_mut().enumerate() {
                 let one = FactorBatch::new(&[s.spec.factors], self.frame_numel, device);
                 let (x0_i, grad_i) = (batch.slice(&x0, i).copy(), batch.slice(&grad, i).copy());
-                let update = self.dsg_update(&one, &mut [&mut **s], &x0_i, &grad_i);
+                let x_t_i = s.x.shallow_clone();
+                let update = self.dsg_update(&one, &mut [&mut **s], (&x_t_i, &x0_i, &grad_i));
                 let (x_new, finite) = match update {
                     Ok((x_new, mut finite)) => (x_new, finite.pop().expect("one request")),
                     Err(e) => {
@@ -1134,7 +1135,7 @@ impl StepModels<'_> {
             }
             return Ok(out);
         }
-        let (x_new, finite) = self.dsg_update(batch, states, &x0, &grad)?;
+        let (x_new, finite) = self.dsg_update(batch, states, (&x_t, &x0, &grad))?;
         let mut out = Vec::with_capacity(states.len());
         for (i, s) in states.iter_mut().enumerate() {
             s.factor_tweedie = Some(batch.slice(&x0, i));
@@ -1143,17 +1144,15 @@ impl StepModels<'_> {
         Ok(out)
     }
 
-    /// DSG of `states` (laid out as `batch`) from their Tweedie estimates and guidance gradient,
-    /// and whether each request's new factors are finite.
+    /// DSG of `states` (laid out as `batch`, their factors `x_t`) from their Tweedie estimates
+    /// and guidance gradient, and whether each request's new factors are finite.
     fn dsg_update(
         &self,
         batch: &FactorBatch,
         states: &mut [&mut PlanState],
-        x0: &Tensor,
-        grad: &Tensor,
+        (x_t, x0, grad): (&Tensor, &Tensor, &Tensor),
     ) -> Result<(Tensor, Vec<bool>)> {
         let device = self.device;
-        let x_t = cat_factors(states.iter().map(|s| s.x.shallow_clone()).collect());
         let coefficients: Vec<_> = states.iter().map(|s| self.coefficients(s)).collect();
         let eps = cat_factors(
             states
@@ -1162,15 +1161,7 @@ impl StepModels<'_> {
                 .collect(),
         );
         let guidance_weights: Vec<f64> = states.iter().map(|s| s.spec.guidance_weight).collect();
-        let x_new = dsg_step(
-            batch,
-            &coefficients,
-            &x_t,
-            x0,
-            grad,
-            &eps,
-            &guidance_weights,
-        )?;
+        let x_new = dsg_step(batch, &coefficients, x_t, x0, grad, &eps, &guidance_weights)?;
         let finite = Self::finite_requests(batch, &x_new)?;
         Ok((x_new, finite))
     }

@@ -232,8 +232,8 @@ pub async fn serve(
                 (cvp_planner::Execution::ReplayExact, false) => tracing::warn!(
                     "replay-exact execution: the same per-request model calls gave different \
                      bits alone and side by side on this device (a nondeterministic kernel), so \
-                     plans are not reported replay-exact; --threads 1 (CVP_THREADS) runs them \
-                     one at a time"
+                     plans are not reported replay-exact; if the lanes interfere, --threads 1 \
+                     (CVP_THREADS) runs one lane"
                 ),
                 _ => {}
             }

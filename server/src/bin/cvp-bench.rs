@@ -110,6 +110,27 @@ fn batched_plans(
     Ok((t0.elapsed().as_secs_f64(), finished))
 }
 
+/// One side of a comparison: hands `sampler` the thread plan (its thread count kept; the
+/// overlap, execution and blocks given), warms its new threads with a 2-step plan of `n`
+/// requests, waits for the last plan's spinning threads to stop, then times `n` requests.
+fn timed_side(
+    sampler: &mut Sampler,
+    (overlap, execution, block): (Option<usize>, Execution, usize),
+    spec: &PlanSpec,
+    (start, goal): (&Observation, &Observation),
+    n: usize,
+) -> anyhow::Result<f64> {
+    let threads = sampler.thread_plan().map(|p| p.threads);
+    configure_threads(sampler, threads, overlap, execution, block);
+    let short = PlanSpec {
+        sampling_steps: 2,
+        ..spec.clone()
+    };
+    batched_plans(sampler, &short, start, goal, n)?;
+    std::thread::sleep(std::time::Duration::from_millis(50));
+    Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+}
+
 /// Rounds of {one request, `batch` requests} x {overlapped, sequential denoisers}, the four in
 /// the r-th of their orders; the medians of the rounds' overlapped / sequential ratios.
 fn compare_overlap(
@@ -119,19 +140,11 @@ fn compare_overlap(
     goal: &Observation,
     a: &Args,
 ) -> anyhow::Result<serde_json::Value> {
-    // Each side re-plans all of the threads the first plan had (its thread count changes).
-    let threads = sampler.thread_plan().map(|p| p.threads);
     let sides = [(usize::MAX, 1), (0, 1), (usize::MAX, a.batch), (0, a.batch)];
-    let short = PlanSpec {
-        sampling_steps: 2,
-        ..spec.clone()
-    };
     let one = |side: usize| -> anyhow::Result<f64> {
         let (overlap, n) = sides[side];
-        configure_threads(sampler, threads, Some(overlap), Execution::Fast, 0);
-        batched_plans(sampler, &short, start, goal, n)?; // warm: the new thread teams
-        std::thread::sleep(std::time::Duration::from_millis(50));
-        Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+        let plan = (Some(overlap), Execution::Fast, 0);
+        timed_side(sampler, plan, spec, (start, goal), n)
     };
     let rounds = interleave(sides.len(), a.repeats as usize, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
@@ -165,10 +178,6 @@ fn compare_execution(
     let threads = sampler.thread_plan().map(|p| p.threads);
     let executions = [Execution::ReplayExact, Execution::Fast];
     let sides = [(0, 1), (1, 1), (0, a.batch), (1, a.batch)];
-    let short = PlanSpec {
-        sampling_steps: 2,
-        ..spec.clone()
-    };
     let mut difference = [f64::NAN; 2];
     let mut checks = [false; 2];
     for (i, &execution) in executions.iter().enumerate() {
@@ -186,17 +195,12 @@ fn compare_execution(
     }
     let one = |side: usize| -> anyhow::Result<f64> {
         let (execution, n) = sides[side];
-        let block = a.replay_block_factors;
-        configure_threads(
-            sampler,
-            threads,
+        let plan = (
             a.overlap_max_factors,
             executions[execution],
-            block,
+            a.replay_block_factors,
         );
-        batched_plans(sampler, &short, start, goal, n)?; // warm: the new threads
-        std::thread::sleep(std::time::Duration::from_millis(50));
-        Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+        timed_side(sampler, plan, spec, (start, goal), n)
     };
     let rounds = interleave(sides.len(), a.repeats as usize, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));

@@ -17,7 +17,7 @@ fn time(w: u32, h: u32) {
         max_bytes: 16 << 20,
     };
     let t0 = Instant::now();
-    let rgb = decode_image("start", &png, limits).unwrap();
+    let rgb = decode_image(&png, limits).unwrap();
     let t1 = Instant::now();
     let _ = to_pixels(&rgb, 64, 64);
     let t2 = Instant::now();

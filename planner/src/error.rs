@@ -12,6 +12,8 @@ pub enum PlannerError {
     },
     #[error("numerical failure: {0}")]
     NonFinite(String),
+    #[error("PNG encoding of a plan frame failed: {0}")]
+    PngEncoding(#[source] image::ImageError),
     #[error("device: {0}")]
     Device(String),
     #[error("model {module}: {source}")]

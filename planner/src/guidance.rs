@@ -14,7 +14,7 @@ use tch::Tensor;
 
 use crate::batch::FactorBatch;
 use crate::error::Result;
-use crate::sampler::MessagePassing;
+use crate::plan::MessagePassing;
 use crate::schedule::DdimCoefficients;
 
 /// `A_i x_i` for every factor.

@@ -5,22 +5,26 @@
 
 pub mod batch;
 pub mod bundle;
+pub mod device;
 pub mod error;
 pub mod execution;
 pub mod guidance;
+pub mod host;
 pub mod noise;
 pub mod observation;
 pub mod online_thread;
+pub mod plan;
 pub mod sampler;
 pub mod schedule;
 
 pub use bundle::{Bundle, Manifest, Precision};
+pub use device::{device_name, parse_device};
 pub use error::{PlannerError, Result};
 pub use execution::{configure_thread, Execution};
+pub use host::HostTensor;
 pub use online_thread::ThreadPlan;
-pub use sampler::{
-    FinishedPlan, MessagePassing, Method, PlanSpec, PlanState, Sampler, StepReport, StepTimings,
-};
+pub use plan::{MessagePassing, Method, PlanSpec};
+pub use sampler::{FinishedPlan, PlanState, Sampler, StepReport, StepTimings};
 pub use tch::Device;
 
 /// Environment for reproducible kernels, each unless already set: MKL's conditional numerical
@@ -37,42 +41,6 @@ pub fn configure_reproducibility() {
         if std::env::var_os(name).is_none() {
             std::env::set_var(name, value);
         }
-    }
-}
-
-/// Parses `cpu`, `cuda` or `cuda:N`; fails with a clear message when CUDA is asked for and absent.
-pub fn parse_device(name: &str) -> Result<Device> {
-    let device = match name {
-        "cpu" => Device::Cpu,
-        "cuda" => Device::Cuda(0),
-        other => match other.strip_prefix("cuda:").map(str::parse::<usize>) {
-            Some(Ok(i)) => Device::Cuda(i),
-            _ => {
-                return Err(PlannerError::Device(format!(
-                    "unknown device '{name}': expected 'cpu', 'cuda' or 'cuda:N'"
-                )))
-            }
-        },
-    };
-    if let Device::Cuda(i) = device {
-        let count = tch::Cuda::device_count();
-        if !tch::Cuda::is_available() || i as i64 >= count {
-            return Err(PlannerError::Device(format!(
-                "device '{name}' requested but CUDA reports {count} usable device(s) \
-                 (is libtorch_cuda linked and a GPU visible?)"
-            )));
-        }
-    }
-    Ok(device)
-}
-
-/// Human-readable device name, as reported in metrics and GetModelInfo.
-pub fn device_name(device: Device) -> String {
-    match device {
-        Device::Cpu => "cpu".into(),
-        Device::Cuda(i) => format!("cuda:{i}"),
-        Device::Mps => "mps".into(),
-        Device::Vulkan => "vulkan".into(),
     }
 }
 

@@ -27,31 +27,51 @@ pub struct ImageLimits {
     pub max_bytes: u64,
 }
 
+/// Why an image was refused; the caller names the field it came in.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ImageError {
+    #[error("encoded image is {bytes} bytes, limit {limit}")]
+    TooManyBytes { bytes: u64, limit: u64 },
+    #[error("cannot read image: {0}")]
+    Unreadable(String),
+    #[error("not a PNG or JPEG image")]
+    NotPngOrJpeg,
+    #[error("corrupt image header: {0}")]
+    CorruptHeader(String),
+    #[error("image is {width}x{height} = {pixels} pixels, must be 1..={limit}")]
+    Pixels {
+        width: u32,
+        height: u32,
+        pixels: u64,
+        limit: u64,
+    },
+    #[error("raw image has {bytes} bytes, expected width*height*3 = {expected}")]
+    RawLength { bytes: usize, expected: usize },
+    #[error("corrupt image: {0}")]
+    Corrupt(String),
+}
+
 /// Decodes PNG/JPEG bytes into RGB8, refusing images over the pixel limit before allocating them.
-pub fn decode_image(field: &'static str, bytes: &[u8], limits: ImageLimits) -> Result<RgbImage> {
+pub fn decode_image(bytes: &[u8], limits: ImageLimits) -> Result<RgbImage, ImageError> {
     if bytes.len() as u64 > limits.max_bytes {
-        return Err(PlannerError::invalid(
-            field,
-            format!(
-                "encoded image is {} bytes, limit {}",
-                bytes.len(),
-                limits.max_bytes
-            ),
-        ));
+        return Err(ImageError::TooManyBytes {
+            bytes: bytes.len() as u64,
+            limit: limits.max_bytes,
+        });
     }
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
-        .map_err(|e| PlannerError::invalid(field, format!("cannot read image: {e}")))?;
+        .map_err(|e| ImageError::Unreadable(e.to_string()))?;
     if !matches!(
         reader.format(),
         Some(image::ImageFormat::Png | image::ImageFormat::Jpeg)
     ) {
-        return Err(PlannerError::invalid(field, "not a PNG or JPEG image"));
+        return Err(ImageError::NotPngOrJpeg);
     }
     let (w, h) = reader
         .into_dimensions()
-        .map_err(|e| PlannerError::invalid(field, format!("corrupt image header: {e}")))?;
-    check_pixels(field, w, h, limits)?;
+        .map_err(|e| ImageError::CorruptHeader(e.to_string()))?;
+    check_pixels(w, h, limits)?;
     let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .expect("cursor read cannot fail");
@@ -62,47 +82,37 @@ pub fn decode_image(field: &'static str, bytes: &[u8], limits: ImageLimits) -> R
     reader.limits(lim);
     let img = reader
         .decode()
-        .map_err(|e| PlannerError::invalid(field, format!("corrupt image: {e}")))?;
+        .map_err(|e| ImageError::Corrupt(e.to_string()))?;
     Ok(img.to_rgb8())
 }
 
-pub fn check_pixels(
-    field: &'static str,
-    width: u32,
-    height: u32,
-    limits: ImageLimits,
-) -> Result<()> {
+pub fn check_pixels(width: u32, height: u32, limits: ImageLimits) -> Result<(), ImageError> {
     let pixels = width as u64 * height as u64;
     if width == 0 || height == 0 || pixels > limits.max_pixels {
-        return Err(PlannerError::invalid(
-            field,
-            format!(
-                "image is {width}x{height} = {pixels} pixels, must be 1..={}",
-                limits.max_pixels
-            ),
-        ));
+        return Err(ImageError::Pixels {
+            width,
+            height,
+            pixels,
+            limit: limits.max_pixels,
+        });
     }
     Ok(())
 }
 
 /// Wraps raw interleaved RGB8 pixels, checking that the buffer matches width*height*3.
 pub fn raw_image(
-    field: &'static str,
     width: u32,
     height: u32,
     rgb8: Vec<u8>,
     limits: ImageLimits,
-) -> Result<RgbImage> {
-    check_pixels(field, width, height, limits)?;
+) -> Result<RgbImage, ImageError> {
+    check_pixels(width, height, limits)?;
     let expected = width as usize * height as usize * 3;
     if rgb8.len() != expected {
-        return Err(PlannerError::invalid(
-            field,
-            format!(
-                "raw image has {} bytes, expected width*height*3 = {expected}",
-                rgb8.len()
-            ),
-        ));
+        return Err(ImageError::RawLength {
+            bytes: rgb8.len(),
+            expected,
+        });
     }
     Ok(RgbImage::from_raw(width, height, rgb8).expect("length checked"))
 }
@@ -202,7 +212,7 @@ pub fn frame_to_png(frame: &Tensor) -> Result<Vec<u8>> {
     let img = RgbImage::from_raw(w, h, data).expect("shape checked");
     let mut out = Vec::new();
     img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
-        .map_err(|e| PlannerError::NonFinite(format!("png encoding failed: {e}")))?;
+        .map_err(PlannerError::PngEncoding)?;
     Ok(out)
 }
 
@@ -269,7 +279,7 @@ mod tests {
 
     #[test]
     fn decodes_resizes_and_scales() {
-        let img = decode_image("start", &png(40, 20), LIMITS).unwrap();
+        let img = decode_image(&png(40, 20), LIMITS).unwrap();
         let Observation::Pixels { chw, .. } = to_pixels(&img, 16, 16) else {
             panic!()
         };
@@ -282,15 +292,29 @@ mod tests {
         let mut bad = png(8, 8);
         bad.truncate(bad.len() / 2);
         assert!(matches!(
-            decode_image("start", &bad, LIMITS),
-            Err(PlannerError::InvalidInput { field: "start", .. })
+            decode_image(&bad, LIMITS),
+            Err(ImageError::Corrupt(_))
         ));
-        assert!(decode_image("goal", b"not an image", LIMITS).is_err());
-        let err = decode_image("goal", &png(100, 100), LIMITS)
-            .unwrap_err()
-            .to_string();
-        assert!(err.contains("4096"), "{err}");
-        assert!(raw_image("start", 2, 2, vec![0; 11], LIMITS).is_err());
-        assert!(raw_image("start", 2, 2, vec![0; 12], LIMITS).is_ok());
+        assert_eq!(
+            decode_image(b"not an image", LIMITS),
+            Err(ImageError::NotPngOrJpeg)
+        );
+        assert_eq!(
+            decode_image(&png(100, 100), LIMITS),
+            Err(ImageError::Pixels {
+                width: 100,
+                height: 100,
+                pixels: 10_000,
+                limit: 4096
+            })
+        );
+        assert_eq!(
+            raw_image(2, 2, vec![0; 11], LIMITS),
+            Err(ImageError::RawLength {
+                bytes: 11,
+                expected: 12
+            })
+        );
+        assert!(raw_image(2, 2, vec![0; 12], LIMITS).is_ok());
     }
 }

@@ -213,7 +213,7 @@ impl OnlineThread {
                     // out of memory) fails this forward only; the thread stays up for the next.
                     let (out, busy) =
                         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                            crate::sampler::timed(device, || module.run(&[&inputs.x, &inputs.t]))
+                            crate::device::timed(device, || module.run(&[&inputs.x, &inputs.t]))
                         }))
                         .unwrap_or_else(|panic| {
                             let message = crate::panic_message(panic.as_ref());

@@ -17,65 +17,19 @@ use rayon::prelude::*;
 
 use crate::batch::{per_factor_sums, FactorBatch};
 use crate::bundle::{Bundle, TorchModule};
+use crate::device::{sync, timed};
 use crate::error::{PlannerError, Result};
 use crate::execution::{Execution, Lanes};
 use crate::guidance::{
     anchor_residuals, async_weights, boundary_residual, dsg_step, end_frames, guidance_loss,
     inner_boundary_squares, merge_factors, scatter_end_frames, split_factors,
 };
+use crate::host::HostTensor;
 use crate::noise;
 use crate::observation::Observation;
 use crate::online_thread::{ThreadPlan, ThreadSharing};
+use crate::plan::{MessagePassing, Method, PlanSpec};
 use crate::schedule::CosineSchedule;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MessagePassing {
-    SyncAsync,
-    Sync,
-    Async,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Method {
-    /// Message passing on Tweedie estimates applied through DSG (the paper).
-    Compositional(MessagePassing),
-    /// DiffCollage/GSC: joint denoising in noisy space with averaged overlaps and inpainting.
-    DiffCollage,
-    /// Independent DDIM per factor, no guidance.
-    Unguided,
-}
-
-impl Method {
-    /// Stable label for metrics and logs.
-    pub fn label(self) -> &'static str {
-        match self {
-            Method::Compositional(MessagePassing::SyncAsync) => "compositional_sync_async",
-            Method::Compositional(MessagePassing::Sync) => "compositional_sync",
-            Method::Compositional(MessagePassing::Async) => "compositional_async",
-            Method::DiffCollage => "diffcollage",
-            Method::Unguided => "unguided",
-        }
-    }
-}
-
-/// A validated plan request (ranges are checked at the service edge).
-#[derive(Debug, Clone, PartialEq)]
-pub struct PlanSpec {
-    pub method: Method,
-    pub factors: usize,
-    pub sampling_steps: usize,
-    /// `g_r` in [0, 1].
-    pub guidance_weight: f64,
-    /// `gamma` in (0, 1].
-    pub discount: f64,
-    pub seed: u64,
-}
-
-impl PlanSpec {
-    pub fn merged_frames(&self, clip_frames: usize) -> usize {
-        self.factors * (clip_frames - 1) + 1
-    }
-}
 
 /// One request's sampling state between steps.
 pub struct PlanState {
@@ -146,9 +100,11 @@ pub struct StepTimings {
     pub requests: usize,
 }
 
-pub struct FinishedPlan {
+/// A finished plan; `L` is the latent plan's type: a CPU `Tensor` from `Sampler::finish`, a
+/// `HostTensor` once it leaves the thread that owns the models.
+pub struct FinishedPlan<L = Tensor> {
     /// Merged latent plan `[L,C,h,w]` on the CPU.
-    pub latent_plan: Tensor,
+    pub latent_plan: L,
     /// `L-1` denormalised actions of `action_dim` values.
     pub actions: Vec<Vec<f32>>,
     pub frames_png: Vec<Vec<u8>>,
@@ -159,18 +115,28 @@ pub struct FinishedPlan {
     pub inverse_dynamics_seconds: f64,
 }
 
+impl FinishedPlan {
+    /// The same plan with its latent plan copied out of libtorch.
+    pub fn to_host(self) -> FinishedPlan<HostTensor> {
+        FinishedPlan {
+            latent_plan: HostTensor::of(&self.latent_plan),
+            actions: self.actions,
+            frames_png: self.frames_png,
+            boundary_residual: self.boundary_residual,
+            start_residual: self.start_residual,
+            goal_residual: self.goal_residual,
+            decode_seconds: self.decode_seconds,
+            inverse_dynamics_seconds: self.inverse_dynamics_seconds,
+        }
+    }
+}
+
 pub struct Sampler {
     pub bundle: Bundle,
     /// Set by `share_threads`; without it the caller's thread count is left alone.
     threads: Option<ThreadSharing>,
     /// Layouts of recent batch compositions (a batch keeps its composition for many steps).
     layouts: RefCell<HashMap<Vec<usize>, Rc<FactorBatch>>>,
-}
-
-fn sync(device: Device) {
-    if let Device::Cuda(i) = device {
-        tch::Cuda::synchronize(i as i64);
-    }
 }
 
 /// Factor tensors of several requests as one `[F, ...]` batch (no copy for a single request).
@@ -221,13 +187,6 @@ fn split_states<'a>(
         .map(|s| &mut **s)
         .enumerate()
         .partition(|(_, s)| first(s))
-}
-
-pub(crate) fn timed<T>(device: Device, f: impl FnOnce() -> T) -> (T, Duration) {
-    let t0 = Instant::now();
-    let out = f();
-    sync(device);
-    (out, t0.elapsed())
 }
 
 impl Sampler {

@@ -1,21 +1,19 @@
-//! The one place where errors become gRPC statuses (and metric outcome labels).
+//! The one place where errors become gRPC statuses (and metric outcomes).
 
 use cvp_planner::PlannerError;
 use tonic::{Code, Status};
 
+use crate::metrics::Outcome;
+use crate::validation::ValidationError;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
-    #[error("invalid {field}: {message}")]
-    InvalidArgument {
-        field: &'static str,
-        message: String,
-    },
+    #[error(transparent)]
+    Invalid(#[from] ValidationError),
     #[error("server busy: {0}")]
     ResourceExhausted(String),
     #[error("deadline exceeded after {elapsed_ms} ms (client deadline {deadline_ms} ms)")]
     DeadlineExceeded { elapsed_ms: u128, deadline_ms: u128 },
-    #[error("request cancelled")]
-    Cancelled,
     #[error("unavailable: {0}")]
     Unavailable(String),
     #[error("unauthenticated: {0}")]
@@ -25,25 +23,23 @@ pub enum ServiceError {
 }
 
 impl ServiceError {
-    /// Stable snake-case label, used as the `outcome` of `cvp_requests_total`.
-    pub fn error_type(&self) -> &'static str {
+    /// The `outcome` of `cvp_requests_total`.
+    pub fn outcome(&self) -> Outcome {
         match self {
-            Self::InvalidArgument { .. } => "invalid_argument",
-            Self::ResourceExhausted(_) => "resource_exhausted",
-            Self::DeadlineExceeded { .. } => "deadline_exceeded",
-            Self::Cancelled => "cancelled",
-            Self::Unavailable(_) => "unavailable",
-            Self::Unauthenticated(_) => "unauthenticated",
-            Self::Internal(_) => "internal",
+            Self::Invalid(_) => Outcome::InvalidArgument,
+            Self::ResourceExhausted(_) => Outcome::ResourceExhausted,
+            Self::DeadlineExceeded { .. } => Outcome::DeadlineExceeded,
+            Self::Unavailable(_) => Outcome::Unavailable,
+            Self::Unauthenticated(_) => Outcome::Unauthenticated,
+            Self::Internal(_) => Outcome::Internal,
         }
     }
 
     pub fn code(&self) -> Code {
         match self {
-            Self::InvalidArgument { .. } => Code::InvalidArgument,
+            Self::Invalid(_) => Code::InvalidArgument,
             Self::ResourceExhausted(_) => Code::ResourceExhausted,
             Self::DeadlineExceeded { .. } => Code::DeadlineExceeded,
-            Self::Cancelled => Code::Cancelled,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
             Self::Internal(_) => Code::Internal,
@@ -52,10 +48,12 @@ impl ServiceError {
 }
 
 impl From<PlannerError> for ServiceError {
+    /// The engine's failures. Requests reach it validated, so an input the planner refuses is
+    /// still an INVALID_ARGUMENT naming the planner's field (a defensive check).
     fn from(e: PlannerError) -> Self {
         match e {
             PlannerError::InvalidInput { field, message } => {
-                Self::InvalidArgument { field, message }
+                Self::Invalid(ValidationError::Refused { field, message })
             }
             PlannerError::NonFinite(m) => Self::Internal(format!("numerical failure: {m}")),
             other => Self::Internal(other.to_string()),

@@ -3,6 +3,8 @@
 //! both call it.
 
 pub mod config;
+pub mod convert;
+pub mod deadline;
 pub mod engine;
 pub mod error;
 pub mod metrics;
@@ -15,9 +17,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use cvp_planner::bundle::{bundle_hash, TokenizerManifest};
+use cvp_planner::bundle::TokenizerManifest;
 use cvp_planner::observation::ImageLimits;
-use cvp_planner::Bundle;
+use cvp_planner::Manifest;
 use cvp_proto::v1::{self as pb, planner_server::PlannerServer};
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
@@ -25,7 +27,7 @@ use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 use tonic::{Request, Status};
 
 pub use config::{ServerArgs, ServerConfig};
-use service::{PlannerService, Shared};
+use service::{Loaded, PlannerService, Shared};
 use validation::Limits;
 
 /// jemalloc for every process that links the server (the binary, `cvp-bench`, the integration
@@ -36,9 +38,15 @@ static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 const PLANNER_SERVICE: &str = "cvp.planner.v1.Planner";
 
-fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limits, pb::ModelInfo)> {
-    let manifest = Bundle::read_manifest(&config.bundle)?;
-    let hash = bundle_hash(&config.bundle, &manifest)?;
+/// The bundle's limits and description, from the manifest the engine loaded, with the warm-up's
+/// findings.
+fn loaded(
+    config: &ServerConfig,
+    device: &str,
+    manifest: &Manifest,
+    bundle_hash: String,
+    warm_up: engine::WarmUp,
+) -> Loaded {
     let d = &manifest.denoiser;
     let image_size = match &manifest.tokenizer {
         TokenizerManifest::Cosmos {
@@ -52,9 +60,6 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         max_factors: config.max_factors,
         train_steps: d.schedule.train_steps as u32,
         default_steps: d.default_sampling_steps as u32,
-        default_factors: 3.min(config.max_factors),
-        default_guidance_weight: 0.6,
-        default_discount: 0.6,
         latent_shape: d.latent_shape,
         image_size,
         image: ImageLimits {
@@ -66,7 +71,7 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
     let info = pb::ModelInfo {
         bundle_name: manifest.name.clone(),
         bundle_version: manifest.version.clone(),
-        bundle_hash: hash,
+        bundle_hash,
         device: device.to_string(),
         has_tokenizer: image_size.is_some(),
         input_height: image_size.map(|s| s.0).unwrap_or(0),
@@ -80,14 +85,17 @@ fn limits_and_info(config: &ServerConfig, device: &str) -> anyhow::Result<(Limit
         option_ranges: limits.option_ranges(),
         max_image_pixels: config.max_image_pixels,
         max_image_bytes: config.max_image_bytes,
-        // Filled in after the warm-up.
-        batch_invariant: false,
-        overlap_max_factors: 0,
-        execution: String::new(),
-        replay_block_factors: 0,
+        batch_invariant: warm_up.batch_invariant,
+        overlap_max_factors: warm_up.overlap_max_factors as u32,
+        execution: warm_up.execution.label().into(),
+        replay_block_factors: warm_up.replay_block_factors as u32,
         max_batch_factors: config.max_batch_factors as u32,
     };
-    Ok((limits, info))
+    Loaded {
+        limits,
+        info,
+        warm_up,
+    }
 }
 
 fn bearer_check(
@@ -96,7 +104,7 @@ fn bearer_check(
     move |mut req: Request<()>| {
         // Here the body is not read yet: tonic's own `grpc-timeout` timer has just started.
         req.extensions_mut()
-            .insert(service::Arrived(std::time::Instant::now()));
+            .insert(deadline::Arrived(std::time::Instant::now()));
         let Some(want) = &token else { return Ok(req) };
         let got = req
             .metadata()
@@ -148,7 +156,6 @@ pub async fn serve(
     let device = cvp_planner::parse_device(&config.device)?;
     let device_name = cvp_planner::device_name(device);
     metrics::install(config.metrics_listen)?;
-    let (limits, info) = limits_and_info(&config, &device_name)?;
 
     let engine::Started {
         handle: engine,
@@ -166,11 +173,9 @@ pub async fn serve(
     });
     let shared = Arc::new(Shared {
         engine,
-        limits,
-        info: info.clone(),
         admission: Arc::new(Semaphore::new(config.max_queue)),
         max_in_flight: config.max_queue,
-        warm_up: std::sync::OnceLock::new(),
+        loaded: std::sync::OnceLock::new(),
         draining: AtomicBool::new(false),
         in_flight: Arc::new(AtomicUsize::new(0)),
         decode_slots: Arc::new(Semaphore::new(
@@ -217,8 +222,11 @@ pub async fn serve(
     tokio::select! {
         r = &mut server => return r.context("gRPC server failed during start-up"),
         r = ready => {
-            let warm = r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
-            let _ = shared.warm_up.set(warm);
+            let ready = r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
+            let warm = ready.warm_up;
+            let loaded = loaded(&config, &device_name, &ready.manifest, ready.bundle_hash, warm);
+            let info = loaded.info.clone();
+            let _ = shared.loaded.set(loaded);
             ::metrics::gauge!(metrics::BATCH_INVARIANT).set(warm.batch_invariant as u8 as f64);
             ::metrics::gauge!(metrics::MAX_BATCH_FACTORS).set(config.max_batch_factors as f64);
             ::metrics::gauge!(metrics::MAX_QUEUE).set(config.max_queue as f64);

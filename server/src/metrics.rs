@@ -24,6 +24,40 @@ pub const BATCH_INVARIANT: &str = "cvp_batch_invariant";
 pub const MAX_BATCH_FACTORS: &str = "cvp_max_batch_factors";
 pub const MAX_QUEUE: &str = "cvp_max_queue";
 
+/// The `outcome` label of `cvp_requests_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Ok,
+    InvalidArgument,
+    ResourceExhausted,
+    DeadlineExceeded,
+    /// The client went away (or its stream was dropped) before the terminal event.
+    Cancelled,
+    Unavailable,
+    Unauthenticated,
+    Internal,
+}
+
+impl Outcome {
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Ok => "ok",
+            Self::InvalidArgument => "invalid_argument",
+            Self::ResourceExhausted => "resource_exhausted",
+            Self::DeadlineExceeded => "deadline_exceeded",
+            Self::Cancelled => "cancelled",
+            Self::Unavailable => "unavailable",
+            Self::Unauthenticated => "unauthenticated",
+            Self::Internal => "internal",
+        }
+    }
+}
+
+/// Counts one finished (or refused) plan request.
+pub fn count_request(method: &'static str, outcome: Outcome) {
+    metrics::counter!(REQUESTS, "method" => method, "outcome" => outcome.label()).increment(1);
+}
+
 fn describe() {
     describe_counter!(
         REQUESTS,

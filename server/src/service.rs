@@ -1,48 +1,40 @@
 //! The gRPC `Planner` service: admission (semaphore permit per response stream), validation at
 //! the edge, and translation of engine events into the streamed API.
 
-use std::future::Future;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
 
-use cvp_planner::{MessagePassing, Method};
 use cvp_proto::v1::{self as pb, planner_server::Planner};
 use futures::Stream;
 use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
-use crate::engine::{parse_grpc_timeout, EngineEvent, EngineHandle, Job, WarmUp};
+use crate::convert;
+use crate::deadline::{within_deadline, Timing};
+use crate::engine::{EngineEvent, EngineHandle, Job, WarmUp};
 use crate::error::ServiceError;
-use crate::metrics as m;
+use crate::metrics::{self as m, Outcome};
 use crate::validation::Limits;
 
-pub fn method_to_proto(method: Method) -> (pb::Method, pb::MessagePassing) {
-    match method {
-        Method::Compositional(mp) => (
-            pb::Method::Compositional,
-            match mp {
-                MessagePassing::SyncAsync => pb::MessagePassing::SyncAsync,
-                MessagePassing::Sync => pb::MessagePassing::Sync,
-                MessagePassing::Async => pb::MessagePassing::Async,
-            },
-        ),
-        Method::DiffCollage => (pb::Method::Diffcollage, pb::MessagePassing::Unspecified),
-        Method::Unguided => (pb::Method::Unguided, pb::MessagePassing::Unspecified),
-    }
+/// What the server knows once the engine is ready: the bundle's limits and description, and the
+/// warm-up's findings. Until then plans and GetModelInfo answer UNAVAILABLE.
+pub struct Loaded {
+    pub limits: Limits,
+    /// The bundle's description; the warm-up's fields filled in.
+    pub info: pb::ModelInfo,
+    pub warm_up: WarmUp,
 }
 
 /// Server-wide state shared by the service, health and shutdown logic.
 pub struct Shared {
     pub engine: EngineHandle,
-    pub limits: Limits,
-    pub info: pb::ModelInfo,
     /// Permits = requests queued or running; past it, RESOURCE_EXHAUSTED at once.
     pub admission: Arc<Semaphore>,
     pub max_in_flight: usize,
-    /// What the warm-up found, once it is done (the engine is ready); reported in GetModelInfo.
-    pub warm_up: std::sync::OnceLock<WarmUp>,
+    /// Set once the engine is ready.
+    pub loaded: OnceLock<Loaded>,
     pub draining: AtomicBool,
     pub in_flight: Arc<AtomicUsize>,
     /// Validations (image decodes) running at once: one per core. Their memory is bounded per
@@ -56,41 +48,7 @@ pub struct PlannerService {
     pub shared: Arc<Shared>,
 }
 
-/// When a request's headers arrived, stamped by the interceptor (`lib.rs`) before its body is
-/// read: the start of its deadline, as tonic's own `grpc-timeout` timer.
-#[derive(Debug, Clone, Copy)]
-pub struct Arrived(pub Instant);
-
-/// A call still in its handler (all of `PlanOnce`, a `Plan` until its response) answers
-/// DEADLINE_EXCEEDED this long before the client's deadline: at the deadline itself tonic's own
-/// timer drops the call with CANCELLED ("Timeout expired").
-const DEADLINE_MARGIN: Duration = Duration::from_millis(5);
-
 const DRAINING: &str = "the server is draining and accepts no new plans";
-
-/// When a request arrived and its deadline (`grpc-timeout` from then; one too far to represent
-/// is none), read once per call by its handler.
-#[derive(Debug, Clone, Copy)]
-struct Timing {
-    arrived: Instant,
-    deadline: Option<Instant>,
-}
-
-impl Timing {
-    fn of(request: &Request<pb::PlanRequest>) -> Self {
-        let arrived = request
-            .extensions()
-            .get::<Arrived>()
-            .map_or_else(Instant::now, |a| a.0);
-        let deadline = request
-            .metadata()
-            .get("grpc-timeout")
-            .and_then(|v| v.to_str().ok())
-            .and_then(parse_grpc_timeout)
-            .and_then(|d| arrived.checked_add(d));
-        Self { arrived, deadline }
-    }
-}
 
 /// Lives as long as the response stream: holds the admission permit and records the outcome
 /// (a stream dropped before its terminal event counts as `cancelled`, or `deadline_exceeded`
@@ -98,37 +56,35 @@ impl Timing {
 /// bounded by the permits too.
 struct RequestGuard {
     method: &'static str,
-    accepted_at: Instant,
-    deadline: Option<Instant>,
+    timing: Timing,
     /// Handed to the engine: only those count in the request-duration histogram.
     submitted: bool,
     in_flight: Arc<AtomicUsize>,
-    outcome: Option<&'static str>,
+    outcome: Option<Outcome>,
     /// Shared with the request's image decode, which outlives a dropped call.
     permit: Arc<OwnedSemaphorePermit>,
 }
 
 impl Drop for RequestGuard {
     fn drop(&mut self) {
-        let past_deadline = self
-            .deadline
-            .is_some_and(|d| Instant::now() + DEADLINE_MARGIN >= d);
-        let outcome = self.outcome.unwrap_or(if past_deadline {
-            "deadline_exceeded"
-        } else {
-            "cancelled"
-        });
-        metrics::counter!(m::REQUESTS, "method" => self.method, "outcome" => outcome).increment(1);
+        let outcome = self
+            .outcome
+            .unwrap_or(if self.timing.past_deadline(Instant::now()) {
+                Outcome::DeadlineExceeded
+            } else {
+                Outcome::Cancelled
+            });
+        m::count_request(self.method, outcome);
         if self.submitted {
             metrics::histogram!(m::REQUEST_DURATION, "method" => self.method)
-                .record(self.accepted_at.elapsed().as_secs_f64());
+                .record(self.timing.arrived.elapsed().as_secs_f64());
         }
         self.in_flight.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
 pub fn count_rejected(method: &'static str, e: &ServiceError) {
-    metrics::counter!(m::REQUESTS, "method" => method, "outcome" => e.error_type()).increment(1);
+    m::count_request(method, e.outcome());
 }
 
 struct Accepted {
@@ -167,8 +123,7 @@ impl PlannerService {
         s.in_flight.fetch_add(1, Ordering::SeqCst);
         let mut guard = RequestGuard {
             method: "unknown",
-            accepted_at: timing.arrived,
-            deadline: timing.deadline,
+            timing,
             submitted: false,
             in_flight: s.in_flight.clone(),
             outcome: None,
@@ -181,7 +136,7 @@ impl PlannerService {
                 guard,
             }),
             Err(e) => {
-                guard.outcome = Some(e.error_type());
+                guard.outcome = Some(e.outcome());
                 Err(e)
             }
         }
@@ -198,12 +153,12 @@ impl PlannerService {
         if s.draining.load(Ordering::SeqCst) {
             return Err(ServiceError::Unavailable(DRAINING.into()));
         }
-        if s.warm_up.get().is_none() {
+        let Some(loaded) = s.loaded.get() else {
             return Err(ServiceError::Unavailable(
                 "the engine is not ready (still warming up)".into(),
             ));
-        }
-        let limits = s.limits.clone();
+        };
+        let limits = loaded.limits.clone();
         let body = request.into_inner();
         // Image decoding is CPU work: keep it off the async workers. It holds the permit too, so
         // that a call dropped meanwhile does not free its slot while the decode still runs.
@@ -225,37 +180,14 @@ impl PlannerService {
         }
         let method = valid.spec.method.label();
         guard.method = method;
-
+        let accepted = convert::accepted(&valid, &loaded.info, loaded.warm_up.replay_exact());
         let spec = &valid.spec;
-        let (pm, pmp) = method_to_proto(spec.method);
-        let clip = s.info.clip_frames as usize;
-        let accepted = pb::Accepted {
-            request_id: valid.request_id.clone(),
-            options: Some(pb::ResolvedOptions {
-                method: pm as i32,
-                message_passing: pmp as i32,
-                factors: spec.factors as u32,
-                sampling_steps: spec.sampling_steps as u32,
-                guidance_weight: spec.guidance_weight as f32,
-                discount: spec.discount as f32,
-                seed: spec.seed,
-                preview_every: valid.preview_every as u32,
-                progress_every: Some(valid.progress_every as u32),
-                return_frames: valid.return_frames,
-            }),
-            bundle_name: s.info.bundle_name.clone(),
-            bundle_hash: s.info.bundle_hash.clone(),
-            merged_frames: spec.merged_frames(clip) as u32,
-            action_count: (spec.merged_frames(clip) - 1) as u32,
-            replay_exact: s.warm_up.get().is_some_and(WarmUp::replay_exact),
-        };
         let span = tracing::info_span!("plan", request_id = %valid.request_id, method, factors = spec.factors, steps = spec.sampling_steps);
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
         let (tx, events) = mpsc::unbounded_channel();
         s.engine.submit(Job {
             request: valid,
-            accepted_at: guard.accepted_at,
-            deadline: guard.deadline,
+            timing: guard.timing,
             events: tx,
             span,
         })?;
@@ -276,46 +208,29 @@ impl PlannerService {
     }
 }
 
-/// `work` (a handler's part before its response), answered DEADLINE_EXCEEDED just before the
-/// deadline: at the deadline tonic's own timer would drop the call with CANCELLED.
-async fn within_deadline<T>(
-    timing: Timing,
-    work: impl Future<Output = Result<T, Status>>,
-) -> Result<T, Status> {
-    let Timing { arrived, deadline } = timing;
-    let Some(d) = deadline else {
-        return work.await;
-    };
-    let answer_at = d.checked_sub(DEADLINE_MARGIN).unwrap_or(d);
-    tokio::time::timeout_at(answer_at.into(), work)
-        .await
-        .unwrap_or_else(|_| {
-            Err(ServiceError::DeadlineExceeded {
-                elapsed_ms: arrived.elapsed().as_millis(),
-                deadline_ms: d.duration_since(arrived).as_millis(),
-            }
-            .into())
-        })
-}
-
 /// Engine event -> API event; `None` for events the client does not see.
-fn to_event(event: EngineEvent, guard: &mut RequestGuard) -> Option<Result<pb::PlanEvent, Status>> {
+fn to_event(
+    event: EngineEvent,
+    guard: &mut RequestGuard,
+    info: &pb::ModelInfo,
+) -> Result<pb::PlanEvent, Status> {
     use pb::plan_event::Event;
     let event = match event {
-        EngineEvent::Started => return None,
-        EngineEvent::Progress(p) => Event::Progress(p),
-        EngineEvent::Preview(p) => Event::Preview(p),
-        EngineEvent::Done(r) => {
-            guard.outcome = Some("ok");
-            Event::Result(*r)
+        EngineEvent::Progress(r) => Event::Progress(convert::progress(&r)),
+        EngineEvent::Preview(p) => Event::Preview(convert::preview(p)),
+        EngineEvent::Done(out) => {
+            guard.outcome = Some(Outcome::Ok);
+            Event::Result(convert::plan_result(*out, info))
         }
         EngineEvent::Failed(e) => {
-            guard.outcome = Some(e.error_type());
-            return Some(Err(e.into()));
+            guard.outcome = Some(e.outcome());
+            return Err(e.into());
         }
     };
-    Some(Ok(pb::PlanEvent { event: Some(event) }))
+    Ok(pb::PlanEvent { event: Some(event) })
 }
+
+const ENGINE_STOPPED: &str = "engine stopped before the plan finished";
 
 type PlanStream = Pin<Box<dyn Stream<Item = Result<pb::PlanEvent, Status>> + Send>>;
 
@@ -336,28 +251,27 @@ impl Planner for PlannerService {
         let first = pb::PlanEvent {
             event: Some(pb::plan_event::Event::Accepted(accepted)),
         };
+        let shared = self.shared.clone();
         let stream = futures::stream::unfold(
             (Some(first), events, guard, false),
-            |(first, mut events, mut guard, done)| async move {
-                if let Some(f) = first {
-                    return Some((Ok(f), (None, events, guard, false)));
-                }
-                if done {
-                    return None;
-                }
-                loop {
-                    let item = match events.recv().await {
-                        Some(e) => match to_event(e, &mut guard) {
-                            Some(item) => item,
-                            None => continue,
-                        },
-                        None => {
-                            guard.outcome = Some("internal");
-                            Err(Status::internal("engine stopped before the plan finished"))
+            move |(first, mut events, mut guard, done)| {
+                let shared = shared.clone();
+                async move {
+                    if let Some(f) = first {
+                        return Some((Ok(f), (None, events, guard, false)));
+                    }
+                    if done {
+                        return None;
+                    }
+                    let item = match (events.recv().await, shared.loaded.get()) {
+                        (Some(e), Some(loaded)) => to_event(e, &mut guard, &loaded.info),
+                        _ => {
+                            guard.outcome = Some(Outcome::Internal);
+                            Err(Status::internal(ENGINE_STOPPED))
                         }
                     };
                     let done = guard.outcome.is_some();
-                    return Some((item, (None, events, guard, done)));
+                    Some((item, (None, events, guard, done)))
                 }
             },
         );
@@ -375,17 +289,16 @@ impl Planner for PlannerService {
                 mut guard,
                 ..
             } = self.accept_or_log(request, timing, false).await?;
+            let info = &self.shared.loaded.get().expect("accepted, so loaded").info;
             while let Some(e) = events.recv().await {
-                match to_event(e, &mut guard) {
-                    Some(Ok(pb::PlanEvent {
-                        event: Some(pb::plan_event::Event::Result(r)),
-                    })) => return Ok(r),
-                    Some(Err(status)) => return Err(status),
-                    _ => {}
+                if let pb::plan_event::Event::Result(r) =
+                    to_event(e, &mut guard, info)?.event.expect("an event")
+                {
+                    return Ok(r);
                 }
             }
-            guard.outcome = Some("internal");
-            Err(Status::internal("engine stopped before the plan finished"))
+            guard.outcome = Some(Outcome::Internal);
+            Err(Status::internal(ENGINE_STOPPED))
         };
         // Validation included: dropping `plan` at the deadline drops its guard (counted
         // `deadline_exceeded`) and its event receiver, and the engine drops the plan next step.
@@ -398,18 +311,12 @@ impl Planner for PlannerService {
     ) -> Result<Response<pb::ModelInfo>, Status> {
         // During warm-up the check's findings are unknown: UNAVAILABLE (retried), as for plans,
         // rather than placeholder values while health says NOT_SERVING.
-        let Some(warm) = self.shared.warm_up.get() else {
-            return Err(ServiceError::Unavailable(
+        match self.shared.loaded.get() {
+            Some(loaded) => Ok(Response::new(loaded.info.clone())),
+            None => Err(ServiceError::Unavailable(
                 "the server is warming up (health NOT_SERVING); retry".into(),
             )
-            .into());
-        };
-        Ok(Response::new(pb::ModelInfo {
-            batch_invariant: warm.batch_invariant,
-            overlap_max_factors: warm.overlap_max_factors as u32,
-            execution: warm.execution.label().into(),
-            replay_block_factors: warm.replay_block_factors as u32,
-            ..self.shared.info.clone()
-        }))
+            .into()),
+        }
     }
 }

@@ -1,11 +1,108 @@
-//! Validation at the edge: proto requests become `ValidPlanRequest`s or an INVALID_ARGUMENT that
+//! Validation at the edge: proto requests become `ValidPlanRequest`s or a `ValidationError` that
 //! names the field and the limit. Images are decoded and resized here, never in the engine.
 
-use cvp_planner::observation::{self, ImageLimits, Observation};
-use cvp_planner::{MessagePassing, Method, PlanSpec};
+use cvp_planner::observation::{self, ImageError, ImageLimits, Observation};
+use cvp_planner::plan::defaults;
+use cvp_planner::PlanSpec;
 use cvp_proto::v1 as pb;
 
-use crate::error::ServiceError;
+use crate::convert;
+
+/// Longest `request_id`, in characters (the proto's limit).
+pub const MAX_REQUEST_ID_CHARS: usize = 128;
+
+/// Why a request is refused (INVALID_ARGUMENT); every variant names its field and the limit.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ValidationError {
+    #[error("invalid {field}: unknown value {value}")]
+    UnknownValue { field: &'static str, value: i32 },
+    #[error("invalid {field}: {value} is outside {min}..={max}{why}")]
+    OutOfRange {
+        field: &'static str,
+        value: u32,
+        min: u32,
+        max: u32,
+        /// Where the limit comes from (" (the bundle's train_steps)"), or empty.
+        why: &'static str,
+    },
+    #[error("invalid {field}: {value} is outside {range}")]
+    RealOutOfRange {
+        field: &'static str,
+        value: f32,
+        range: &'static str,
+    },
+    #[error("invalid {field}: {value} is larger than sampling_steps {sampling_steps}")]
+    PeriodTooLong {
+        field: &'static str,
+        value: u32,
+        sampling_steps: u32,
+    },
+    #[error("invalid {field}: {reason}")]
+    NeedsTokenizer {
+        field: &'static str,
+        reason: &'static str,
+    },
+    #[error("invalid {field}: {chars} characters, limit {limit}")]
+    TooLong {
+        field: &'static str,
+        chars: usize,
+        limit: usize,
+    },
+    #[error("invalid {field}: control character {character:?} not allowed")]
+    ControlCharacter {
+        field: &'static str,
+        character: char,
+    },
+    #[error("invalid {field}: missing (give an encoded image, a raw image or a latent)")]
+    MissingObservation { field: &'static str },
+    #[error("invalid {field}: latent shape {shape:?}, expected {expected:?}")]
+    LatentShape {
+        field: &'static str,
+        shape: Vec<i64>,
+        expected: [i64; 3],
+    },
+    #[error("invalid {field}: latent has {values} values, expected {expected}")]
+    LatentLength {
+        field: &'static str,
+        values: usize,
+        expected: i64,
+    },
+    #[error("invalid {field}: latent contains NaN or Inf")]
+    LatentNotFinite { field: &'static str },
+    #[error("invalid {field}: {source}")]
+    Image {
+        field: &'static str,
+        #[source]
+        source: ImageError,
+    },
+    /// An input the planner refused (its own defensive checks).
+    #[error("invalid {field}: {message}")]
+    Refused {
+        field: &'static str,
+        message: String,
+    },
+}
+
+impl ValidationError {
+    /// The request field at fault.
+    pub fn field(&self) -> &'static str {
+        match self {
+            Self::UnknownValue { field, .. }
+            | Self::OutOfRange { field, .. }
+            | Self::RealOutOfRange { field, .. }
+            | Self::PeriodTooLong { field, .. }
+            | Self::NeedsTokenizer { field, .. }
+            | Self::TooLong { field, .. }
+            | Self::ControlCharacter { field, .. }
+            | Self::MissingObservation { field }
+            | Self::LatentShape { field, .. }
+            | Self::LatentLength { field, .. }
+            | Self::LatentNotFinite { field }
+            | Self::Image { field, .. }
+            | Self::Refused { field, .. } => field,
+        }
+    }
+}
 
 /// What the loaded bundle and the server configuration allow.
 #[derive(Debug, Clone)]
@@ -13,9 +110,6 @@ pub struct Limits {
     pub max_factors: u32,
     pub train_steps: u32,
     pub default_steps: u32,
-    pub default_factors: u32,
-    pub default_guidance_weight: f32,
-    pub default_discount: f32,
     pub latent_shape: [i64; 3],
     /// Tokenizer input `(height, width)`; `None` for state-space bundles.
     pub image_size: Option<(u32, u32)>,
@@ -34,14 +128,12 @@ pub struct ValidPlanRequest {
     pub return_frames: bool,
 }
 
-fn invalid(field: &'static str, message: impl Into<String>) -> ServiceError {
-    ServiceError::InvalidArgument {
-        field,
-        message: message.into(),
-    }
-}
-
 impl Limits {
+    /// Factors when a request gives none: the paper's 3, at most `max_factors`.
+    pub fn default_factors(&self) -> u32 {
+        defaults::FACTORS.min(self.max_factors)
+    }
+
     pub fn option_ranges(&self) -> Vec<pb::OptionRange> {
         let r = |name: &str, min: f64, max: f64, default_value: f64| pb::OptionRange {
             name: name.into(),
@@ -54,7 +146,7 @@ impl Limits {
                 "factors",
                 1.0,
                 self.max_factors as f64,
-                self.default_factors as f64,
+                self.default_factors() as f64,
             ),
             r(
                 "sampling_steps",
@@ -66,101 +158,89 @@ impl Limits {
                 "guidance_weight",
                 0.0,
                 1.0,
-                self.default_guidance_weight as f64,
+                defaults::GUIDANCE_WEIGHT as f64,
             ),
-            r("discount", 0.0, 1.0, self.default_discount as f64),
+            r("discount", 0.0, 1.0, defaults::DISCOUNT as f64),
         ]
     }
 
-    pub fn validate(&self, req: pb::PlanRequest) -> Result<ValidPlanRequest, ServiceError> {
+    pub fn validate(&self, req: pb::PlanRequest) -> Result<ValidPlanRequest, ValidationError> {
         let o = req.options.unwrap_or_default();
-        // Checked whatever the method (the baselines ignore a known value).
-        let mp = match pb::MessagePassing::try_from(o.message_passing) {
-            Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => {
-                MessagePassing::SyncAsync
-            }
-            Ok(pb::MessagePassing::Sync) => MessagePassing::Sync,
-            Ok(pb::MessagePassing::Async) => MessagePassing::Async,
-            Err(_) => {
-                return Err(invalid(
-                    "options.message_passing",
-                    format!("unknown value {}", o.message_passing),
-                ))
-            }
-        };
-        let method = match pb::Method::try_from(o.method) {
-            Ok(pb::Method::Unspecified | pb::Method::Compositional) => Method::Compositional(mp),
-            Ok(pb::Method::Diffcollage) => Method::DiffCollage,
-            Ok(pb::Method::Unguided) => Method::Unguided,
-            Err(_) => {
-                return Err(invalid(
-                    "options.method",
-                    format!("unknown value {}", o.method),
-                ))
+        let method = convert::method_from_proto(o.method, o.message_passing)?;
+        let in_range = |field, value: u32, max: u32, why| {
+            if (1..=max).contains(&value) {
+                Ok(value)
+            } else {
+                Err(ValidationError::OutOfRange {
+                    field,
+                    value,
+                    min: 1,
+                    max,
+                    why,
+                })
             }
         };
-        let factors = o.factors.unwrap_or(self.default_factors);
-        if !(1..=self.max_factors).contains(&factors) {
-            return Err(invalid(
-                "options.factors",
-                format!("{factors} is outside 1..={}", self.max_factors),
-            ));
-        }
-        let steps = o.sampling_steps.unwrap_or(self.default_steps);
-        if !(1..=self.train_steps).contains(&steps) {
-            return Err(invalid(
-                "options.sampling_steps",
-                format!(
-                    "{steps} is outside 1..={} (the bundle's train_steps)",
-                    self.train_steps
-                ),
-            ));
-        }
-        let g_r = o.guidance_weight.unwrap_or(self.default_guidance_weight);
+        let factors = in_range(
+            "options.factors",
+            o.factors.unwrap_or(self.default_factors()),
+            self.max_factors,
+            "",
+        )?;
+        let steps = in_range(
+            "options.sampling_steps",
+            o.sampling_steps.unwrap_or(self.default_steps),
+            self.train_steps,
+            " (the bundle's train_steps)",
+        )?;
+        let g_r = o.guidance_weight.unwrap_or(defaults::GUIDANCE_WEIGHT);
         if !(0.0..=1.0).contains(&g_r) {
-            return Err(invalid(
-                "options.guidance_weight",
-                format!("{g_r} is outside [0, 1]"),
-            ));
+            return Err(ValidationError::RealOutOfRange {
+                field: "options.guidance_weight",
+                value: g_r,
+                range: "[0, 1]",
+            });
         }
-        let gamma = o.discount.unwrap_or(self.default_discount);
+        let gamma = o.discount.unwrap_or(defaults::DISCOUNT);
         if !(gamma > 0.0 && gamma <= 1.0) {
-            return Err(invalid(
-                "options.discount",
-                format!("{gamma} is outside (0, 1]"),
-            ));
+            return Err(ValidationError::RealOutOfRange {
+                field: "options.discount",
+                value: gamma,
+                range: "(0, 1]",
+            });
         }
         // Event periods, in steps: at most the plan's length.
-        let every = |field, k: u32| {
-            if k > steps {
-                return Err(invalid(
+        let every = |field, value: u32| {
+            if value > steps {
+                return Err(ValidationError::PeriodTooLong {
                     field,
-                    format!("{k} is larger than sampling_steps {steps}"),
-                ));
+                    value,
+                    sampling_steps: steps,
+                });
             }
-            Ok(k as usize)
+            Ok(value as usize)
         };
         let preview_every = every("options.preview_every", o.preview_every)?;
         let progress_every = every("options.progress_every", o.progress_every.unwrap_or(1))?;
         if o.return_frames && self.image_size.is_none() {
-            return Err(invalid(
-                "options.return_frames",
-                "the bundle has no tokenizer to decode frames",
-            ));
+            return Err(ValidationError::NeedsTokenizer {
+                field: "options.return_frames",
+                reason: "the bundle has no tokenizer to decode frames",
+            });
         }
         let chars = req.request_id.chars().count();
-        if chars > 128 {
-            return Err(invalid(
-                "request_id",
-                format!("{chars} characters, limit 128"),
-            ));
+        if chars > MAX_REQUEST_ID_CHARS {
+            return Err(ValidationError::TooLong {
+                field: "request_id",
+                chars,
+                limit: MAX_REQUEST_ID_CHARS,
+            });
         }
         // It is logged as given: a control character (newline, ESC, NUL...) could forge lines.
-        if let Some(c) = req.request_id.chars().find(|c| c.is_control()) {
-            return Err(invalid(
-                "request_id",
-                format!("control character {:?} not allowed", c),
-            ));
+        if let Some(character) = req.request_id.chars().find(|c| c.is_control()) {
+            return Err(ValidationError::ControlCharacter {
+                field: "request_id",
+                character,
+            });
         }
         let request_id = if req.request_id.is_empty() {
             uuid::Uuid::new_v4().to_string()
@@ -192,49 +272,463 @@ impl Limits {
         &self,
         field: &'static str,
         obs: Option<pb::Observation>,
-    ) -> Result<Observation, ServiceError> {
-        let kind = obs.and_then(|o| o.kind).ok_or_else(|| {
-            invalid(
-                field,
-                "missing (give an encoded image, a raw image or a latent)",
-            )
-        })?;
+    ) -> Result<Observation, ValidationError> {
+        let kind = obs
+            .and_then(|o| o.kind)
+            .ok_or(ValidationError::MissingObservation { field })?;
+        let image = |source| ValidationError::Image { field, source };
         let pixels = |img: image::RgbImage| match self.image_size {
             Some((h, w)) => Ok(observation::to_pixels(&img, h, w)),
-            None => Err(invalid(
+            None => Err(ValidationError::NeedsTokenizer {
                 field,
-                "this bundle has no tokenizer: give a latent observation",
-            )),
+                reason: "this bundle has no tokenizer: give a latent observation",
+            }),
         };
         match kind {
             pb::observation::Kind::EncodedImage(bytes) => {
-                pixels(observation::decode_image(field, &bytes, self.image)?)
+                pixels(observation::decode_image(&bytes, self.image).map_err(image)?)
             }
-            pb::observation::Kind::RawImage(raw) => pixels(observation::raw_image(
-                field, raw.width, raw.height, raw.rgb8, self.image,
-            )?),
+            pb::observation::Kind::RawImage(raw) => pixels(
+                observation::raw_image(raw.width, raw.height, raw.rgb8, self.image)
+                    .map_err(image)?,
+            ),
             pb::observation::Kind::Latent(t) => {
                 if t.shape != self.latent_shape {
-                    return Err(invalid(
+                    return Err(ValidationError::LatentShape {
                         field,
-                        format!(
-                            "latent shape {:?}, expected {:?}",
-                            t.shape, self.latent_shape
-                        ),
-                    ));
+                        shape: t.shape,
+                        expected: self.latent_shape,
+                    });
                 }
-                let numel: i64 = self.latent_shape.iter().product();
-                if t.data.len() as i64 != numel {
-                    return Err(invalid(
+                let expected: i64 = self.latent_shape.iter().product();
+                if t.data.len() as i64 != expected {
+                    return Err(ValidationError::LatentLength {
                         field,
-                        format!("latent has {} values, expected {numel}", t.data.len()),
-                    ));
+                        values: t.data.len(),
+                        expected,
+                    });
                 }
                 if t.data.iter().any(|v| !v.is_finite()) {
-                    return Err(invalid(field, "latent contains NaN or Inf"));
+                    return Err(ValidationError::LatentNotFinite { field });
                 }
                 Ok(Observation::Latent(t.data))
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cvp_planner::{MessagePassing, Method};
+    use pb::observation::Kind;
+
+    /// The demo bundle's shape: 64x64 images, latent frames [4, 4, 4], 500 train steps.
+    fn limits(tokenizer: bool) -> Limits {
+        Limits {
+            max_factors: 16,
+            train_steps: 500,
+            default_steps: 50,
+            latent_shape: [4, 4, 4],
+            image_size: tokenizer.then_some((64, 64)),
+            image: ImageLimits {
+                max_pixels: 4096,
+                max_bytes: 1 << 16,
+            },
+        }
+    }
+
+    fn latent(shape: &[i64], value: f32) -> Option<pb::Observation> {
+        let n = shape.iter().product::<i64>().max(0) as usize;
+        Some(pb::Observation {
+            kind: Some(Kind::Latent(pb::Tensor {
+                shape: shape.to_vec(),
+                data: vec![value; n],
+            })),
+        })
+    }
+
+    fn png(width: u32, height: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        image::RgbImage::new(width, height)
+            .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
+        out
+    }
+
+    fn encoded(bytes: Vec<u8>) -> Option<pb::Observation> {
+        Some(pb::Observation {
+            kind: Some(Kind::EncodedImage(bytes)),
+        })
+    }
+
+    fn request(options: pb::PlanOptions) -> pb::PlanRequest {
+        pb::PlanRequest {
+            request_id: String::new(),
+            start: latent(&[4, 4, 4], -0.5),
+            goal: latent(&[4, 4, 4], 0.5),
+            options: Some(options),
+        }
+    }
+
+    fn options(f: impl Fn(&mut pb::PlanOptions)) -> pb::PlanRequest {
+        let mut o = pb::PlanOptions {
+            sampling_steps: Some(4),
+            ..Default::default()
+        };
+        f(&mut o);
+        request(o)
+    }
+
+    #[test]
+    fn defaults_fill_what_the_request_leaves_out() {
+        let v = limits(true).validate(request(Default::default())).unwrap();
+        assert_eq!(
+            v.spec.method,
+            Method::Compositional(MessagePassing::SyncAsync)
+        );
+        assert_eq!(v.spec.factors, 3);
+        assert_eq!(v.spec.sampling_steps, 50);
+        assert_eq!(v.spec.guidance_weight, defaults::GUIDANCE_WEIGHT as f64);
+        assert_eq!(v.spec.discount, defaults::DISCOUNT as f64);
+        assert_eq!((v.progress_every, v.preview_every), (1, 0));
+        assert!(!v.request_id.is_empty(), "a request id is made up");
+        // The default factors never exceed the server's limit.
+        let small = Limits {
+            max_factors: 2,
+            ..limits(true)
+        };
+        assert_eq!(
+            small
+                .validate(request(Default::default()))
+                .unwrap()
+                .spec
+                .factors,
+            2
+        );
+    }
+
+    #[test]
+    fn every_invalid_field_is_named_with_its_limit() {
+        let mut corrupt = png(8, 8);
+        corrupt.truncate(corrupt.len() / 2);
+        let raw = |width, height, bytes| {
+            Some(pb::Observation {
+                kind: Some(Kind::RawImage(pb::RawImage {
+                    width,
+                    height,
+                    rgb8: vec![0; bytes],
+                })),
+            })
+        };
+        use ValidationError as E;
+        let image = |field, source| E::Image { field, source };
+        let cases: Vec<(pb::PlanRequest, ValidationError)> = vec![
+            (
+                options(|o| o.factors = Some(0)),
+                E::OutOfRange {
+                    field: "options.factors",
+                    value: 0,
+                    min: 1,
+                    max: 16,
+                    why: "",
+                },
+            ),
+            (
+                options(|o| o.factors = Some(17)),
+                E::OutOfRange {
+                    field: "options.factors",
+                    value: 17,
+                    min: 1,
+                    max: 16,
+                    why: "",
+                },
+            ),
+            (
+                options(|o| o.sampling_steps = Some(0)),
+                E::OutOfRange {
+                    field: "options.sampling_steps",
+                    value: 0,
+                    min: 1,
+                    max: 500,
+                    why: " (the bundle's train_steps)",
+                },
+            ),
+            (
+                options(|o| o.sampling_steps = Some(501)),
+                E::OutOfRange {
+                    field: "options.sampling_steps",
+                    value: 501,
+                    min: 1,
+                    max: 500,
+                    why: " (the bundle's train_steps)",
+                },
+            ),
+            (
+                options(|o| o.guidance_weight = Some(1.5)),
+                E::RealOutOfRange {
+                    field: "options.guidance_weight",
+                    value: 1.5,
+                    range: "[0, 1]",
+                },
+            ),
+            (
+                options(|o| o.discount = Some(0.0)),
+                E::RealOutOfRange {
+                    field: "options.discount",
+                    value: 0.0,
+                    range: "(0, 1]",
+                },
+            ),
+            (
+                options(|o| o.discount = Some(1.01)),
+                E::RealOutOfRange {
+                    field: "options.discount",
+                    value: 1.01,
+                    range: "(0, 1]",
+                },
+            ),
+            (
+                options(|o| o.preview_every = 5),
+                E::PeriodTooLong {
+                    field: "options.preview_every",
+                    value: 5,
+                    sampling_steps: 4,
+                },
+            ),
+            (
+                options(|o| o.progress_every = Some(5)),
+                E::PeriodTooLong {
+                    field: "options.progress_every",
+                    value: 5,
+                    sampling_steps: 4,
+                },
+            ),
+            (
+                options(|o| o.method = 99),
+                E::UnknownValue {
+                    field: "options.method",
+                    value: 99,
+                },
+            ),
+            (
+                options(|o| o.message_passing = 42),
+                E::UnknownValue {
+                    field: "options.message_passing",
+                    value: 42,
+                },
+            ),
+            (
+                // Checked whatever the method.
+                options(|o| {
+                    o.method = pb::Method::Diffcollage as i32;
+                    o.message_passing = 99;
+                }),
+                E::UnknownValue {
+                    field: "options.message_passing",
+                    value: 99,
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    request_id: "x".repeat(129),
+                    ..options(|_| {})
+                },
+                E::TooLong {
+                    field: "request_id",
+                    chars: 129,
+                    limit: 128,
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    request_id: "ok\nFAKE LOG LINE".into(),
+                    ..options(|_| {})
+                },
+                E::ControlCharacter {
+                    field: "request_id",
+                    character: '\n',
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    request_id: "esc\u{1b}[31m".into(),
+                    ..options(|_| {})
+                },
+                E::ControlCharacter {
+                    field: "request_id",
+                    character: '\u{1b}',
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    start: None,
+                    ..options(|_| {})
+                },
+                E::MissingObservation { field: "start" },
+            ),
+            (
+                pb::PlanRequest {
+                    goal: encoded(b"GIF89a-not-really".to_vec()),
+                    ..options(|_| {})
+                },
+                image("goal", ImageError::NotPngOrJpeg),
+            ),
+            (
+                pb::PlanRequest {
+                    goal: raw(4, 4, 47),
+                    ..options(|_| {})
+                },
+                image(
+                    "goal",
+                    ImageError::RawLength {
+                        bytes: 47,
+                        expected: 48,
+                    },
+                ),
+            ),
+            (
+                pb::PlanRequest {
+                    start: raw(100_000, 100_000, 0),
+                    ..options(|_| {})
+                },
+                image(
+                    "start",
+                    ImageError::Pixels {
+                        width: 100_000,
+                        height: 100_000,
+                        pixels: 10_000_000_000,
+                        limit: 4096,
+                    },
+                ),
+            ),
+            (
+                pb::PlanRequest {
+                    start: encoded(vec![0; (1 << 16) + 1]),
+                    ..options(|_| {})
+                },
+                image(
+                    "start",
+                    ImageError::TooManyBytes {
+                        bytes: 65537,
+                        limit: 65536,
+                    },
+                ),
+            ),
+            (
+                pb::PlanRequest {
+                    start: latent(&[1, 2, 3], 0.0),
+                    ..options(|_| {})
+                },
+                E::LatentShape {
+                    field: "start",
+                    shape: vec![1, 2, 3],
+                    expected: [4, 4, 4],
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    goal: Some(pb::Observation {
+                        kind: Some(Kind::Latent(pb::Tensor {
+                            shape: vec![4, 4, 4],
+                            data: vec![0.0; 3],
+                        })),
+                    }),
+                    ..options(|_| {})
+                },
+                E::LatentLength {
+                    field: "goal",
+                    values: 3,
+                    expected: 64,
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    goal: latent(&[4, 4, 4], f32::INFINITY),
+                    ..options(|_| {})
+                },
+                E::LatentNotFinite { field: "goal" },
+            ),
+        ];
+        let limits = limits(true);
+        for (req, want) in cases {
+            let got = limits.validate(req).unwrap_err();
+            assert_eq!(got, want);
+            let message = got.to_string();
+            assert!(message.contains(got.field()), "{message}");
+        }
+        // NaN compares unequal to itself: matched by shape.
+        let nan = limits.validate(options(|o| o.guidance_weight = Some(f32::NAN)));
+        assert!(matches!(
+            nan,
+            Err(E::RealOutOfRange {
+                field: "options.guidance_weight",
+                ..
+            })
+        ));
+        // A corrupt PNG is named, whatever the decoder says about it.
+        let corrupt = limits.validate(pb::PlanRequest {
+            start: encoded(corrupt),
+            ..options(|_| {})
+        });
+        assert!(matches!(
+            corrupt,
+            Err(E::Image {
+                field: "start",
+                source: ImageError::Corrupt(_)
+            })
+        ));
+        // The limit is stated in the message.
+        let message = limits
+            .validate(options(|o| o.factors = Some(17)))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(message, "invalid options.factors: 17 is outside 1..=16");
+    }
+
+    #[test]
+    fn a_bundle_without_tokenizer_wants_latents_and_no_frames() {
+        let limits = limits(false);
+        let frames = limits
+            .validate(options(|o| o.return_frames = true))
+            .unwrap_err();
+        assert_eq!(frames.field(), "options.return_frames");
+        let image = limits
+            .validate(pb::PlanRequest {
+                start: encoded(png(8, 8)),
+                ..options(|_| {})
+            })
+            .unwrap_err();
+        assert!(matches!(
+            image,
+            ValidationError::NeedsTokenizer { field: "start", .. }
+        ));
+        // Images of any aspect are resized to the tokenizer's input where there is one.
+        let v = self::limits(true)
+            .validate(pb::PlanRequest {
+                start: encoded(png(60, 1)),
+                ..options(|_| {})
+            })
+            .unwrap();
+        match v.start {
+            Observation::Pixels {
+                height: 64,
+                width: 64,
+                chw,
+            } => assert_eq!(chw.len(), 3 * 64 * 64),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn request_ids_count_characters_not_bytes() {
+        let id = "é".repeat(128);
+        let v = limits(true)
+            .validate(pb::PlanRequest {
+                request_id: id.clone(),
+                ..options(|_| {})
+            })
+            .unwrap();
+        assert_eq!(v.request_id, id);
     }
 }

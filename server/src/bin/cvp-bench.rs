@@ -290,7 +290,7 @@ fn main() -> anyhow::Result<()> {
             max_bytes: u64::MAX,
         };
         let pixels = |field, bytes: &[u8]| -> anyhow::Result<Observation> {
-            let img = decode_image(field, bytes, limits)?;
+            let img = decode_image(bytes, limits).map_err(|e| anyhow::anyhow!("--{field}: {e}"))?;
             Ok(to_pixels(&img, tok.input_height, tok.input_width))
         };
         Ok((pixels("start", s)?, pixels("goal", g)?))

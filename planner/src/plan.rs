@@ -1,0 +1,59 @@
+//! What a plan request asks for, in the planner's terms (the service validates it into these).
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessagePassing {
+    SyncAsync,
+    Sync,
+    Async,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    /// Message passing on Tweedie estimates applied through DSG (the paper).
+    Compositional(MessagePassing),
+    /// DiffCollage/GSC: joint denoising in noisy space with averaged overlaps and inpainting.
+    DiffCollage,
+    /// Independent DDIM per factor, no guidance.
+    Unguided,
+}
+
+impl Method {
+    /// Stable label for metrics and logs.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Compositional(MessagePassing::SyncAsync) => "compositional_sync_async",
+            Method::Compositional(MessagePassing::Sync) => "compositional_sync",
+            Method::Compositional(MessagePassing::Async) => "compositional_async",
+            Method::DiffCollage => "diffcollage",
+            Method::Unguided => "unguided",
+        }
+    }
+}
+
+/// A validated plan request (ranges are checked at the service edge).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanSpec {
+    pub method: Method,
+    pub factors: usize,
+    pub sampling_steps: usize,
+    /// `g_r` in [0, 1].
+    pub guidance_weight: f64,
+    /// `gamma` in (0, 1].
+    pub discount: f64,
+    pub seed: u64,
+}
+
+impl PlanSpec {
+    pub fn merged_frames(&self, clip_frames: usize) -> usize {
+        self.factors * (clip_frames - 1) + 1
+    }
+}
+
+/// The options' defaults where a request leaves them out: the paper's `g_r = 0.6`, `gamma = 0.6`
+/// and 3 factors (capped by the server's `--max-factors`). The server, its warm-up and the tests
+/// read them here.
+pub mod defaults {
+    pub const FACTORS: u32 = 3;
+    pub const GUIDANCE_WEIGHT: f32 = 0.6;
+    pub const DISCOUNT: f32 = 0.6;
+}

@@ -1,0 +1,176 @@
+//! Between the proto and the planner's and engine's own types, both ways, in one place.
+
+use cvp_planner::{HostTensor, MessagePassing, Method, StepReport};
+use cvp_proto::v1 as pb;
+
+use crate::engine::{PlanOutput, PlanPreview};
+use crate::validation::{ValidPlanRequest, ValidationError};
+
+/// The request's method and message passing (unspecified: the paper's sync+async); the message
+/// passing is checked whatever the method (the baselines ignore a known value).
+pub fn method_from_proto(method: i32, message_passing: i32) -> Result<Method, ValidationError> {
+    let mp = match pb::MessagePassing::try_from(message_passing) {
+        Ok(pb::MessagePassing::Unspecified | pb::MessagePassing::SyncAsync) => {
+            MessagePassing::SyncAsync
+        }
+        Ok(pb::MessagePassing::Sync) => MessagePassing::Sync,
+        Ok(pb::MessagePassing::Async) => MessagePassing::Async,
+        Err(_) => {
+            return Err(ValidationError::UnknownValue {
+                field: "options.message_passing",
+                value: message_passing,
+            })
+        }
+    };
+    match pb::Method::try_from(method) {
+        Ok(pb::Method::Unspecified | pb::Method::Compositional) => Ok(Method::Compositional(mp)),
+        Ok(pb::Method::Diffcollage) => Ok(Method::DiffCollage),
+        Ok(pb::Method::Unguided) => Ok(Method::Unguided),
+        Err(_) => Err(ValidationError::UnknownValue {
+            field: "options.method",
+            value: method,
+        }),
+    }
+}
+
+pub fn method_to_proto(method: Method) -> (pb::Method, pb::MessagePassing) {
+    match method {
+        Method::Compositional(mp) => (
+            pb::Method::Compositional,
+            match mp {
+                MessagePassing::SyncAsync => pb::MessagePassing::SyncAsync,
+                MessagePassing::Sync => pb::MessagePassing::Sync,
+                MessagePassing::Async => pb::MessagePassing::Async,
+            },
+        ),
+        Method::DiffCollage => (pb::Method::Diffcollage, pb::MessagePassing::Unspecified),
+        Method::Unguided => (pb::Method::Unguided, pb::MessagePassing::Unspecified),
+    }
+}
+
+/// The first event of a plan: what the server made of the request.
+pub fn accepted(
+    valid: &ValidPlanRequest,
+    info: &pb::ModelInfo,
+    replay_exact: bool,
+) -> pb::Accepted {
+    let spec = &valid.spec;
+    let (method, message_passing) = method_to_proto(spec.method);
+    let merged_frames = spec.merged_frames(info.clip_frames as usize);
+    pb::Accepted {
+        request_id: valid.request_id.clone(),
+        options: Some(pb::ResolvedOptions {
+            method: method as i32,
+            message_passing: message_passing as i32,
+            factors: spec.factors as u32,
+            sampling_steps: spec.sampling_steps as u32,
+            guidance_weight: spec.guidance_weight as f32,
+            discount: spec.discount as f32,
+            seed: spec.seed,
+            preview_every: valid.preview_every as u32,
+            progress_every: Some(valid.progress_every as u32),
+            return_frames: valid.return_frames,
+        }),
+        bundle_name: info.bundle_name.clone(),
+        bundle_hash: info.bundle_hash.clone(),
+        merged_frames: merged_frames as u32,
+        action_count: (merged_frames - 1) as u32,
+        replay_exact,
+    }
+}
+
+pub fn tensor(t: HostTensor) -> pb::Tensor {
+    pb::Tensor {
+        shape: t.shape,
+        data: t.data,
+    }
+}
+
+pub fn progress(r: &StepReport) -> pb::Progress {
+    pb::Progress {
+        step: r.step as u32,
+        total_steps: r.total_steps as u32,
+        timestep: r.timestep as i32,
+        boundary_residual: r.boundary_residual as f32,
+        loss: r.loss as f32,
+    }
+}
+
+pub fn preview(p: PlanPreview) -> pb::Preview {
+    pb::Preview {
+        step: p.step as u32,
+        latent_plan: Some(tensor(p.latent_plan)),
+        frames_png: p.frames_png,
+    }
+}
+
+/// The result of a finished plan; the bundle's constants (action layout, control rate, hash)
+/// come from `info`.
+pub fn plan_result(out: PlanOutput, info: &pb::ModelInfo) -> pb::PlanResult {
+    let PlanOutput {
+        request_id,
+        spec,
+        plan,
+        timings,
+        replay_exact,
+    } = out;
+    let (method, message_passing) = method_to_proto(spec.method);
+    let rate = info.control_rate_hz;
+    pb::PlanResult {
+        request_id,
+        actions: plan
+            .actions
+            .into_iter()
+            .enumerate()
+            .map(|(k, values)| pb::Action {
+                time_s: k as f64 / rate,
+                values,
+            })
+            .collect(),
+        action_layout: info.action_layout.clone(),
+        frames_png: plan.frames_png,
+        latent_plan: Some(tensor(plan.latent_plan)),
+        stats: Some(pb::PlanStats {
+            queue_seconds: timings.queue_seconds,
+            encode_seconds: timings.encode_seconds,
+            sampling_seconds: timings.sampling_seconds,
+            decode_seconds: plan.decode_seconds,
+            inverse_dynamics_seconds: plan.inverse_dynamics_seconds,
+            total_seconds: timings.total_seconds,
+            boundary_residual: plan.boundary_residual as f32,
+            start_residual: plan.start_residual as f32,
+            goal_residual: plan.goal_residual as f32,
+            seed: spec.seed,
+            method: method as i32,
+            message_passing: message_passing as i32,
+            sampling_steps: spec.sampling_steps as u32,
+            factors: spec.factors as u32,
+            replay_exact,
+        }),
+        bundle_hash: info.bundle_hash.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn methods_round_trip_through_the_proto() {
+        for method in [
+            Method::Compositional(MessagePassing::SyncAsync),
+            Method::Compositional(MessagePassing::Sync),
+            Method::Compositional(MessagePassing::Async),
+            Method::DiffCollage,
+            Method::Unguided,
+        ] {
+            let (m, mp) = method_to_proto(method);
+            assert_eq!(method_from_proto(m as i32, mp as i32), Ok(method));
+        }
+        assert_eq!(
+            method_from_proto(0, 0),
+            Ok(Method::Compositional(MessagePassing::SyncAsync)),
+            "unspecified is the paper's method"
+        );
+    }
+}

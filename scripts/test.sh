@@ -12,6 +12,10 @@ echo "== build"
 cargo build --workspace --bins --tests
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
+echo "== cargo clippy (every warning is an error)"
+cargo clippy --workspace --all-targets -- -D warnings
+echo "== module cycles"
+python3 scripts/module_graph.py --check
 echo "== Rust tests"
 log=$(mktemp)
 cargo test --workspace --lib --bins --tests -- --test-threads=2 2>&1 | tee "$log"

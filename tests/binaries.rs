@@ -159,7 +159,7 @@ fn copy_dir(from: &PathBuf, to: &PathBuf) {
 }
 
 /// Runs cvp-server with `bundle` and `extra` flags, expects a start-up failure, returns stderr.
-fn start_error(bundle: &PathBuf, extra: &[&str]) -> String {
+fn start_error(bundle: &std::path::Path, extra: &[&str]) -> String {
     let out = Command::new(bin("cvp-server"))
         .args([
             "--bundle",

@@ -149,7 +149,7 @@ async fn every_method_runs_and_same_seed_gives_the_same_actions() {
         o.method = m as i32;
         o.message_passing = mp as i32;
         let a = client
-            .plan_once(image_request(o.clone()))
+            .plan_once(image_request(o))
             .await
             .unwrap()
             .into_inner();
@@ -238,7 +238,7 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
     let mut client = srv.client().await;
     let base = options(2, 4, 1);
     let with = |f: &dyn Fn(&mut proto::PlanOptions)| {
-        let mut o = base.clone();
+        let mut o = base;
         f(&mut o);
         image_request(o)
     };
@@ -297,70 +297,70 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
             "request_id",
             proto::PlanRequest {
                 request_id: "x".repeat(129),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "request_id",
             proto::PlanRequest {
                 request_id: "ok\n2026-01-01T00:00:00Z  INFO cvp_server: FAKE".into(),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "request_id",
             proto::PlanRequest {
                 request_id: "esc\u{1b}[31m".into(),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: None,
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(image_obs(corrupt)),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(image_obs(b"GIF89a-not-really".to_vec())),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(raw_bad),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(bomb),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(latent_obs(&[1, 2, 3], 0.0)),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(latent_obs(&[4, 4, 4], f32::INFINITY)),
-                ..image_request(base.clone())
+                ..image_request(base)
             },
         ),
     ];
@@ -390,7 +390,7 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
     let r = client
         .plan_once(proto::PlanRequest {
             request_id: id.clone(),
-            ..image_request(base.clone())
+            ..image_request(base)
         })
         .await
         .unwrap()

@@ -664,7 +664,7 @@ async fn bearer_token_is_required_when_configured() {
     client.get_model_info(req).await.unwrap();
     // The thin client sends it too.
     let c = cvp_client::Client::new(
-        &[srv.url.clone()],
+        std::slice::from_ref(&srv.url),
         cvp_client::ClientOptions {
             bearer_token: Some("s3cret".into()),
             ..Default::default()
@@ -759,7 +759,9 @@ async fn mutual_tls_admits_trusted_clients_only() {
         ..Default::default()
     };
     // Trusted client certificate: served (retry until warm-up is done).
-    let trusted = cvp_client::Client::new(&[url.clone()], opts(Some(pki.client.clone()))).unwrap();
+    let trusted =
+        cvp_client::Client::new(std::slice::from_ref(&url), opts(Some(pki.client.clone())))
+            .unwrap();
     let t0 = Instant::now();
     loop {
         match trusted.health().await.pop().unwrap().1 {
@@ -778,7 +780,7 @@ async fn mutual_tls_admits_trusted_clients_only() {
     // No client certificate, or one from another CA: refused before reaching the service.
     for identity in [None, Some(pki.stranger.clone())] {
         let c = cvp_client::Client::new(
-            &[url.clone()],
+            std::slice::from_ref(&url),
             cvp_client::ClientOptions {
                 deadline: Duration::from_secs(2),
                 ..opts(identity)

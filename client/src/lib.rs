@@ -2,16 +2,29 @@
 //! with a progress callback, and get actions back. Depends on the proto crate only (no
 //! libtorch): `cargo tree -p cvp-client` shows no tch/torch-sys.
 //!
-//! Several endpoints are balanced round-robin; a plan that fails with UNAVAILABLE (replica gone,
-//! draining, connection refused) is retried on the next replica with exponential backoff until
-//! the per-plan deadline. INVALID_ARGUMENT and every other code are returned at once.
+//! All endpoints feed one balanced channel (tonic's `Channel::balance_channel`, power of two
+//! choices). With `expand_dns` a URL whose host is a name (e.g. a Kubernetes headless Service)
+//! becomes one endpoint per address it resolves to, and the name is resolved again every
+//! `resolve_every`: replicas an autoscaler adds start getting plans, and addresses that
+//! disappear stop getting new ones, without recreating the client. An address found through a
+//! name still verifies TLS against the name (and sends it as `:authority`). IP-literal URLs are
+//! added once. A failed or empty resolution keeps the last known addresses.
+//!
+//! A plan that fails with UNAVAILABLE (replica gone, draining, connection refused) is retried
+//! with jittered exponential backoff (`backon`) until the per-plan deadline; the retry goes
+//! through the balancer again. INVALID_ARGUMENT and every other code are returned at once.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use backon::{BackoffBuilder, ExponentialBuilder};
 use cvp_proto::v1::{self as pb, planner_client::PlannerClient};
 use futures::StreamExt;
+use tokio::sync::mpsc::Sender;
 use tonic::metadata::MetadataValue;
+use tonic::transport::channel::Change;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::{Code, Status};
 
@@ -32,11 +45,16 @@ pub struct ClientOptions {
     /// Per-plan deadline, retries included; also sent as `grpc-timeout`.
     pub deadline: Duration,
     pub connect_timeout: Duration,
+    /// First retry delay; it doubles up to 5 s, and each delay gets up to 100 % random jitter.
     pub initial_backoff: Duration,
     pub max_message_bytes: usize,
-    /// A URL whose host name resolves to several addresses (e.g. a Kubernetes headless Service)
-    /// becomes one endpoint per address, so plans spread over every replica behind the name.
+    /// A URL whose host is a name becomes one endpoint per address the name resolves to (e.g.
+    /// the pods behind a Kubernetes headless Service), re-resolved every `resolve_every`, so
+    /// plans spread over every replica behind the name as it scales. Off: the URL is one
+    /// endpoint and the name is resolved only when a connection is made.
     pub expand_dns: bool,
+    /// How often names are resolved again (with `expand_dns`); zero: only once, at start.
+    pub resolve_every: Duration,
 }
 
 impl Default for ClientOptions {
@@ -49,6 +67,7 @@ impl Default for ClientOptions {
             initial_backoff: Duration::from_millis(100),
             max_message_bytes: 64 << 20,
             expand_dns: true,
+            resolve_every: Duration::from_secs(30),
         }
     }
 }
@@ -58,18 +77,136 @@ pub enum PlanUpdate<'a> {
     Accepted(&'a pb::Accepted),
     Progress(&'a pb::Progress),
     Preview(&'a pb::Preview),
-    /// The previous replica failed with UNAVAILABLE; the plan restarts on another one.
+    /// The attempt failed with UNAVAILABLE; the plan restarts on a replica the balancer picks.
+    /// `endpoint` describes the balanced set (the configured URLs): the failed replica is not
+    /// known once requests go through the balancer.
     Retrying {
         endpoint: &'a str,
         status: &'a Status,
     },
 }
 
+/// Resolves a host name and port to socket addresses (blocking; run off the async threads).
+pub type Resolver = Arc<dyn Fn(&str, u16) -> std::io::Result<Vec<SocketAddr>> + Send + Sync>;
+
+fn system_resolver() -> Resolver {
+    Arc::new(|host, port| {
+        use std::net::ToSocketAddrs;
+        Ok((host, port).to_socket_addrs()?.collect())
+    })
+}
+
 #[derive(Clone)]
 pub struct Client {
-    endpoints: Vec<(String, Channel)>,
-    next: std::sync::Arc<AtomicUsize>,
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    /// Balanced over every known endpoint.
+    channel: Channel,
+    /// The endpoints behind `channel`, each with its own lazy channel for health checks.
+    members: Arc<Mutex<Members>>,
+    /// The configured URLs, for messages.
+    description: String,
     options: ClientOptions,
+    /// Stops the re-resolution task when the last `Client` clone goes.
+    _refresh: Option<AbortOnDrop>,
+}
+
+struct AbortOnDrop(tokio::task::AbortHandle);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// A balancer entry: the configured URL it came from and the address it was resolved to (none:
+/// the URL itself, an IP literal or a name left to the connector).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+struct Key {
+    source: usize,
+    addr: Option<SocketAddr>,
+}
+
+struct Member {
+    url: String,
+    channel: Channel,
+}
+
+type Members = BTreeMap<Key, Member>;
+
+/// One configured URL.
+struct Source {
+    url: String,
+    scheme: String,
+    /// Host name and port to resolve (with `expand_dns`, when the host is not an IP literal).
+    name: Option<(String, u16)>,
+}
+
+impl Source {
+    fn parse(url: &str, expand_dns: bool) -> anyhow::Result<Self> {
+        let uri: tonic::codegen::http::Uri = url
+            .parse()
+            .map_err(|e| anyhow::anyhow!("bad server URL '{url}': {e}"))?;
+        let scheme = uri.scheme_str().unwrap_or("http").to_string();
+        let name = uri.host().filter(|_| expand_dns).and_then(|host| {
+            let literal = host.starts_with('[') || host.parse::<std::net::IpAddr>().is_ok();
+            let port = uri.port_u16().or(match scheme.as_str() {
+                "https" => Some(443),
+                "http" => Some(80),
+                _ => None,
+            })?;
+            (!literal).then(|| (host.to_string(), port))
+        });
+        Ok(Self {
+            url: url.to_string(),
+            scheme,
+            name,
+        })
+    }
+
+    /// The URL and endpoint for one balancer entry.
+    fn endpoint(
+        &self,
+        addr: Option<SocketAddr>,
+        options: &ClientOptions,
+    ) -> anyhow::Result<(String, Endpoint)> {
+        let url = match addr {
+            Some(a) => format!("{}://{a}", self.scheme),
+            None => self.url.clone(),
+        };
+        let mut ep = Endpoint::from_shared(url.clone())
+            .map_err(|e| anyhow::anyhow!("bad server URL '{url}': {e}"))?
+            .connect_timeout(options.connect_timeout)
+            .tcp_nodelay(true);
+        let name = self
+            .name
+            .as_ref()
+            .filter(|_| addr.is_some())
+            .map(|(h, _)| h);
+        if let Some(host) = name {
+            // The replica is reached by address but still addressed (and verified) by name.
+            let port = addr.map(|a| a.port()).unwrap_or_default();
+            if let Ok(origin) = format!("{}://{host}:{port}", self.scheme).parse() {
+                ep = ep.origin(origin);
+            }
+        }
+        if let Some(tls) = &options.tls {
+            let mut cfg = ClientTlsConfig::new();
+            if let Some(ca) = &tls.ca_pem {
+                cfg = cfg.ca_certificate(Certificate::from_pem(ca));
+            }
+            if let Some((cert, key)) = &tls.identity_pem {
+                cfg = cfg.identity(Identity::from_pem(cert, key));
+            }
+            if let Some(d) = tls.domain.as_ref().or(name) {
+                cfg = cfg.domain_name(d.clone());
+            }
+            ep = ep.tls_config(cfg)?;
+        }
+        Ok((url, ep))
+    }
 }
 
 fn retryable(status: &Status) -> bool {
@@ -81,64 +218,199 @@ fn retryable(status: &Status) -> bool {
             && std::error::Error::source(status).is_some())
 }
 
+/// Sorted, deduplicated addresses of `host:port`; `None` on failure or no address at all (the
+/// caller keeps what it had).
+fn resolve(resolver: &Resolver, host: &str, port: u16) -> Option<Vec<SocketAddr>> {
+    match resolver(host, port) {
+        Ok(mut addrs) if !addrs.is_empty() => {
+            addrs.sort();
+            addrs.dedup();
+            Some(addrs)
+        }
+        Ok(_) => {
+            tracing::warn!(%host, "name resolved to no address; keeping the known ones");
+            None
+        }
+        Err(e) => {
+            tracing::warn!(%host, error = %e, "name resolution failed; keeping the known ones");
+            None
+        }
+    }
+}
+
+/// Brings the entries of source `i` to `addrs` (none: leave them), inserting before removing so
+/// the balancer never runs empty. `Err`: the balancer is gone.
+async fn apply(
+    i: usize,
+    source: &Source,
+    addrs: Option<Vec<SocketAddr>>,
+    options: &ClientOptions,
+    members: &Mutex<Members>,
+    tx: &Sender<Change<Key, Endpoint>>,
+) -> Result<(), ()> {
+    let Some(addrs) = addrs else { return Ok(()) };
+    let wanted: Vec<Key> = addrs
+        .into_iter()
+        .map(|a| Key {
+            source: i,
+            addr: Some(a),
+        })
+        .collect();
+    let (insert, remove): (Vec<Key>, Vec<Key>) = {
+        let m = members.lock().unwrap();
+        (
+            wanted
+                .iter()
+                .filter(|k| !m.contains_key(k))
+                .copied()
+                .collect(),
+            m.keys()
+                .filter(|k| k.source == i && !wanted.contains(k))
+                .copied()
+                .collect(),
+        )
+    };
+    for key in insert {
+        match source.endpoint(key.addr, options) {
+            Ok((url, ep)) => {
+                tracing::info!(endpoint = %url, name = %source.url, "replica found");
+                let channel = ep.connect_lazy();
+                tx.send(Change::Insert(key, ep)).await.map_err(|_| ())?;
+                members.lock().unwrap().insert(key, Member { url, channel });
+            }
+            Err(e) => tracing::warn!(error = %e, "skipping a resolved address"),
+        }
+    }
+    for key in remove {
+        tx.send(Change::Remove(key)).await.map_err(|_| ())?;
+        if let Some(m) = members.lock().unwrap().remove(&key) {
+            tracing::info!(endpoint = %m.url, name = %source.url, "replica gone from DNS");
+        }
+    }
+    Ok(())
+}
+
+async fn refresh_loop(
+    sources: Vec<Source>,
+    resolver: Resolver,
+    options: ClientOptions,
+    members: Arc<Mutex<Members>>,
+    tx: Sender<Change<Key, Endpoint>>,
+) {
+    loop {
+        tokio::time::sleep(options.resolve_every).await;
+        for (i, source) in sources.iter().enumerate() {
+            let Some((host, port)) = source.name.clone() else {
+                continue;
+            };
+            let r = resolver.clone();
+            let addrs = tokio::task::spawn_blocking(move || resolve(&r, &host, port))
+                .await
+                .ok()
+                .flatten();
+            if apply(i, source, addrs, &options, &members, &tx)
+                .await
+                .is_err()
+            {
+                return;
+            }
+        }
+    }
+}
+
 impl Client {
-    /// `urls` like `http://host:50051` or `https://…`; connections are made lazily.
+    /// `urls` like `http://host:50051` or `https://…`; connections are made lazily. Names are
+    /// resolved here (blocking) and then in the background; call it inside a Tokio runtime.
     pub fn new(urls: &[String], options: ClientOptions) -> anyhow::Result<Self> {
+        Self::with_resolver(urls, options, system_resolver())
+    }
+
+    /// Like [`Client::new`] with a custom name resolver (service discovery of your own, tests).
+    pub fn with_resolver(
+        urls: &[String],
+        options: ClientOptions,
+        resolver: Resolver,
+    ) -> anyhow::Result<Self> {
         anyhow::ensure!(!urls.is_empty(), "at least one server URL is needed");
-        let mut endpoints = Vec::new();
-        let mut expanded = Vec::new();
-        for url in urls {
-            match options.expand_dns.then(|| resolve_all(url)).flatten() {
-                Some(list) => expanded.extend(list),
-                None => expanded.push((url.clone(), None)),
+        anyhow::ensure!(
+            tokio::runtime::Handle::try_current().is_ok(),
+            "cvp_client::Client must be created inside a Tokio runtime"
+        );
+        let sources = urls
+            .iter()
+            .map(|u| Source::parse(u, options.expand_dns))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let mut initial = Vec::new();
+        for (i, source) in sources.iter().enumerate() {
+            let addrs = match &source.name {
+                Some((host, port)) => resolve(&resolver, host, *port),
+                None => None,
+            };
+            // Not resolved (or not to be): the URL as it is, the connector resolves any name.
+            let addrs: Vec<Option<SocketAddr>> = match addrs {
+                Some(list) => list.into_iter().map(Some).collect(),
+                None => vec![None],
+            };
+            for addr in addrs {
+                let (url, ep) = source.endpoint(addr, &options)?;
+                initial.push((Key { source: i, addr }, url, ep));
             }
         }
-        for (url, host) in &expanded {
-            let mut ep = Endpoint::from_shared(url.clone())
-                .map_err(|e| anyhow::anyhow!("bad server URL '{url}': {e}"))?
-                .connect_timeout(options.connect_timeout)
-                .tcp_nodelay(true);
-            if let Some(tls) = &options.tls {
-                let mut cfg = ClientTlsConfig::new();
-                if let Some(ca) = &tls.ca_pem {
-                    cfg = cfg.ca_certificate(Certificate::from_pem(ca));
-                }
-                if let Some((cert, key)) = &tls.identity_pem {
-                    cfg = cfg.identity(Identity::from_pem(cert, key));
-                }
-                if let Some(d) = tls.domain.as_ref().or(host.as_ref()) {
-                    cfg = cfg.domain_name(d.clone());
-                }
-                ep = ep.tls_config(cfg)?;
-            }
-            endpoints.push((url.clone(), ep.connect_lazy()));
+        let (channel, tx) = Channel::balance_channel(initial.len() + 64);
+        let mut members = Members::new();
+        for (key, url, ep) in initial {
+            let health = ep.connect_lazy();
+            tx.try_send(Change::Insert(key, ep))
+                .map_err(|e| anyhow::anyhow!("balancer: {e}"))?;
+            members.insert(
+                key,
+                Member {
+                    url,
+                    channel: health,
+                },
+            );
         }
+        let members = Arc::new(Mutex::new(members));
+        let refresh = (!options.resolve_every.is_zero()
+            && sources.iter().any(|s| s.name.is_some()))
+        .then(|| {
+            let task = tokio::spawn(refresh_loop(
+                sources,
+                resolver,
+                options.clone(),
+                members.clone(),
+                tx,
+            ));
+            AbortOnDrop(task.abort_handle())
+        });
         Ok(Self {
-            endpoints,
-            next: Default::default(),
-            options,
+            inner: Arc::new(Inner {
+                channel,
+                members,
+                description: urls.join(", "),
+                options,
+                _refresh: refresh,
+            }),
         })
     }
 
-    /// The endpoints plans are balanced over (after DNS expansion).
+    /// The endpoints plans are balanced over now (after DNS expansion; changes as names
+    /// resolve to other addresses).
     pub fn endpoints(&self) -> Vec<String> {
-        self.endpoints.iter().map(|(u, _)| u.clone()).collect()
+        let members = self.inner.members.lock().unwrap();
+        members.values().map(|m| m.url.clone()).collect()
     }
 
-    fn pick(&self) -> &(String, Channel) {
-        &self.endpoints[self.next.fetch_add(1, Ordering::Relaxed) % self.endpoints.len()]
-    }
-
-    fn stub(&self, channel: &Channel) -> PlannerClient<Channel> {
-        PlannerClient::new(channel.clone())
-            .max_decoding_message_size(self.options.max_message_bytes)
-            .max_encoding_message_size(self.options.max_message_bytes)
+    fn stub(&self) -> PlannerClient<Channel> {
+        PlannerClient::new(self.inner.channel.clone())
+            .max_decoding_message_size(self.inner.options.max_message_bytes)
+            .max_encoding_message_size(self.inner.options.max_message_bytes)
     }
 
     fn request<T>(&self, body: T, timeout: Duration) -> tonic::Request<T> {
         let mut req = tonic::Request::new(body);
         req.set_timeout(timeout);
-        if let Some(token) = &self.options.bearer_token {
+        if let Some(token) = &self.inner.options.bearer_token {
             if let Ok(v) = MetadataValue::try_from(format!("Bearer {token}")) {
                 req.metadata_mut().insert("authorization", v);
             }
@@ -147,30 +419,40 @@ impl Client {
     }
 
     pub async fn model_info(&self) -> Result<pb::ModelInfo, Status> {
-        let (_, ch) = self.pick();
-        Ok(self
-            .stub(ch)
-            .get_model_info(self.request(pb::GetModelInfoRequest {}, self.options.deadline))
-            .await?
-            .into_inner())
+        let deadline = self.inner.options.deadline;
+        let mut stub = self.stub();
+        let call = stub.get_model_info(self.request(pb::GetModelInfoRequest {}, deadline));
+        match tokio::time::timeout(deadline, call).await {
+            Ok(r) => Ok(r?.into_inner()),
+            Err(_) => Err(Status::deadline_exceeded("model info deadline exceeded")),
+        }
     }
 
-    /// gRPC health of every endpoint (service "" ): true when SERVING.
+    /// gRPC health (service "") of every endpoint known now: true when SERVING.
     pub async fn health(&self) -> Vec<(String, Result<bool, Status>)> {
-        let mut out = Vec::new();
-        for (url, ch) in &self.endpoints {
-            let mut h = tonic_health::pb::health_client::HealthClient::new(ch.clone());
+        let members: Vec<(String, Channel)> = {
+            let m = self.inner.members.lock().unwrap();
+            m.values()
+                .map(|m| (m.url.clone(), m.channel.clone()))
+                .collect()
+        };
+        let timeout = self.inner.options.connect_timeout;
+        futures::future::join_all(members.into_iter().map(|(url, ch)| async move {
+            let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
             let mut req = tonic::Request::new(tonic_health::pb::HealthCheckRequest {
                 service: String::new(),
             });
-            req.set_timeout(self.options.connect_timeout);
-            let r = h.check(req).await.map(|r| {
-                r.into_inner().status
-                    == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-            });
-            out.push((url.clone(), r));
-        }
-        out
+            req.set_timeout(timeout);
+            let r = match tokio::time::timeout(timeout, h.check(req)).await {
+                Ok(r) => r.map(|r| {
+                    r.into_inner().status
+                        == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+                }),
+                Err(_) => Err(Status::deadline_exceeded("health check timed out")),
+            };
+            (url, r)
+        }))
+        .await
     }
 
     /// Streams one plan, calling `on_update` for each event, and returns the final result.
@@ -179,44 +461,51 @@ impl Client {
         request: pb::PlanRequest,
         mut on_update: impl FnMut(PlanUpdate<'_>),
     ) -> Result<pb::PlanResult, Status> {
+        let options = &self.inner.options;
         let started = Instant::now();
-        let mut backoff = self.options.initial_backoff;
+        let mut delays = ExponentialBuilder::new()
+            .with_min_delay(options.initial_backoff)
+            .with_max_delay(Duration::from_secs(5).max(options.initial_backoff))
+            .with_factor(2.0)
+            .with_jitter()
+            .without_max_times()
+            .build();
+        let exceeded = || Status::deadline_exceeded("plan deadline exceeded (retries included)");
         loop {
-            let left = self.options.deadline.saturating_sub(started.elapsed());
+            let left = options.deadline.saturating_sub(started.elapsed());
             if left.is_zero() {
-                return Err(Status::deadline_exceeded(
-                    "plan deadline exceeded (retries included)",
-                ));
+                return Err(exceeded());
             }
-            let (url, channel) = self.pick();
-            let status = match self
-                .plan_once_on(channel, request.clone(), left, &mut on_update)
-                .await
-            {
-                Ok(result) => return Ok(result),
-                Err(s) if retryable(&s) && self.options.deadline > started.elapsed() + backoff => s,
-                Err(s) => return Err(s),
+            let attempt = self.plan_once(request.clone(), left, &mut on_update);
+            let status = match tokio::time::timeout(left, attempt).await {
+                Err(_) => return Err(exceeded()),
+                Ok(Ok(result)) => return Ok(result),
+                Ok(Err(s)) if retryable(&s) => s,
+                Ok(Err(s)) => return Err(s),
             };
+            let delay = delays.next().unwrap_or(Duration::from_secs(5));
+            if started.elapsed() + delay >= options.deadline {
+                return Err(status);
+            }
+            let endpoint = self.inner.description.as_str();
             on_update(PlanUpdate::Retrying {
-                endpoint: url,
+                endpoint,
                 status: &status,
             });
-            tracing::warn!(endpoint = %url, code = ?status.code(), "replica unavailable; retrying on the next one");
-            tokio::time::sleep(backoff).await;
-            backoff = (backoff * 2).min(Duration::from_secs(5));
+            tracing::warn!(%endpoint, code = ?status.code(), ?delay, "replica unavailable; retrying");
+            tokio::time::sleep(delay).await;
         }
     }
 
-    async fn plan_once_on(
+    async fn plan_once(
         &self,
-        channel: &Channel,
         request: pb::PlanRequest,
         timeout: Duration,
         on_update: &mut impl FnMut(PlanUpdate<'_>),
     ) -> Result<pb::PlanResult, Status> {
         use pb::plan_event::Event;
         let mut stream = self
-            .stub(channel)
+            .stub()
             .plan(self.request(request, timeout))
             .await?
             .into_inner();
@@ -231,30 +520,6 @@ impl Client {
         }
         Err(Status::unavailable("stream ended without a result"))
     }
-}
-
-/// `scheme://name:port[/…]` with a host name resolving to 2+ addresses -> one URL per address,
-/// each paired with the name (kept for TLS verification). `None`: use the URL as it is.
-fn resolve_all(url: &str) -> Option<Vec<(String, Option<String>)>> {
-    use std::net::ToSocketAddrs;
-    let (scheme, rest) = url.split_once("://")?;
-    let authority = rest.split('/').next()?;
-    let (host, port) = authority.rsplit_once(':')?;
-    if host.parse::<std::net::IpAddr>().is_ok() || host.starts_with('[') {
-        return None;
-    }
-    let mut addrs: Vec<std::net::SocketAddr> = (host, port.parse::<u16>().ok()?)
-        .to_socket_addrs()
-        .ok()?
-        .collect();
-    addrs.sort();
-    addrs.dedup();
-    (addrs.len() > 1).then(|| {
-        addrs
-            .into_iter()
-            .map(|a| (format!("{scheme}://{a}"), Some(host.to_string())))
-            .collect()
-    })
 }
 
 /// An observation from an image file's bytes (PNG/JPEG; the server resizes it).
@@ -300,4 +565,45 @@ pub fn actions_csv(result: &pb::PlanResult) -> String {
         out.push_str(&format!("{},{}\n", a.time_s, values.join(",")));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn name(url: &str, expand_dns: bool) -> Option<(String, u16)> {
+        Source::parse(url, expand_dns).unwrap().name
+    }
+
+    #[test]
+    fn names_are_resolved_and_ip_literals_are_not() {
+        let svc = Some(("svc.ns".to_string(), 50051));
+        assert_eq!(name("http://svc.ns:50051", true), svc);
+        assert_eq!(name("https://svc.ns:50051/", true), svc);
+        assert_eq!(name("https://svc.ns", true), Some(("svc.ns".into(), 443)));
+        assert_eq!(name("http://svc.ns", true), Some(("svc.ns".into(), 80)));
+        assert_eq!(name("http://svc.ns:50051", false), None);
+        assert_eq!(name("http://10.1.2.3:50051", true), None);
+        assert_eq!(name("http://[::1]:50051", true), None);
+        assert!(Source::parse("http://bad host", true).is_err());
+    }
+
+    #[test]
+    fn an_address_from_a_name_gets_a_url_of_its_own() {
+        let source = Source::parse("http://svc.ns:50051", true).unwrap();
+        let addr: SocketAddr = "10.0.0.7:50051".parse().unwrap();
+        let options = ClientOptions::default();
+        let (url, ep) = source.endpoint(Some(addr), &options).unwrap();
+        assert_eq!(url, "http://10.0.0.7:50051");
+        assert_eq!(ep.uri().to_string(), "http://10.0.0.7:50051/");
+        let v6: SocketAddr = "[fd00::7]:50051".parse().unwrap();
+        assert_eq!(
+            source.endpoint(Some(v6), &options).unwrap().0,
+            "http://[fd00::7]:50051"
+        );
+        assert_eq!(
+            source.endpoint(None, &options).unwrap().0,
+            "http://svc.ns:50051"
+        );
+    }
 }

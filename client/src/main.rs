@@ -25,7 +25,8 @@ struct Cli {
 
 #[derive(Args)]
 struct Conn {
-    /// Server URL; repeat for several replicas (balanced, UNAVAILABLE retried on the next).
+    /// Server URL; repeat for several replicas (balanced over every address a name resolves to,
+    /// re-resolved every 30 s; UNAVAILABLE retried).
     #[arg(
         long = "server",
         global = true,
@@ -220,7 +221,7 @@ fn plan_request(
 }
 
 fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serde_json::Value {
-    let stats = result.stats.clone().unwrap_or_default();
+    let stats = result.stats.unwrap_or_default();
     serde_json::json!({
         "request_id": result.request_id,
         "bundle_hash": result.bundle_hash,

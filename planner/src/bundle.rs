@@ -314,7 +314,7 @@ impl Bundle {
                 "action_min ({}), action_max ({}) and action_layout ({a}) must have the same non-zero length",
                 idm.action_min.len(), idm.action_max.len())));
         }
-        if !(idm.control_rate_hz > 0.0) {
+        if idm.control_rate_hz.is_nan() || idm.control_rate_hz <= 0.0 {
             return Err(PlannerError::bundle(
                 &manifest_path,
                 "control_rate_hz must be positive",

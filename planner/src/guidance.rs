@@ -480,8 +480,8 @@ mod tests {
             // 1-based boundary i sits between 0-based factors i-1 and i; float32 weights.
             let forward = gamma.powi(i as i32) as f32 as f64;
             let backward = gamma.powi((n - i) as i32) as f32 as f64;
-            loss = loss + (last(target, i - 1) - first(x, i)).norm() * forward;
-            loss = loss + (last(x, i - 1) - first(target, i)).norm() * backward;
+            loss += (last(target, i - 1) - first(x, i)).norm() * forward;
+            loss += (last(x, i - 1) - first(target, i)).norm() * backward;
         }
         loss
     }
@@ -511,10 +511,10 @@ mod tests {
     fn sync_loss_equals_dense_residual_norm_per_request() {
         let m = batch_of(&MIXED, 4, [2, 1, 3]);
         let (ours, _) = m.sync();
-        for r in 0..MIXED.len() {
+        for (r, &ours_r) in ours.iter().enumerate().take(MIXED.len()) {
             let (s, g) = (double(&m.s.get(r as i64)), double(&m.g.get(r as i64)));
             let want = f64::try_from(dense_sync(&double(&m.b.slice(&m.x, r)), &s, &g)).unwrap();
-            assert!(close(ours[r], want), "request {r}: {} vs {want}", ours[r]);
+            assert!(close(ours_r, want), "request {r}: {ours_r} vs {want}");
         }
     }
 
@@ -586,7 +586,7 @@ mod tests {
                 "request {r}: {} vs {want}",
                 losses[r]
             );
-            total = total + loss;
+            total += loss;
         }
         let want = Tensor::run_backward(&[&total], &[&x], false, false)
             .pop()

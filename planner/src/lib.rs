@@ -10,6 +10,7 @@ pub mod error;
 pub mod execution;
 pub mod guidance;
 pub mod host;
+pub mod layout;
 pub mod noise;
 pub mod observation;
 pub mod online_thread;

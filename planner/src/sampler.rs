@@ -22,9 +22,10 @@ use crate::error::{PlannerError, Result};
 use crate::execution::{Execution, Lanes};
 use crate::guidance::{
     anchor_residuals, async_weights, boundary_residual, dsg_step, end_frames, guidance_loss,
-    inner_boundary_squares, merge_factors, scatter_end_frames, split_factors,
+    inner_boundary_squares, merge_factors, scatter_end_frames,
 };
 use crate::host::HostTensor;
+use crate::layout::LatentLayout;
 use crate::noise;
 use crate::observation::Observation;
 use crate::online_thread::{ThreadPlan, ThreadSharing};
@@ -40,13 +41,12 @@ pub struct PlanState {
     anchors: Vec<f32>,
     /// `[2n]`: the rows' weights in `L_async` (`guidance::async_weights`).
     async_weights: Vec<f32>,
-    /// Factors `[n,T,C,h,w]`, or the merged chain `[L,C,h,w]` for DiffCollage.
+    layout: LatentLayout,
+    /// The latents in `layout`.
     x: Tensor,
     timesteps: Vec<i64>,
     step: usize,
-    /// DiffCollage: the merged, inpainted Tweedie estimate of the last step.
-    tweedie: Option<Tensor>,
-    /// Per-factor Tweedie estimate of the last step (previews, DiffCollage residuals); merged
+    /// Per-factor Tweedie estimate of the last step (previews, the chain's residuals); merged
     /// only when a preview asks for it.
     factor_tweedie: Option<Tensor>,
 }
@@ -70,11 +70,11 @@ impl PlanState {
     }
     /// The merged Tweedie estimate `[L,C,h,w]` after the last step.
     pub fn merged_tweedie(&self) -> Option<Tensor> {
-        match (&self.tweedie, &self.factor_tweedie) {
-            (Some(t), _) => Some(t.shallow_clone()),
-            (None, Some(f)) => Some(merge_factors(f)),
-            (None, None) => None,
-        }
+        let f = self.factor_tweedie.as_ref()?;
+        Some(match self.layout {
+            LatentLayout::Factors => merge_factors(f),
+            LatentLayout::Chain => self.layout.target(f, &self.start, &self.goal),
+        })
     }
 }
 
@@ -347,11 +347,8 @@ impl Sampler {
         let mut shape = vec![spec.merged_frames(t as usize) as i64];
         shape.extend(self.frame_shape());
         let z = noise::draw(spec.seed, noise::INITIAL_STREAM, &shape, self.device());
-        let x = if spec.method == Method::DiffCollage {
-            z
-        } else {
-            split_factors(&z, n, t)
-        };
+        let layout = LatentLayout::of(spec.method);
+        let x = layout.from_chain(z, n, t);
         let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
         let anchors = Vec::<f32>::try_from(
             Tensor::stack(&[&start, &goal], 0)
@@ -365,10 +362,10 @@ impl Sampler {
             goal,
             anchors,
             async_weights,
+            layout,
             x,
             timesteps,
             step: 0,
-            tweedie: None,
             factor_tweedie: None,
         })
     }
@@ -516,16 +513,7 @@ impl Sampler {
         self.use_all_threads();
         let _guard = tch::no_grad_guard();
         let device = self.device();
-        let plans: Vec<Tensor> = states
-            .iter()
-            .map(|s| {
-                if s.spec.method == Method::DiffCollage {
-                    s.x.shallow_clone()
-                } else {
-                    merge_factors(&s.x)
-                }
-            })
-            .collect();
+        let plans: Vec<Tensor> = states.iter().map(|s| s.layout.chain(&s.x)).collect();
         let idm = &self.bundle.inverse_dynamics;
         let (actions, idm_time) = timed(device, || -> Result<Tensor> {
             let cur: Vec<Tensor> = plans
@@ -559,12 +547,7 @@ impl Sampler {
                 (Vec::new(), 0.0)
             };
             let view = models.factor_view(s);
-            let factors = if s.spec.method == Method::DiffCollage {
-                (s.factor_tweedie.as_ref())
-                    .map_or_else(|| view.shallow_clone(), |t| t.shallow_clone())
-            } else {
-                s.x.shallow_clone()
-            };
+            let factors = s.layout.boundary_factors(&view, s.factor_tweedie.as_ref());
             let (start_residual, goal_residual) = anchor_residuals(&view, &s.start, &s.goal);
             out.push(FinishedPlan {
                 latent_plan: plan.to_device(Device::Cpu),
@@ -957,11 +940,7 @@ impl StepModels<'_> {
     }
 
     fn factor_view(&self, state: &PlanState) -> Tensor {
-        if state.spec.method == Method::DiffCollage {
-            split_factors(&state.x, state.spec.factors as i64, self.clip_frames)
-        } else {
-            state.x.shallow_clone()
-        }
+        (state.layout).factors(&state.x, state.spec.factors as i64, self.clip_frames)
     }
 
     fn timestep_rows(&self, states: &[&mut PlanState]) -> Tensor {
@@ -1059,7 +1038,7 @@ impl StepModels<'_> {
             .flat_map(|s| s.async_weights.iter().copied())
             .collect();
         let (losses, ends_grad) = guidance_loss(
-            &batch,
+            batch,
             &passing,
             &ends,
             &end_frames(&x0_target)?,
@@ -1145,44 +1124,115 @@ impl StepModels<'_> {
             let x0_i = batch.slice(&x0, i);
             let c = self.coefficients(s);
             let eps = noise::draw(s.spec.seed, noise::step_stream(s.step), &s.x.size(), device);
-            let x_new = if s.spec.method == Method::DiffCollage {
-                // Averaged overlaps (score averaging on shared frames), then start/goal inpainting.
-                let merged = merge_factors(&x0_i);
-                let l = merged.size()[0];
-                let inpainted = Tensor::cat(
-                    &[
-                        s.start.unsqueeze(0),
-                        merged.narrow(0, 1, l - 2),
-                        s.goal.unsqueeze(0),
-                    ],
-                    0,
-                );
-                let x_new = c.mean(&s.x, &inpainted) + &eps * c.sigma;
-                s.tweedie = Some(inpainted);
-                x_new
-            } else {
-                c.mean(&s.x, &x0_i) + &eps * c.sigma
-            };
+            let target = s.layout.target(&x0_i, &s.start, &s.goal);
+            let x_new = c.mean(&s.x, &target) + &eps * c.sigma;
             s.factor_tweedie = Some(x0_i);
             x_news.push(x_new);
         }
         // Residuals and finiteness as for guided requests; no loss.
-        let inner = inner_boundary_squares(&batch, &end_frames(&x0)?);
+        let inner = inner_boundary_squares(batch, &end_frames(&x0)?);
         let clip_frames = self.clip_frames;
         let x_factors = cat_factors(
             (states.iter().zip(&x_news))
-                .map(|(s, x)| match s.spec.method {
-                    Method::DiffCollage => split_factors(x, s.spec.factors as i64, clip_frames),
-                    _ => x.shallow_clone(),
-                })
+                .map(|(s, x)| s.layout.factors(x, s.spec.factors as i64, clip_frames))
                 .collect(),
         );
-        let finite = Self::finite_requests(&batch, &x_factors)?;
+        let finite = Self::finite_requests(batch, &x_factors)?;
         Ok(states
             .iter_mut()
             .zip(x_news)
             .enumerate()
             .map(|(i, (s, x_new))| self.advance(s, x_new, inner[i], finite[i], 0.0))
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::observation::Observation;
+
+    fn demo() -> Sampler {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../bundles/demo");
+        Sampler::new(Bundle::load(dir, Device::Cpu).unwrap())
+    }
+
+    fn spec(method: Method, seed: u64) -> PlanSpec {
+        PlanSpec {
+            method,
+            factors: 2,
+            sampling_steps: 3,
+            guidance_weight: 0.6,
+            discount: 0.6,
+            seed,
+        }
+    }
+
+    fn latents(s: &Sampler, v: f32) -> Observation {
+        let numel: i64 = s.bundle.latent_shape().iter().product();
+        Observation::Latent(vec![v; numel as usize])
+    }
+
+    #[test]
+    fn every_method_takes_its_steps_and_ends_in_one_action_per_frame_pair() {
+        let s = demo();
+        let (start, goal) = (latents(&s, -0.5), latents(&s, 0.5));
+        for method in [
+            Method::Compositional(MessagePassing::SyncAsync),
+            Method::Compositional(MessagePassing::Sync),
+            Method::Compositional(MessagePassing::Async),
+            Method::DiffCollage,
+            Method::Unguided,
+        ] {
+            let spec = spec(method, 1);
+            let frames = spec.merged_frames(s.bundle.clip_frames());
+            let mut latents = s.encode(&[&start, &goal]).unwrap().into_iter();
+            let mut state = s
+                .start(
+                    spec.clone(),
+                    latents.next().unwrap(),
+                    latents.next().unwrap(),
+                )
+                .unwrap();
+            assert!(
+                state.merged_tweedie().is_none(),
+                "no estimate before a step"
+            );
+            for k in 1..=3 {
+                let (reports, timings) = s.step(&mut [&mut state]).unwrap();
+                assert_eq!(reports[0].as_ref().unwrap().step, k);
+                assert_eq!((timings.requests, timings.factors), (1, 2));
+            }
+            assert!(state.is_done());
+            assert_eq!(state.merged_tweedie().unwrap().size()[0], frames as i64);
+            let plan = s.finish(&[&state], &[false]).unwrap().pop().unwrap();
+            assert_eq!(plan.actions.len(), frames - 1, "{method:?}");
+            assert!(plan
+                .actions
+                .iter()
+                .all(|a| a.len() == s.bundle.action_dim()));
+            assert_eq!(plan.latent_plan.size()[0], frames as i64);
+            // The same seed gives the same plan.
+            let again = s.plan(spec, &start, &goal, false).unwrap();
+            assert!(again.latent_plan.equal(&plan.latent_plan), "{method:?}");
+        }
+    }
+
+    #[test]
+    fn a_chain_plans_ends_are_its_start_and_goal() {
+        let s = demo();
+        let (start, goal) = (latents(&s, -0.5), latents(&s, 0.5));
+        let plan = s
+            .plan(spec(Method::DiffCollage, 2), &start, &goal, false)
+            .unwrap();
+        let shape = s.bundle.latent_shape();
+        let end = |i: i64| Vec::<f32>::try_from(plan.latent_plan.get(i).flatten(0, -1)).unwrap();
+        let (Observation::Latent(a), Observation::Latent(b)) = (&start, &goal) else {
+            unreachable!()
+        };
+        assert_eq!(shape.iter().product::<i64>() as usize, a.len());
+        // x_0 of the last DDIM step is the inpainted target: its ends are the anchors.
+        assert!(end(0).iter().zip(a).all(|(x, y)| (x - y).abs() < 1e-4));
+        assert!(end(-1).iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4));
     }
 }

@@ -19,6 +19,23 @@ pub const MAX_BATCH_FACTORS_LIMIT: usize = 1 << 16;
 /// vs fast execution").
 pub const DEFAULT_REPLAY_BLOCK_FACTORS: usize = 12;
 
+/// The defaults of the options that have one, used by `resolve`; the `[default: ...]` of each
+/// option's help is checked against them (`help_states_the_defaults_in_use`).
+pub mod defaults {
+    pub const DEVICE: &str = "cpu";
+    pub const LISTEN: &str = "0.0.0.0:50051";
+    pub const METRICS_LISTEN: &str = "0.0.0.0:9400";
+    pub const MAX_QUEUE: usize = 64;
+    pub const MAX_BATCH_FACTORS: usize = 32;
+    pub const MAX_FACTORS: u32 = 16;
+    pub const MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+    pub const MAX_IMAGE_BYTES: u64 = 16 << 20;
+    pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
+    pub const DRAIN_GRACE_SECONDS: f64 = 30.0;
+    pub const REPLAY_BLOCK_FACTORS: usize = super::DEFAULT_REPLAY_BLOCK_FACTORS;
+    pub const LOG_FORMAT: &str = "plain";
+}
+
 #[derive(Debug, Clone, Default, Parser, Deserialize)]
 #[command(
     name = "cvp-server",
@@ -173,26 +190,26 @@ impl ServerArgs {
                 a.parse()
                     .map_err(|e| anyhow::anyhow!("--metrics-listen '{a}': {e}"))?,
             ),
-            None => Some("0.0.0.0:9400".parse().unwrap()),
+            None => Some(defaults::METRICS_LISTEN.parse().expect("a socket address")),
         };
         let tls = match (pick!(tls_cert), pick!(tls_key)) {
             (Some(cert), Some(key)) => Some(TlsFiles { cert, key, client_ca: pick!(tls_client_ca) }),
             (None, None) if pick!(tls_client_ca).is_none() => None,
             _ => anyhow::bail!("TLS needs both --tls-cert and --tls-key (and they are required for --tls-client-ca)"),
         };
-        let log_format = pick!(log_format).unwrap_or_else(|| "plain".into());
+        let log_format = pick!(log_format).unwrap_or_else(|| defaults::LOG_FORMAT.into());
         anyhow::ensure!(
             matches!(log_format.as_str(), "plain" | "json"),
             "--log-format must be plain or json, got '{log_format}'"
         );
-        let drain = pick!(drain_grace_seconds).unwrap_or(30.0);
+        let drain = pick!(drain_grace_seconds).unwrap_or(defaults::DRAIN_GRACE_SECONDS);
         anyhow::ensure!(
             (0.0..=MAX_DRAIN_GRACE_SECONDS).contains(&drain),
             "--drain-grace-seconds must be in [0, {MAX_DRAIN_GRACE_SECONDS}], got {drain}"
         );
-        let max_queue = pick!(max_queue).unwrap_or(64);
-        let max_batch_factors = pick!(max_batch_factors).unwrap_or(32);
-        let max_factors = pick!(max_factors).unwrap_or(16);
+        let max_queue = pick!(max_queue).unwrap_or(defaults::MAX_QUEUE);
+        let max_batch_factors = pick!(max_batch_factors).unwrap_or(defaults::MAX_BATCH_FACTORS);
+        let max_factors = pick!(max_factors).unwrap_or(defaults::MAX_FACTORS);
         anyhow::ensure!(
             (1..=MAX_QUEUE_LIMIT).contains(&max_queue),
             "--max-queue must be in [1, {MAX_QUEUE_LIMIT}], got {max_queue}"
@@ -206,22 +223,23 @@ impl ServerArgs {
             "--max-batch-factors must be in [1, {MAX_BATCH_FACTORS_LIMIT}], got {max_batch_factors}"
         );
         let replay_block_factors =
-            pick!(replay_block_factors).unwrap_or(DEFAULT_REPLAY_BLOCK_FACTORS);
+            pick!(replay_block_factors).unwrap_or(defaults::REPLAY_BLOCK_FACTORS);
         anyhow::ensure!(
             replay_block_factors <= MAX_FACTORS_LIMIT as usize,
             "--replay-block-factors must be in [0, {MAX_FACTORS_LIMIT}], got {replay_block_factors}"
         );
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
-            device: pick!(device).unwrap_or_else(|| "cpu".into()),
-            listen: pick!(listen).unwrap_or_else(|| "0.0.0.0:50051".parse().unwrap()),
+            device: pick!(device).unwrap_or_else(|| defaults::DEVICE.into()),
+            listen: pick!(listen)
+                .unwrap_or_else(|| defaults::LISTEN.parse().expect("a socket address")),
             metrics_listen,
             max_queue,
             max_batch_factors,
             max_factors,
-            max_image_pixels: pick!(max_image_pixels).unwrap_or(4096 * 4096),
-            max_image_bytes: pick!(max_image_bytes).unwrap_or(16 << 20),
-            max_message_bytes: pick!(max_message_bytes).unwrap_or(64 << 20),
+            max_image_pixels: pick!(max_image_pixels).unwrap_or(defaults::MAX_IMAGE_PIXELS),
+            max_image_bytes: pick!(max_image_bytes).unwrap_or(defaults::MAX_IMAGE_BYTES),
+            max_message_bytes: pick!(max_message_bytes).unwrap_or(defaults::MAX_MESSAGE_BYTES),
             drain_grace: std::time::Duration::from_secs_f64(drain),
             threads: pick!(threads),
             overlap_max_factors: pick!(overlap_max_factors),
@@ -305,6 +323,121 @@ mod tests {
                 .resolve()
                 .unwrap_err();
             assert!(err.to_string().contains(want), "{flag} {value}: {err}");
+        }
+    }
+
+    /// Each option's `[default: X]` in `--help` against the value `resolve` uses.
+    #[test]
+    fn help_states_the_defaults_in_use() {
+        use clap::CommandFactory;
+        let c = ServerArgs::parse_from(["cvp-server"]).resolve().unwrap();
+        let want: Vec<(&str, String)> = vec![
+            ("device", c.device.clone()),
+            ("listen", c.listen.to_string()),
+            ("metrics_listen", c.metrics_listen.unwrap().to_string()),
+            ("max_queue", c.max_queue.to_string()),
+            ("max_batch_factors", c.max_batch_factors.to_string()),
+            ("max_factors", c.max_factors.to_string()),
+            ("max_image_pixels", c.max_image_pixels.to_string()),
+            ("max_image_bytes", c.max_image_bytes.to_string()),
+            ("max_message_bytes", c.max_message_bytes.to_string()),
+            (
+                "drain_grace_seconds",
+                c.drain_grace.as_secs_f64().to_string(),
+            ),
+            ("execution", c.execution.to_string()),
+            ("replay_block_factors", c.replay_block_factors.to_string()),
+            ("log_format", defaults::LOG_FORMAT.to_string()),
+        ];
+        let command = ServerArgs::command();
+        for (id, value) in want {
+            let arg = command
+                .get_arguments()
+                .find(|a| a.get_id() == id)
+                .unwrap_or_else(|| panic!("no option {id}"));
+            let help = arg.get_help().map(|h| h.to_string()).unwrap_or_default();
+            let stated = help
+                .split("[default: ")
+                .nth(1)
+                .and_then(|rest| rest.split(']').next())
+                .unwrap_or_else(|| panic!("--{id}: no [default: ...] in its help: {help}"));
+            assert!(
+                stated.starts_with(&value),
+                "--{id}: help says [default: {stated}], resolve uses {value}"
+            );
+        }
+    }
+
+    /// The TOML keys and `CVP_*` variables of the options, as `deploy/tools/server-options.json`
+    /// (read by the deploy checks) lists them: they must not drift.
+    fn options_file() -> serde_json::Value {
+        use clap::CommandFactory;
+        let command = ServerArgs::command();
+        let mut keys = Vec::new();
+        let mut env = serde_json::Map::new();
+        for arg in command.get_arguments() {
+            let key = arg.get_id().as_str();
+            if matches!(key, "config" | "help" | "version") {
+                continue; // not TOML keys (`config` names the file itself)
+            }
+            keys.push(key.to_string());
+            if let Some(var) = arg.get_env() {
+                env.insert(var.to_string_lossy().into_owned(), key.into());
+            }
+        }
+        keys.sort();
+        serde_json::json!({
+            "_comment": "Generated from cvp-server's ServerArgs (server/src/config.rs) by the Rust test `deploy_options_file_is_current`; CVP_UPDATE_SNAPSHOTS=1 cargo test -p cvp-server deploy_options rewrites it.",
+            "toml_keys": keys,
+            "env": env,
+        })
+    }
+
+    fn deploy_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy")
+    }
+
+    #[test]
+    fn deploy_options_file_is_current() {
+        let path = deploy_dir().join("tools/server-options.json");
+        let want = options_file();
+        if std::env::var_os("CVP_UPDATE_SNAPSHOTS").is_some() {
+            let text = serde_json::to_string_pretty(&want).unwrap() + "\n";
+            std::fs::write(&path, text).unwrap();
+        }
+        let have: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(
+            have,
+            want,
+            "{} is stale: CVP_UPDATE_SNAPSHOTS=1 cargo test -p cvp-server deploy_options",
+            path.display()
+        );
+    }
+
+    /// Every `server.toml` the deployment ships is a valid configuration of this server.
+    #[test]
+    fn every_deploy_server_toml_is_a_valid_config() {
+        let mut found = Vec::new();
+        let mut dirs = vec![deploy_dir()];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.file_name().is_some_and(|n| n == "server.toml") {
+                    found.push(path);
+                }
+            }
+        }
+        assert!(found.len() >= 4, "server.toml files found: {found:?}");
+        for path in found {
+            let args = ServerArgs::parse_from(["cvp-server", "--config", path.to_str().unwrap()]);
+            // The bundle paths are the image's and the pods' own; the rest must resolve.
+            let config = args
+                .resolve()
+                .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert!(config.max_queue >= 1, "{}", path.display());
         }
     }
 }

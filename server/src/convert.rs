@@ -3,8 +3,8 @@
 use cvp_planner::{HostTensor, MessagePassing, Method, StepReport};
 use cvp_proto::v1 as pb;
 
-use crate::engine::{PlanOutput, PlanPreview};
-use crate::validation::{ValidPlanRequest, ValidationError};
+use crate::engine::{PlanOutput, PlanPreview, ValidPlanRequest};
+use crate::error::ValidationError;
 
 /// The request's method and message passing (unspecified: the paper's sync+async); the message
 /// passing is checked whatever the method (the baselines ignore a known value).

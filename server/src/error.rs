@@ -1,10 +1,103 @@
 //! The one place where errors become gRPC statuses (and metric outcomes).
 
+use cvp_planner::observation::ImageError;
 use cvp_planner::PlannerError;
 use tonic::{Code, Status};
 
 use crate::metrics::Outcome;
-use crate::validation::ValidationError;
+
+/// Why a request is refused (INVALID_ARGUMENT); every variant names its field and the limit.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ValidationError {
+    #[error("invalid {field}: unknown value {value}")]
+    UnknownValue { field: &'static str, value: i32 },
+    #[error("invalid {field}: {value} is outside {min}..={max}{why}")]
+    OutOfRange {
+        field: &'static str,
+        value: u32,
+        min: u32,
+        max: u32,
+        /// Where the limit comes from (" (the bundle's train_steps)"), or empty.
+        why: &'static str,
+    },
+    #[error("invalid {field}: {value} is outside {range}")]
+    RealOutOfRange {
+        field: &'static str,
+        value: f32,
+        range: &'static str,
+    },
+    #[error("invalid {field}: {value} is larger than sampling_steps {sampling_steps}")]
+    PeriodTooLong {
+        field: &'static str,
+        value: u32,
+        sampling_steps: u32,
+    },
+    #[error("invalid {field}: {reason}")]
+    NeedsTokenizer {
+        field: &'static str,
+        reason: &'static str,
+    },
+    #[error("invalid {field}: {chars} characters, limit {limit}")]
+    TooLong {
+        field: &'static str,
+        chars: usize,
+        limit: usize,
+    },
+    #[error("invalid {field}: control character {character:?} not allowed")]
+    ControlCharacter {
+        field: &'static str,
+        character: char,
+    },
+    #[error("invalid {field}: missing (give an encoded image, a raw image or a latent)")]
+    MissingObservation { field: &'static str },
+    #[error("invalid {field}: latent shape {shape:?}, expected {expected:?}")]
+    LatentShape {
+        field: &'static str,
+        shape: Vec<i64>,
+        expected: [i64; 3],
+    },
+    #[error("invalid {field}: latent has {values} values, expected {expected}")]
+    LatentLength {
+        field: &'static str,
+        values: usize,
+        expected: i64,
+    },
+    #[error("invalid {field}: latent contains NaN or Inf")]
+    LatentNotFinite { field: &'static str },
+    #[error("invalid {field}: {source}")]
+    Image {
+        field: &'static str,
+        #[source]
+        source: ImageError,
+    },
+    /// An input the planner refused (its own defensive checks).
+    #[error("invalid {field}: {message}")]
+    Refused {
+        field: &'static str,
+        message: String,
+    },
+}
+
+impl ValidationError {
+    /// The request field at fault.
+    pub fn field(&self) -> &'static str {
+        match self {
+            Self::UnknownValue { field, .. }
+            | Self::OutOfRange { field, .. }
+            | Self::RealOutOfRange { field, .. }
+            | Self::PeriodTooLong { field, .. }
+            | Self::NeedsTokenizer { field, .. }
+            | Self::TooLong { field, .. }
+            | Self::ControlCharacter { field, .. }
+            | Self::MissingObservation { field }
+            | Self::LatentShape { field, .. }
+            | Self::LatentLength { field, .. }
+            | Self::LatentNotFinite { field }
+            | Self::Image { field, .. }
+            | Self::Refused { field, .. } => field,
+        }
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {

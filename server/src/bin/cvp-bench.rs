@@ -13,6 +13,7 @@
 //!   OpenMP threads have stopped spinning (libgomp's idle threads spin a few ms), and
 //!   round r runs the sides in the r-th of all their orders, so that each side follows each other
 //!   one equally often.
+//!
 //! Prints one JSON object.
 
 use std::time::Instant;

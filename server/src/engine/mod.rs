@@ -19,6 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
+use cvp_planner::observation::Observation;
 use cvp_planner::{
     Bundle, Device, Execution, FinishedPlan, HostTensor, Manifest, PlanSpec, StepReport,
 };
@@ -27,7 +28,6 @@ use tokio::sync::{mpsc, oneshot};
 use crate::deadline::Timing;
 use crate::error::ServiceError;
 use crate::metrics as m;
-use crate::validation::ValidPlanRequest;
 
 pub use backend::Backend;
 pub use warm_up::{configure_threads, WarmUp, DEFAULT_OVERLAP_MAX_FACTORS};
@@ -46,6 +46,19 @@ pub struct EngineConfig {
     pub execution: Execution,
     /// `--replay-block-factors`.
     pub replay_block_factors: usize,
+}
+
+/// A plan request as validated at the edge (`validation`), what the engine runs.
+#[derive(Debug, Clone)]
+pub struct ValidPlanRequest {
+    pub request_id: String,
+    pub spec: PlanSpec,
+    pub start: Observation,
+    pub goal: Observation,
+    pub preview_every: usize,
+    /// 0: no Progress events; K: after every K-th step and the last.
+    pub progress_every: usize,
+    pub return_frames: bool,
 }
 
 /// A preview of a running plan: its merged Tweedie estimate after `step`.

@@ -91,8 +91,8 @@ pub(super) mod tests {
     use super::*;
     use crate::deadline::Timing;
     use crate::engine::EngineEvent;
+    use crate::engine::ValidPlanRequest;
     use crate::error::ServiceError;
-    use crate::validation::ValidPlanRequest;
     use cvp_planner::observation::Observation;
     use cvp_planner::{MessagePassing, Method, PlanSpec};
     use std::time::Duration;

@@ -18,6 +18,15 @@ pub enum Method {
 }
 
 impl Method {
+    /// Every method, the paper's first.
+    pub const ALL: [Method; 5] = [
+        Method::Compositional(MessagePassing::SyncAsync),
+        Method::Compositional(MessagePassing::Sync),
+        Method::Compositional(MessagePassing::Async),
+        Method::DiffCollage,
+        Method::Unguided,
+    ];
+
     /// Stable label for metrics and logs.
     pub fn label(self) -> &'static str {
         match self {

@@ -1177,13 +1177,7 @@ mod tests {
     fn every_method_takes_its_steps_and_ends_in_one_action_per_frame_pair() {
         let s = demo();
         let (start, goal) = (latents(&s, -0.5), latents(&s, 0.5));
-        for method in [
-            Method::Compositional(MessagePassing::SyncAsync),
-            Method::Compositional(MessagePassing::Sync),
-            Method::Compositional(MessagePassing::Async),
-            Method::DiffCollage,
-            Method::Unguided,
-        ] {
+        for method in Method::ALL {
             let spec = spec(method, 1);
             let frames = spec.merged_frames(s.bundle.clip_frames());
             let mut latents = s.encode(&[&start, &goal]).unwrap().into_iter();

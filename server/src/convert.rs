@@ -157,13 +157,7 @@ mod tests {
 
     #[test]
     fn methods_round_trip_through_the_proto() {
-        for method in [
-            Method::Compositional(MessagePassing::SyncAsync),
-            Method::Compositional(MessagePassing::Sync),
-            Method::Compositional(MessagePassing::Async),
-            Method::DiffCollage,
-            Method::Unguided,
-        ] {
+        for method in Method::ALL {
             let (m, mp) = method_to_proto(method);
             assert_eq!(method_from_proto(m as i32, mp as i32), Ok(method));
         }

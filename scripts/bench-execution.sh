@@ -27,13 +27,13 @@ bench --repeats "$rounds" > "$work/default.json"
 echo "execution modes: 4 rounds with MKL_CBWR=AUTO" >&2
 MKL_CBWR=AUTO bench --repeats 4 > "$work/relaxed.json"
 "$CVP_VENV/bin/python" - "$work" "$bundle" "$factors" "$steps" "$threads" > "$work/section.md" <<'PY'
-import datetime, json, platform, sys
+import datetime, json, sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
-from bench_stats import interval as bootstrap_interval  # noqa: E402
+from bench_stats import cpu_model, interval as bootstrap_interval  # noqa: E402
 work, bundle, factors, steps, threads = Path(sys.argv[1]), *sys.argv[2:]
 d, r = (json.loads((work / f).read_text()) for f in ("default.json", "relaxed.json"))
-cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+cpu = cpu_model()
 rounds = d["rounds"]
 lat = [x["replay_exact"] / x["fast"] for x in rounds]
 thr = [x["fast_batch"] / x["replay_exact_batch"] for x in rounds]
@@ -66,12 +66,4 @@ print("\nThroughput ratio = fast batch seconds / replay-exact batch seconds (abo
 print("<!-- execution:end -->")
 PY
 cat "$work/section.md"
-python3 - "$work/section.md" <<'PY'
-import re, sys
-from pathlib import Path
-doc, section = Path("docs/benchmarks.md"), Path(sys.argv[1]).read_text().strip()
-text = doc.read_text() if doc.exists() else "# Serving benchmarks\n"
-pat = re.compile(r"<!-- execution:begin -->.*?<!-- execution:end -->", re.S)
-text = pat.sub(lambda _: section, text) if pat.search(text) else text.rstrip() + "\n\n" + section + "\n"
-doc.write_text(text)
-PY
+python3 scripts/bench_stats.py write-section execution "$work/section.md"

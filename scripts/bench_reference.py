@@ -29,9 +29,13 @@ ap.add_argument("--serve", action="store_true",
                 help="after warm-up print 'ready', then run one plan per line read, printing its seconds")
 a = ap.parse_args()
 torch.set_num_threads(a.threads)
+# The baseline is plain PyTorch at its fastest, not the replay form the parity tests need: the
+# TorchScript executor's optimisation back on (reference.py turns it off for bit-parity) and the
+# denoisers on the request's own factors (no replay blocks).
+torch._C._set_graph_executor_optimize(True)
 b = ref.Bundle(a.bundle)
 shape = list(b.latent_shape)
-opts = ref.Options("compositional", "sync_async", a.factors, a.steps, 0.6, 0.6, 1)
+opts = ref.Options("compositional", "sync_async", a.factors, a.steps, 0.6, 0.6, 1, replay_block_factors=0)
 
 
 def plan():

@@ -1,6 +1,14 @@
-"""Statistics shared by the benchmark reports (scripts/benchmarks_report.py, bench-execution.sh)."""
+"""Statistics and report plumbing shared by the benchmark scripts (scripts/benchmarks_report.py,
+bench-execution.sh, bench-contention.sh).
+
+    python3 scripts/bench_stats.py write-section NAME FILE   # FILE's text replaces the NAME section
+"""
+import platform
 import random
+import re
 import statistics
+import sys
+from pathlib import Path
 
 
 def interval(ratios, resamples=4000):
@@ -9,3 +17,29 @@ def interval(ratios, resamples=4000):
     rng = random.Random(0)
     meds = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
     return meds[int(0.025 * resamples)], meds[int(0.975 * resamples) - 1]
+
+
+def cpu_model():
+    """The CPU's model name (`/proc/cpuinfo`), as the reports name the machine."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(l.split(":", 1)[1].strip() for l in f if l.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
+def write_section(name, section, doc=Path("docs/benchmarks.md")):
+    """Replaces the text between `<!-- NAME:begin -->` and `<!-- NAME:end -->` in `doc` with
+    `section` (which carries the markers), or appends it; scripts/benchmarks.sh keeps them."""
+    section = section.strip()
+    text = doc.read_text() if doc.exists() else "# Serving benchmarks\n"
+    pat = re.compile(rf"<!-- {name}:begin -->.*?<!-- {name}:end -->", re.S)
+    text = pat.sub(lambda _: section, text) if pat.search(text) else text.rstrip() + "\n\n" + section + "\n"
+    doc.write_text(text)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 4 and sys.argv[1] == "write-section":
+        write_section(sys.argv[2], Path(sys.argv[3]).read_text())
+    else:
+        sys.exit(__doc__)

@@ -87,3 +87,34 @@ async fn extreme_aspect_images_cost_bounded_memory_and_time() {
     );
     srv.stop().await.unwrap();
 }
+
+/// A decode past its call's deadline: the call answers DEADLINE_EXCEEDED at the deadline and
+/// frees its admission permit then (with `--max-queue 1` the next plan is admitted at once), while
+/// the decode finishes on its decode slot.
+#[tokio::test]
+async fn a_decode_past_the_deadline_frees_the_admission_permit() {
+    let srv = TestServer::start(&random_bundle("cosmos"), &["--max-queue", "1"]).await;
+    let mut client = srv.client().await;
+    // A 4096 x 4096 photo-like image: its decode takes a good part of a second.
+    let mut img = image::RgbImage::new(4096, 4096);
+    for (x, y, p) in img.enumerate_pixels_mut() {
+        let v = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) as u8;
+        *p = image::Rgb([v, v.wrapping_add(85), v.wrapping_add(170)]);
+    }
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let mut slow = tonic::Request::new(proto::PlanRequest {
+        start: Some(image_obs(png)),
+        ..image_request(options(2, 10, 1))
+    });
+    slow.set_timeout(Duration::from_millis(100));
+    let t0 = Instant::now();
+    let status = client.plan_once(slow).await.unwrap_err();
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
+    // The permit went with the call: the next plan is admitted, not RESOURCE_EXHAUSTED.
+    let plan = client.plan_once(image_request(options(2, 10, 2))).await;
+    assert!(plan.is_ok(), "{plan:?}");
+    srv.stop().await.unwrap();
+}

@@ -23,6 +23,7 @@ use backon::{BackoffBuilder, ExponentialBuilder};
 use cvp_proto::v1::{self as pb, planner_client::PlannerClient};
 use futures::StreamExt;
 use tokio::sync::mpsc::Sender;
+use tonic::codec::CompressionEncoding;
 use tonic::metadata::MetadataValue;
 use tonic::transport::channel::Change;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
@@ -55,6 +56,9 @@ pub struct ClientOptions {
     pub expand_dns: bool,
     /// How often names are resolved again (with `expand_dns`); zero: only once, at start.
     pub resolve_every: Duration,
+    /// Compress requests (gzip) once a server's `grpc-accept-encoding` says it takes gzip (read
+    /// from the first GetModelInfo answer); responses are accepted gzip- or zstd-compressed.
+    pub compress: bool,
 }
 
 impl Default for ClientOptions {
@@ -68,6 +72,7 @@ impl Default for ClientOptions {
             max_message_bytes: 64 << 20,
             expand_dns: true,
             resolve_every: Duration::from_secs(30),
+            compress: true,
         }
     }
 }
@@ -111,6 +116,8 @@ struct Inner {
     options: ClientOptions,
     /// Stops the re-resolution task when the last `Client` clone goes.
     _refresh: Option<AbortOnDrop>,
+    /// Whether the servers take gzip requests, once a GetModelInfo answer said.
+    gzip_accepted: tokio::sync::OnceCell<bool>,
 }
 
 struct AbortOnDrop(tokio::task::AbortHandle);
@@ -390,6 +397,7 @@ impl Client {
                 description: urls.join(", "),
                 options,
                 _refresh: refresh,
+                gzip_accepted: tokio::sync::OnceCell::new(),
             }),
         })
     }
@@ -402,9 +410,49 @@ impl Client {
     }
 
     fn stub(&self) -> PlannerClient<Channel> {
-        PlannerClient::new(self.inner.channel.clone())
+        let stub = PlannerClient::new(self.inner.channel.clone())
             .max_decoding_message_size(self.inner.options.max_message_bytes)
-            .max_encoding_message_size(self.inner.options.max_message_bytes)
+            .max_encoding_message_size(self.inner.options.max_message_bytes);
+        if !self.inner.options.compress {
+            return stub;
+        }
+        let stub = stub
+            .accept_compressed(CompressionEncoding::Gzip)
+            .accept_compressed(CompressionEncoding::Zstd);
+        match self.inner.gzip_accepted.get() {
+            Some(true) => stub.send_compressed(CompressionEncoding::Gzip),
+            _ => stub,
+        }
+    }
+
+    /// Notes from an answer's `grpc-accept-encoding` whether the servers take gzip requests
+    /// (the first answer decides).
+    fn note_encodings(&self, metadata: &tonic::metadata::MetadataMap) {
+        if self.inner.options.compress {
+            let gzip = (metadata.get("grpc-accept-encoding"))
+                .and_then(|v| v.to_str().ok())
+                .is_some_and(|v| v.split(',').any(|e| e.trim() == "gzip"));
+            let _ = self.inner.gzip_accepted.set(gzip);
+        }
+    }
+
+    /// Before the first plan: a GetModelInfo call to learn the servers' encodings (a failed
+    /// call leaves them unknown, and requests uncompressed).
+    async fn negotiate_compression(&self) {
+        if !self.inner.options.compress || self.inner.gzip_accepted.initialized() {
+            return;
+        }
+        let timeout = self.inner.options.connect_timeout;
+        let mut stub = self.stub();
+        let call = stub.get_model_info(self.request(pb::GetModelInfoRequest {}, timeout));
+        if let Ok(Ok(response)) = tokio::time::timeout(timeout, call).await {
+            self.note_encodings(response.metadata());
+        }
+    }
+
+    /// Whether requests go out gzip-compressed (after the first plan or `model_info`).
+    pub fn compresses_requests(&self) -> bool {
+        self.inner.gzip_accepted.get() == Some(&true)
     }
 
     fn request<T>(&self, body: T, timeout: Duration) -> tonic::Request<T> {
@@ -423,7 +471,11 @@ impl Client {
         let mut stub = self.stub();
         let call = stub.get_model_info(self.request(pb::GetModelInfoRequest {}, deadline));
         match tokio::time::timeout(deadline, call).await {
-            Ok(r) => Ok(r?.into_inner()),
+            Ok(r) => {
+                let r = r?;
+                self.note_encodings(r.metadata());
+                Ok(r.into_inner())
+            }
             Err(_) => Err(Status::deadline_exceeded("model info deadline exceeded")),
         }
     }
@@ -463,6 +515,7 @@ impl Client {
     ) -> Result<pb::PlanResult, Status> {
         let options = &self.inner.options;
         let started = Instant::now();
+        self.negotiate_compression().await;
         let mut delays = ExponentialBuilder::new()
             .with_min_delay(options.initial_backoff)
             .with_max_delay(Duration::from_secs(5).max(options.initial_backoff))

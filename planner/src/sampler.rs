@@ -55,15 +55,6 @@ impl PlanState {
     pub fn is_done(&self) -> bool {
         self.step >= self.timesteps.len()
     }
-    pub fn steps_done(&self) -> usize {
-        self.step
-    }
-    pub fn total_steps(&self) -> usize {
-        self.timesteps.len()
-    }
-    pub fn factors(&self) -> usize {
-        self.spec.factors
-    }
     /// Compositional (guided by message passing), as opposed to a baseline.
     pub fn is_guided(&self) -> bool {
         matches!(self.spec.method, Method::Compositional(_))

@@ -41,9 +41,15 @@ impl Timing {
         Self { arrived, deadline }
     }
 
-    /// Whether `now` is within the margin of the deadline (a call dropped then timed out).
+    /// Whether a call dropped at `now` was dropped by its deadline: at or past it, or shortly
+    /// before, by a tenth of the timeout between 5 and 100 ms. The client's clock started the
+    /// deadline before the request arrived here (its own overhead, one network hop), so its
+    /// cancellation can reach us that much before our own reading of the deadline.
     pub fn past_deadline(&self, now: Instant) -> bool {
-        self.deadline.is_some_and(|d| now + DEADLINE_MARGIN >= d)
+        self.deadline.is_some_and(|d| {
+            let slack = (d.duration_since(self.arrived) / 10).clamp(DEADLINE_MARGIN, Duration::from_millis(100));
+            now + slack >= d
+        })
     }
 
     /// DEADLINE_EXCEEDED for this request at `now`.
@@ -146,7 +152,15 @@ mod tests {
             deadline: Some(arrived + Duration::from_millis(100)),
         };
         assert!(!t.past_deadline(arrived));
-        assert!(t.past_deadline(arrived + Duration::from_millis(96)));
+        assert!(!t.past_deadline(arrived + Duration::from_millis(80)));
+        assert!(t.past_deadline(arrived + Duration::from_millis(91)), "within a tenth");
+        // The slack is at most 100 ms: a 2 s deadline dropped 60 ms early by the client's clock.
+        let two = Timing {
+            arrived,
+            deadline: Some(arrived + Duration::from_secs(2)),
+        };
+        assert!(two.past_deadline(arrived + Duration::from_millis(1940)));
+        assert!(!two.past_deadline(arrived + Duration::from_millis(1800)));
         match t.exceeded(arrived + Duration::from_millis(120)) {
             Some(ServiceError::DeadlineExceeded {
                 elapsed_ms: 120,

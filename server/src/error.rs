@@ -154,8 +154,63 @@ impl From<PlannerError> for ServiceError {
     }
 }
 
+/// tonic's own answer to request bytes that are not a valid message (truncated, wrong wire type,
+/// a string that is not UTF-8...), before any handler runs: INTERNAL, by the prost codec.
+const DECODE_FAILURE: &str = "failed to decode Protobuf message";
+
+/// Turns that answer into INVALID_ARGUMENT (it is the client's input, not our failure) and counts
+/// it in `cvp_requests_total` (method `unknown`: the body never decoded). For the server's whole
+/// HTTP service (`lib.rs`); every other response passes unchanged.
+pub fn malformed_request_is_invalid_argument<B>(mut response: http::Response<B>) -> http::Response<B> {
+    let headers = response.headers_mut();
+    let internal = headers.get("grpc-status").is_some_and(|v| v == "13");
+    let message = (headers.get("grpc-message"))
+        .and_then(|v| v.to_str().ok())
+        .filter(|m| m.starts_with(DECODE_FAILURE));
+    if let (true, Some(message)) = (internal, message) {
+        let message = format!("invalid request: malformed protobuf message ({message})");
+        if let Ok(value) = http::HeaderValue::from_str(&message) {
+            headers.insert("grpc-message", value);
+        }
+        headers.insert("grpc-status", http::HeaderValue::from_static("3"));
+        crate::metrics::count_request("unknown", Outcome::InvalidArgument);
+    }
+    response
+}
+
 impl From<ServiceError> for Status {
     fn from(e: ServiceError) -> Self {
         Status::new(e.code(), e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn response(status: &str, message: &str) -> http::Response<()> {
+        http::Response::builder()
+            .header("grpc-status", status)
+            .header("grpc-message", message)
+            .body(())
+            .unwrap()
+    }
+
+    #[test]
+    fn a_request_that_does_not_decode_is_invalid_argument() {
+        let r = malformed_request_is_invalid_argument(response(
+            "13",
+            "failed to decode Protobuf message: invalid wire type value: 7",
+        ));
+        assert_eq!(r.headers()["grpc-status"], "3");
+        let m = r.headers()["grpc-message"].to_str().unwrap();
+        assert!(m.starts_with("invalid request: malformed protobuf message"), "{m}");
+        assert!(m.contains("invalid wire type value: 7"), "{m}");
+        // Our own INTERNAL errors, and everything else, pass unchanged.
+        for (status, message) in [("13", "internal error: boom"), ("3", "invalid options.factors")] {
+            let r = malformed_request_is_invalid_argument(response(status, message));
+            assert_eq!(r.headers()["grpc-status"], status);
+            assert_eq!(r.headers()["grpc-message"], message);
+        }
     }
 }

@@ -24,6 +24,7 @@ use cvp_proto::v1::{self as pb, planner_server::PlannerServer};
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
 use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
+use tonic::codec::CompressionEncoding;
 use tonic::{Request, Status};
 
 pub use config::{ServerArgs, ServerConfig};
@@ -193,13 +194,21 @@ pub async fn serve(
         shared: shared.clone(),
     })
     .max_decoding_message_size(config.max_message_bytes)
-    .max_encoding_message_size(config.max_message_bytes);
+    .max_encoding_message_size(config.max_message_bytes)
+    // gzip and zstd requests are accepted (and advertised in `grpc-accept-encoding`); a response
+    // is compressed when the client's `grpc-accept-encoding` asks for one of them.
+    .accept_compressed(CompressionEncoding::Gzip)
+    .accept_compressed(CompressionEncoding::Zstd)
+    .send_compressed(CompressionEncoding::Gzip)
+    .send_compressed(CompressionEncoding::Zstd);
     let planner = tonic::service::interceptor::InterceptedService::new(
         planner,
         bearer_check(config.auth_token.clone()),
     );
 
-    let mut builder = Server::builder();
+    let mut builder = Server::builder().layer(tower::util::MapResponseLayer::new(
+        error::malformed_request_is_invalid_argument::<tonic::body::Body>,
+    ));
     if let Some(files) = &config.tls {
         builder = builder.tls_config(tls_config(files)?)?;
     }

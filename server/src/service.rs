@@ -13,7 +13,7 @@ use tonic::{Request, Response, Status};
 
 use crate::convert;
 use crate::deadline::{within_deadline, Timing};
-use crate::engine::{EngineEvent, EngineHandle, Job, WarmUp};
+use crate::engine::{EngineEvent, EngineHandle, Job, PreviewSlot, WarmUp};
 use crate::error::ServiceError;
 use crate::metrics::{self as m, Outcome};
 use crate::validation::Limits;
@@ -61,8 +61,9 @@ struct RequestGuard {
     submitted: bool,
     in_flight: Arc<AtomicUsize>,
     outcome: Option<Outcome>,
-    /// Shared with the request's image decode, which outlives a dropped call.
-    permit: Arc<OwnedSemaphorePermit>,
+    /// The admission permit; released when the stream ends or is dropped (at its deadline too,
+    /// while its image decode may still run: that holds only its decode slot).
+    _permit: OwnedSemaphorePermit,
 }
 
 impl Drop for RequestGuard {
@@ -90,8 +91,16 @@ pub fn count_rejected(method: &'static str, e: &ServiceError) {
 struct Accepted {
     accepted: pb::Accepted,
     events: mpsc::UnboundedReceiver<EngineEvent>,
+    preview: Arc<PreviewSlot>,
     guard: RequestGuard,
 }
+
+/// What `submit` hands back: the first event, and where the engine's events come.
+type Submitted = (
+    pb::Accepted,
+    mpsc::UnboundedReceiver<EngineEvent>,
+    Arc<PreviewSlot>,
+);
 
 impl PlannerService {
     /// Admission (a draining server says UNAVAILABLE; a permit at once, or RESOURCE_EXHAUSTED),
@@ -127,12 +136,13 @@ impl PlannerService {
             submitted: false,
             in_flight: s.in_flight.clone(),
             outcome: None,
-            permit: Arc::new(permit),
+            _permit: permit,
         };
         match self.submit(request, stream, &mut guard).await {
-            Ok((accepted, events)) => Ok(Accepted {
+            Ok((accepted, events, preview)) => Ok(Accepted {
                 accepted,
                 events,
+                preview,
                 guard,
             }),
             Err(e) => {
@@ -147,7 +157,7 @@ impl PlannerService {
         request: Request<pb::PlanRequest>,
         stream: bool,
         guard: &mut RequestGuard,
-    ) -> Result<(pb::Accepted, mpsc::UnboundedReceiver<EngineEvent>), ServiceError> {
+    ) -> Result<Submitted, ServiceError> {
         let s = &self.shared;
         // Again after the in-flight count: a drain that started in between waits for none.
         if s.draining.load(Ordering::SeqCst) {
@@ -160,9 +170,9 @@ impl PlannerService {
         };
         let limits = loaded.limits.clone();
         let body = request.into_inner();
-        // Image decoding is CPU work: keep it off the async workers. It holds the permit too, so
-        // that a call dropped meanwhile does not free its slot while the decode still runs.
-        let permit = guard.permit.clone();
+        // Image decoding is CPU work: keep it off the async workers. It holds its decode slot, so
+        // that decodes still running after their calls were dropped (at the deadline, say) stay
+        // bounded by the slots (one per core), while the admission permit goes with the call.
         let slot = s
             .decode_slots
             .clone()
@@ -170,7 +180,7 @@ impl PlannerService {
             .await
             .map_err(|_| ServiceError::Unavailable("the server is stopping".into()))?;
         let mut valid = tokio::task::spawn_blocking(move || {
-            let _held = (permit, slot);
+            let _slot = slot;
             limits.validate(body)
         })
         .await
@@ -185,14 +195,16 @@ impl PlannerService {
         let span = tracing::info_span!("plan", request_id = %valid.request_id, method, factors = spec.factors, steps = spec.sampling_steps);
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
         let (tx, events) = mpsc::unbounded_channel();
+        let preview = Arc::new(PreviewSlot::default());
         s.engine.submit(Job {
             request: valid,
             timing: guard.timing,
             events: tx,
+            preview: preview.clone(),
             span,
         })?;
         guard.submitted = true;
-        Ok((accepted, events))
+        Ok((accepted, events, preview))
     }
 
     async fn accept_or_log(
@@ -208,26 +220,27 @@ impl PlannerService {
     }
 }
 
-/// Engine event -> API event; `None` for events the client does not see.
+/// Engine event -> API event; `None` for a preview already sent (a later one took its place).
 fn to_event(
     event: EngineEvent,
     guard: &mut RequestGuard,
     info: &pb::ModelInfo,
-) -> Result<pb::PlanEvent, Status> {
+    preview: &PreviewSlot,
+) -> Option<Result<pb::PlanEvent, Status>> {
     use pb::plan_event::Event;
     let event = match event {
         EngineEvent::Progress(r) => Event::Progress(convert::progress(&r)),
-        EngineEvent::Preview(p) => Event::Preview(convert::preview(p)),
+        EngineEvent::Preview => Event::Preview(convert::preview(preview.take()?)),
         EngineEvent::Done(out) => {
             guard.outcome = Some(Outcome::Ok);
             Event::Result(convert::plan_result(*out, info))
         }
         EngineEvent::Failed(e) => {
             guard.outcome = Some(e.outcome());
-            return Err(e.into());
+            return Some(Err(e.into()));
         }
     };
-    Ok(pb::PlanEvent { event: Some(event) })
+    Some(Ok(pb::PlanEvent { event: Some(event) }))
 }
 
 const ENGINE_STOPPED: &str = "engine stopped before the plan finished";
@@ -246,6 +259,7 @@ impl Planner for PlannerService {
         let Accepted {
             accepted,
             events,
+            preview,
             guard,
         } = within_deadline(timing, self.accept_or_log(request, timing, true)).await?;
         let first = pb::PlanEvent {
@@ -255,7 +269,7 @@ impl Planner for PlannerService {
         let stream = futures::stream::unfold(
             (Some(first), events, guard, false),
             move |(first, mut events, mut guard, done)| {
-                let shared = shared.clone();
+                let (shared, preview) = (shared.clone(), preview.clone());
                 async move {
                     if let Some(f) = first {
                         return Some((Ok(f), (None, events, guard, false)));
@@ -263,11 +277,18 @@ impl Planner for PlannerService {
                     if done {
                         return None;
                     }
-                    let item = match (events.recv().await, shared.loaded.get()) {
-                        (Some(e), Some(loaded)) => to_event(e, &mut guard, &loaded.info),
-                        _ => {
-                            guard.outcome = Some(Outcome::Internal);
-                            Err(Status::internal(ENGINE_STOPPED))
+                    let item = loop {
+                        match (events.recv().await, shared.loaded.get()) {
+                            (Some(e), Some(loaded)) => {
+                                match to_event(e, &mut guard, &loaded.info, &preview) {
+                                    Some(item) => break item,
+                                    None => continue,
+                                }
+                            }
+                            _ => {
+                                guard.outcome = Some(Outcome::Internal);
+                                break Err(Status::internal(ENGINE_STOPPED));
+                            }
                         }
                     };
                     let done = guard.outcome.is_some();
@@ -287,12 +308,13 @@ impl Planner for PlannerService {
             let Accepted {
                 mut events,
                 mut guard,
+                preview,
                 ..
             } = self.accept_or_log(request, timing, false).await?;
             let info = &self.shared.loaded.get().expect("accepted, so loaded").info;
             while let Some(e) = events.recv().await {
-                if let pb::plan_event::Event::Result(r) =
-                    to_event(e, &mut guard, info)?.event.expect("an event")
+                if let Some(pb::plan_event::Event::Result(r)) =
+                    to_event(e, &mut guard, info, &preview).transpose()?.and_then(|e| e.event)
                 {
                     return Ok(r);
                 }

@@ -108,3 +108,45 @@ def test_image_path_parity(server, parity_bundle):
     pngs = (png_bytes(world.render(world.initial_state(sp))), png_bytes(world.render(world.goal_state(gp))))
     for r in compare(server, b, None, None, ["sync_async", "diffcollage"], 3, 8, 0.6, 0.6, 99, images=pngs):
         assert r["relative_difference"] <= 1e-4, r
+
+
+def test_a_grpcio_client_may_compress_with_gzip(server, parity_bundle):
+    """grpcio's `compression=Gzip` (requests) and its default accept-encoding (responses): the same
+    plan as uncompressed; `deflate`, which tonic lacks, is UNIMPLEMENTED and names the encoding."""
+    import grpc
+
+    pb = server.pb
+    b = ref.Bundle(parity_bundle)
+    n = int(np.prod(b.latent_shape))
+
+    def latent(v):
+        return pb.Observation(latent=pb.Tensor(shape=list(b.latent_shape), data=[v] * n))
+
+    req = pb.PlanRequest(start=latent(-0.5), goal=latent(0.5), options=pb.PlanOptions(factors=2, sampling_steps=3, seed=1))
+    plain = server.stub.PlanOnce(req, timeout=120)
+    gz = server.stub.PlanOnce(req, timeout=120, compression=grpc.Compression.Gzip)
+    assert list(gz.latent_plan.data) == list(plain.latent_plan.data)
+    events = list(server.stub.Plan(req, timeout=120, compression=grpc.Compression.Gzip))
+    assert events[-1].WhichOneof("event") == "result"
+    with pytest.raises(grpc.RpcError) as e:
+        server.stub.PlanOnce(req, timeout=120, compression=grpc.Compression.Deflate)
+    assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED, e.value
+    assert "deflate" in e.value.details(), e.value.details()
+
+
+@pytest.mark.parametrize("body", [b"\xff\xff\xff\xff", b"\x0a\x05\x0a\x03ab", b"\x22\x02\xc3\x28", b"\x08"],
+                         ids=["garbage", "truncated", "request_id-not-utf8", "wrong-wire-type"])
+def test_malformed_protobuf_is_invalid_argument(server, body):
+    """Raw bytes that do not decode as a PlanRequest: INVALID_ARGUMENT naming the cause (tonic's
+    codec says INTERNAL; the server rewrites it), on both methods; the server keeps serving."""
+    import grpc
+
+    for method, call in [("PlanOnce", server.channel.unary_unary), ("Plan", server.channel.unary_stream)]:
+        rpc = call(f"/cvp.planner.v1.Planner/{method}", request_serializer=None, response_deserializer=None)
+        with pytest.raises(grpc.RpcError) as e:
+            r = rpc(body, timeout=30)
+            if method == "Plan":
+                list(r)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (method, e.value)
+        assert "malformed protobuf" in e.value.details(), e.value.details()
+    assert server.stub.GetModelInfo(server.pb.GetModelInfoRequest(), timeout=30).bundle_hash

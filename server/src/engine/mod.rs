@@ -97,11 +97,28 @@ impl std::fmt::Debug for PlanOutput {
     }
 }
 
+/// The latest preview of a plan, not yet sent: a client that reads slowly makes the engine
+/// replace it, never queue another (progress events and the result are never dropped).
+#[derive(Debug, Default)]
+pub struct PreviewSlot(std::sync::Mutex<Option<PlanPreview>>);
+
+impl PreviewSlot {
+    /// Puts `preview` in the slot; true if it was empty (the stream has been told of none).
+    pub fn put(&self, preview: PlanPreview) -> bool {
+        self.0.lock().expect("preview slot").replace(preview).is_none()
+    }
+
+    pub fn take(&self) -> Option<PlanPreview> {
+        self.0.lock().expect("preview slot").take()
+    }
+}
+
 /// What the engine sends back for one request: progress..., then exactly one `Done` or `Failed`.
 #[derive(Debug)]
 pub enum EngineEvent {
     Progress(StepReport),
-    Preview(PlanPreview),
+    /// A preview waits in the job's `PreviewSlot` (the latest one when the stream takes it).
+    Preview,
     Done(Box<PlanOutput>),
     Failed(ServiceError),
 }
@@ -111,6 +128,7 @@ pub struct Job {
     /// Arrival and deadline (from the request's headers).
     pub timing: Timing,
     pub events: mpsc::UnboundedSender<EngineEvent>,
+    pub preview: Arc<PreviewSlot>,
     pub span: tracing::Span,
 }
 

@@ -125,6 +125,7 @@ pub(super) mod tests {
             request,
             timing,
             events,
+            preview: Default::default(),
             span: tracing::Span::none(),
         };
         (job, rx)

@@ -215,7 +215,9 @@ impl<B: Backend> Worker<B> {
                         latent_plan,
                         frames_png,
                     };
-                    let _ = a.job.events.send(EngineEvent::Preview(preview));
+                    if a.job.preview.put(preview) {
+                        let _ = a.job.events.send(EngineEvent::Preview);
+                    }
                 }
             }
             let k = a.job.request.progress_every;
@@ -355,8 +357,12 @@ mod tests {
                 .collect();
             Ok((reports, StepTimings::default()))
         }
-        fn preview(&self, _: &FakeState) -> Option<(HostTensor, Vec<Vec<u8>>)> {
-            None
+        fn preview(&self, s: &FakeState) -> Option<(HostTensor, Vec<Vec<u8>>)> {
+            let latent_plan = HostTensor {
+                shape: vec![s.steps_done as i64],
+                data: Vec::new(),
+            };
+            Some((latent_plan, vec![vec![0; 1 << 10]]))
         }
         fn finish(
             &self,
@@ -531,6 +537,35 @@ mod tests {
         assert!(big_done, "the 2-factor request overtook the queue");
         assert!(matches!(terminal(&mut waits_events), EngineEvent::Done(_)));
         assert!(matches!(terminal(&mut joins_events), EngineEvent::Done(_)));
+        drop(engine);
+        thread.join().unwrap();
+    }
+
+    #[test]
+    fn a_reader_that_reads_nothing_holds_one_preview_at_most() {
+        let (engine, thread) = engine(Fake {
+            panic_seed: Cell::new(None),
+            fail_finish_seed: None,
+        });
+        let (mut j, mut events) = job(1, 2);
+        (j.request.spec.sampling_steps, j.request.preview_every) = (50, 1);
+        let slot = j.preview.clone();
+        engine.submit(j).unwrap();
+        // Nothing read until the result: every progress event and the result are there, and one
+        // preview notice whose slot holds the latest preview (step 49; none after the last).
+        let mut seen = Vec::new();
+        loop {
+            match events.blocking_recv().expect("events") {
+                EngineEvent::Done(_) => break,
+                EngineEvent::Progress(r) => seen.push(r.step),
+                EngineEvent::Preview => seen.push(0),
+                EngineEvent::Failed(e) => panic!("{e}"),
+            }
+        }
+        let progress: Vec<usize> = seen.iter().copied().filter(|&s| s > 0).collect();
+        assert_eq!(progress, (1..=50).collect::<Vec<_>>());
+        assert_eq!(seen.iter().filter(|&&s| s == 0).count(), 1, "one preview notice");
+        assert_eq!(slot.take().map(|p| p.latent_plan.shape), Some(vec![49]));
         drop(engine);
         thread.join().unwrap();
     }

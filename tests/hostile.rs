@@ -88,8 +88,8 @@ async fn extreme_aspect_images_cost_bounded_memory_and_time() {
     srv.stop().await.unwrap();
 }
 
-/// A decode past its call's deadline: the call answers DEADLINE_EXCEEDED at the deadline and
-/// frees its admission permit then (with `--max-queue 1` the next plan is admitted at once), while
+/// A decode past its call's deadline: the call ends at the deadline and frees its admission
+/// permit then (with `--max-queue 1` the next plan is admitted at once), while
 /// the decode finishes on its decode slot.
 #[tokio::test]
 async fn a_decode_past_the_deadline_frees_the_admission_permit() {
@@ -111,7 +111,12 @@ async fn a_decode_past_the_deadline_frees_the_admission_permit() {
     slow.set_timeout(Duration::from_millis(100));
     let t0 = Instant::now();
     let status = client.plan_once(slow).await.unwrap_err();
-    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    // The server answers DEADLINE_EXCEEDED just before its reading of the deadline; the
+    // client's own timer, started earlier, may fire first (CANCELLED "Timeout expired").
+    assert!(
+        matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled),
+        "{status:?}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
     // The permit went with the call: the next plan is admitted, not RESOURCE_EXHAUSTED.
     let plan = client.plan_once(image_request(options(2, 10, 2))).await;

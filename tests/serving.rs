@@ -892,9 +892,23 @@ async fn model_info_is_unavailable_until_the_warm_up_is_done() {
 async fn gzip_and_zstd_requests_are_accepted_and_responses_compressed_on_request() {
     use tonic::codec::CompressionEncoding;
     let srv = server(&[]).await;
-    let info = srv.client().await.get_model_info(proto::GetModelInfoRequest {}).await.unwrap();
-    let accepted = info.metadata().get("grpc-accept-encoding").unwrap().to_str().unwrap().to_string();
-    assert!(accepted.contains("gzip") && accepted.contains("zstd"), "{accepted}");
+    let info = srv
+        .client()
+        .await
+        .get_model_info(proto::GetModelInfoRequest {})
+        .await
+        .unwrap();
+    let accepted = info
+        .metadata()
+        .get("grpc-accept-encoding")
+        .unwrap()
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert!(
+        accepted.contains("gzip") && accepted.contains("zstd"),
+        "{accepted}"
+    );
     let shape = info.into_inner().latent_shape;
     let request = proto::PlanRequest {
         start: Some(latent_obs(&shape, -0.5)),
@@ -903,10 +917,20 @@ async fn gzip_and_zstd_requests_are_accepted_and_responses_compressed_on_request
         request_id: String::new(),
     };
     let plain = srv.client().await.plan_once(request.clone()).await.unwrap();
-    assert!(plain.metadata().get("grpc-encoding").is_none(), "not asked for: not compressed");
+    assert!(
+        plain.metadata().get("grpc-encoding").is_none(),
+        "not asked for: not compressed"
+    );
     let plain = plain.into_inner();
-    for (encoding, name) in [(CompressionEncoding::Gzip, "gzip"), (CompressionEncoding::Zstd, "zstd")] {
-        let mut client = srv.client().await.send_compressed(encoding).accept_compressed(encoding);
+    for (encoding, name) in [
+        (CompressionEncoding::Gzip, "gzip"),
+        (CompressionEncoding::Zstd, "zstd"),
+    ] {
+        let mut client = srv
+            .client()
+            .await
+            .send_compressed(encoding)
+            .accept_compressed(encoding);
         let r = client.plan_once(request.clone()).await.unwrap();
         assert_eq!(r.metadata().get("grpc-encoding").unwrap(), name);
         assert_eq!(r.into_inner().latent_plan, plain.latent_plan, "{name}");

@@ -47,7 +47,8 @@ impl Timing {
     /// cancellation can reach us that much before our own reading of the deadline.
     pub fn past_deadline(&self, now: Instant) -> bool {
         self.deadline.is_some_and(|d| {
-            let slack = (d.duration_since(self.arrived) / 10).clamp(DEADLINE_MARGIN, Duration::from_millis(100));
+            let slack = (d.duration_since(self.arrived) / 10)
+                .clamp(DEADLINE_MARGIN, Duration::from_millis(100));
             now + slack >= d
         })
     }
@@ -153,7 +154,10 @@ mod tests {
         };
         assert!(!t.past_deadline(arrived));
         assert!(!t.past_deadline(arrived + Duration::from_millis(80)));
-        assert!(t.past_deadline(arrived + Duration::from_millis(91)), "within a tenth");
+        assert!(
+            t.past_deadline(arrived + Duration::from_millis(91)),
+            "within a tenth"
+        );
         // The slack is at most 100 ms: a 2 s deadline dropped 60 ms early by the client's clock.
         let two = Timing {
             arrived,

@@ -158,11 +158,20 @@ impl From<PlannerError> for ServiceError {
 /// a string that is not UTF-8...), before any handler runs: INTERNAL, by the prost codec.
 const DECODE_FAILURE: &str = "failed to decode Protobuf message";
 
-/// Turns that answer into INVALID_ARGUMENT (it is the client's input, not our failure) and counts
-/// it in `cvp_requests_total` (method `unknown`: the body never decoded). For the server's whole
-/// HTTP service (`lib.rs`); every other response passes unchanged.
-pub fn malformed_request_is_invalid_argument<B>(mut response: http::Response<B>) -> http::Response<B> {
+/// The request encodings the Planner accepts (`lib.rs` enables them).
+pub const ACCEPTED_ENCODINGS: &str = "gzip,zstd";
+
+/// Every response of the server's HTTP service passes here (`lib.rs`). It advertises
+/// `ACCEPTED_ENCODINGS` in `grpc-accept-encoding` (tonic says so only when it refuses an
+/// encoding; cvp-client compresses once it reads them), and turns tonic's answer to a malformed
+/// request into INVALID_ARGUMENT (it is the client's input, not our failure), counted in
+/// `cvp_requests_total` (method `unknown`: the body never decoded). Nothing else changes.
+pub fn edge_response<B>(mut response: http::Response<B>) -> http::Response<B> {
     let headers = response.headers_mut();
+    if !headers.contains_key("grpc-accept-encoding") {
+        let accepted = http::HeaderValue::from_static(ACCEPTED_ENCODINGS);
+        headers.insert("grpc-accept-encoding", accepted);
+    }
     let internal = headers.get("grpc-status").is_some_and(|v| v == "13");
     let message = (headers.get("grpc-message"))
         .and_then(|v| v.to_str().ok())
@@ -198,19 +207,26 @@ mod tests {
 
     #[test]
     fn a_request_that_does_not_decode_is_invalid_argument() {
-        let r = malformed_request_is_invalid_argument(response(
+        let r = edge_response(response(
             "13",
             "failed to decode Protobuf message: invalid wire type value: 7",
         ));
         assert_eq!(r.headers()["grpc-status"], "3");
         let m = r.headers()["grpc-message"].to_str().unwrap();
-        assert!(m.starts_with("invalid request: malformed protobuf message"), "{m}");
+        assert!(
+            m.starts_with("invalid request: malformed protobuf message"),
+            "{m}"
+        );
         assert!(m.contains("invalid wire type value: 7"), "{m}");
         // Our own INTERNAL errors, and everything else, pass unchanged.
-        for (status, message) in [("13", "internal error: boom"), ("3", "invalid options.factors")] {
-            let r = malformed_request_is_invalid_argument(response(status, message));
+        for (status, message) in [
+            ("13", "internal error: boom"),
+            ("3", "invalid options.factors"),
+        ] {
+            let r = edge_response(response(status, message));
             assert_eq!(r.headers()["grpc-status"], status);
             assert_eq!(r.headers()["grpc-message"], message);
+            assert_eq!(r.headers()["grpc-accept-encoding"], ACCEPTED_ENCODINGS);
         }
     }
 }

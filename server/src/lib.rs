@@ -23,8 +23,8 @@ use cvp_planner::Manifest;
 use cvp_proto::v1::{self as pb, planner_server::PlannerServer};
 use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
-use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 use tonic::codec::CompressionEncoding;
+use tonic::transport::{Certificate, Identity, Server, ServerTlsConfig};
 use tonic::{Request, Status};
 
 pub use config::{ServerArgs, ServerConfig};
@@ -207,7 +207,7 @@ pub async fn serve(
     );
 
     let mut builder = Server::builder().layer(tower::util::MapResponseLayer::new(
-        error::malformed_request_is_invalid_argument::<tonic::body::Body>,
+        error::edge_response::<tonic::body::Body>,
     ));
     if let Some(files) = &config.tls {
         builder = builder.tls_config(tls_config(files)?)?;

@@ -314,7 +314,9 @@ impl Planner for PlannerService {
             let info = &self.shared.loaded.get().expect("accepted, so loaded").info;
             while let Some(e) = events.recv().await {
                 if let Some(pb::plan_event::Event::Result(r)) =
-                    to_event(e, &mut guard, info, &preview).transpose()?.and_then(|e| e.event)
+                    to_event(e, &mut guard, info, &preview)
+                        .transpose()?
+                        .and_then(|e| e.event)
                 {
                     return Ok(r);
                 }

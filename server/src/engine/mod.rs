@@ -105,7 +105,11 @@ pub struct PreviewSlot(std::sync::Mutex<Option<PlanPreview>>);
 impl PreviewSlot {
     /// Puts `preview` in the slot; true if it was empty (the stream has been told of none).
     pub fn put(&self, preview: PlanPreview) -> bool {
-        self.0.lock().expect("preview slot").replace(preview).is_none()
+        self.0
+            .lock()
+            .expect("preview slot")
+            .replace(preview)
+            .is_none()
     }
 
     pub fn take(&self) -> Option<PlanPreview> {

@@ -564,7 +564,11 @@ mod tests {
         }
         let progress: Vec<usize> = seen.iter().copied().filter(|&s| s > 0).collect();
         assert_eq!(progress, (1..=50).collect::<Vec<_>>());
-        assert_eq!(seen.iter().filter(|&&s| s == 0).count(), 1, "one preview notice");
+        assert_eq!(
+            seen.iter().filter(|&&s| s == 0).count(),
+            1,
+            "one preview notice"
+        );
         assert_eq!(slot.take().map(|p| p.latent_plan.shape), Some(vec![49]));
         drop(engine);
         thread.join().unwrap();

@@ -70,8 +70,14 @@ client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --con
 rss > "$work/rss_warm"
 client bench --start "$start_png" --goal "$goal_png" --factors 2 --steps 5 --concurrency 8 --requests "$soak" --mix-methods --json "$work/soak.json" >/dev/null
 rss > "$work/rss_end"
-# The sections other scripts write (scripts/bench-execution.sh) are kept.
-kept=$(sed -n '/<!-- execution:begin -->/,/<!-- execution:end -->/p' docs/benchmarks.md 2>/dev/null || true)
+# The sections other scripts write (scripts/bench-execution.sh, bench-contention.sh) are kept.
+kept=$(for name in execution contention; do
+  sed -n "/<!-- $name:begin -->/,/<!-- $name:end -->/p" docs/benchmarks.md 2>/dev/null; echo; done || true)
 "$py" scripts/benchmarks_report.py "$work" "$bundle" "$factors" "$steps" "$soak" "$threads" | tee docs/benchmarks.md
-[ -n "$kept" ] && printf '\n%s\n' "$kept" >> docs/benchmarks.md
+[ -n "${kept//[[:space:]]/}" ] && printf '\n%s\n' "$kept" >> docs/benchmarks.md
+# Under contention (its own section; CVP_BENCH_CONTENTION=0 skips it).
+if [ "${CVP_BENCH_CONTENTION:-1}" != 0 ]; then
+  kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true
+  bash scripts/bench-contention.sh
+fi
 if [ -n "${CVP_BENCH_RAW:-}" ]; then mkdir -p "$CVP_BENCH_RAW"; cp "$work"/* "$CVP_BENCH_RAW"/; fi

@@ -153,6 +153,9 @@ fn options() -> ClientOptions {
     ClientOptions {
         resolve_every: Duration::from_millis(100),
         deadline: Duration::from_secs(30),
+        // The fakes count every call; compression's GetModelInfo before the first plan would
+        // be one more (it is tested against the real server, tests/serving.rs).
+        compress: false,
         ..Default::default()
     }
 }

@@ -173,12 +173,21 @@ pub fn edge_response<B>(mut response: http::Response<B>) -> http::Response<B> {
         headers.insert("grpc-accept-encoding", accepted);
     }
     let internal = headers.get("grpc-status").is_some_and(|v| v == "13");
+    // `grpc-message` is percent-encoded (tonic encodes spaces too).
     let message = (headers.get("grpc-message"))
         .and_then(|v| v.to_str().ok())
+        .map(|m| {
+            percent_encoding::percent_decode_str(m)
+                .decode_utf8_lossy()
+                .into_owned()
+        })
         .filter(|m| m.starts_with(DECODE_FAILURE));
     if let (true, Some(message)) = (internal, message) {
         let message = format!("invalid request: malformed protobuf message ({message})");
-        if let Ok(value) = http::HeaderValue::from_str(&message) {
+        // Encoded as gRPC says: bytes outside printable ASCII, and `%` itself.
+        const GRPC_MESSAGE: &percent_encoding::AsciiSet = &percent_encoding::CONTROLS.add(b'%');
+        let encoded = percent_encoding::utf8_percent_encode(&message, GRPC_MESSAGE).to_string();
+        if let Ok(value) = http::HeaderValue::from_str(&encoded) {
             headers.insert("grpc-message", value);
         }
         headers.insert("grpc-status", http::HeaderValue::from_static("3"));
@@ -207,10 +216,11 @@ mod tests {
 
     #[test]
     fn a_request_that_does_not_decode_is_invalid_argument() {
-        let r = edge_response(response(
-            "13",
-            "failed to decode Protobuf message: invalid wire type value: 7",
-        ));
+        // As tonic answers it (its `grpc-message` percent-encoded).
+        let r = edge_response(
+            Status::internal("failed to decode Protobuf message: invalid wire type value: 7")
+                .into_http::<()>(),
+        );
         assert_eq!(r.headers()["grpc-status"], "3");
         let m = r.headers()["grpc-message"].to_str().unwrap();
         assert!(

@@ -41,20 +41,22 @@ def check_run(p) -> None:
         pytest.fail(f"{' '.join(map(str, p.args))}: exit {p.returncode}\n{p.stdout}{p.stderr}", pytrace=False)
 
 
+def tool(env: str, name: str, what: str) -> str:
+    """The tool `env` names, else `name` on PATH; missing (skip or fail) naming `what`."""
+    p = dl.find_tool(env, name)
+    if not p:
+        missing(what)
+    return p
+
+
 @pytest.fixture(scope="session")
 def promtool() -> str:
-    p = dl.find_tool("PROMTOOL", "promtool")
-    if not p:
-        missing("promtool (Debian package prometheus)")
-    return p
+    return tool("PROMTOOL", "promtool", "promtool (Debian package prometheus)")
 
 
 @pytest.fixture(scope="session")
 def hadolint() -> str:
-    p = dl.find_tool("HADOLINT", "hadolint")
-    if not p:
-        missing("hadolint")
-    return p
+    return tool("HADOLINT", "hadolint", "hadolint")
 
 
 @pytest.fixture(scope="session")

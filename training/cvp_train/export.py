@@ -82,17 +82,85 @@ def _table(name: str, d: dict) -> str:
     return out
 
 
-def write_bundle(out_dir: str, enc, dec, online, ema, idm, cfg, info: dict, name: str = "demo-cell", default_steps: int = 100) -> dict:
-    """Export all modules to out_dir and write bundle.toml; returns the file hashes."""
+# TrainConfig fields added after the demo bundle was built: written to [training.config] only when
+# they differ from their defaults, so that rebuilding the demo bundle gives the same manifest bytes.
+_OMIT_IF_DEFAULT = {"image_size": 64, "tok_fg_threshold": 0.02}
+
+
+def config_table(cfg) -> dict:
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if not (k in _OMIT_IF_DEFAULT and v == _OMIT_IF_DEFAULT[k])}
+
+
+def copy_file(src: str, dst: str) -> None:
+    os.makedirs(os.path.dirname(dst) or ".", exist_ok=True)
+    with open(src, "rb") as f:
+        data = f.read()
+    with open(dst, "wb") as f:
+        f.write(data)
+    torch.jit.load(dst)  # must load
+
+
+def write_bundle(
+    out_dir: str,
+    enc,
+    dec,
+    online,
+    ema,
+    idm,
+    cfg,
+    info: dict,
+    name: str = "demo-cell",
+    default_steps: int = 100,
+    *,
+    tokenizer_files: tuple[str, str] | None = None,
+    action_min=None,
+    action_max=None,
+    control_rate_hz: float | None = None,
+    producer: str = "python -m cvp_train.build_bundle (training/)",
+    provenance: dict | None = None,
+    config: dict | None = None,
+) -> dict:
+    """Export all modules to out_dir and write bundle.toml; returns the file hashes.
+
+    Defaults describe the demo bundle. For other data: tokenizer_files = (encoder.jit, decoder.jit)
+    copies an external Cosmos-interface tokenizer instead of scripting enc/dec; action_min/max and
+    control_rate_hz come from the dataset; provenance replaces the demo's data_seed/world entries
+    of [training] (e.g. the LeRobot dataset and pose mapping); config replaces [training.config].
+    """
     paths = {k: os.path.join(out_dir, v) for k, v in FILES.items()}
-    save_script(enc, paths["encoder"])
-    save_script(dec, paths["decoder"])
+    if tokenizer_files is not None:
+        copy_file(tokenizer_files[0], paths["encoder"])
+        copy_file(tokenizer_files[1], paths["decoder"])
+    else:
+        save_script(enc, paths["encoder"])
+        save_script(dec, paths["decoder"])
     save_script(ema, paths["ema"])
     save_script(online, paths["online"])
     save_script(idm, paths["idm"])
     hashes = {k: sha256_file(p) for k, p in paths.items()}
 
     c, h, w = cfg.latent_shape
+    training = {"producer": producer, "torch_version": torch.__version__.split("+")[0]}
+    if provenance is None:
+        training.update(
+            {
+                "data_seed": int(cfg.data_seed),
+                "train_seed": int(cfg.train_seed),
+                "world": {
+                    "image_size": world.IMAGE_SIZE,
+                    "start_poses": [float(x) for x in world.START_NOMINAL.reshape(-1)],
+                    "goal_poses": [float(x) for x in world.GOAL_NOMINAL.reshape(-1)],
+                    "pose_radius": world.POSE_RADIUS,
+                    "ind_pairs": "start_i -> goal_i",
+                },
+            }
+        )
+    else:
+        training["train_seed"] = int(cfg.train_seed)
+        training.update(provenance)
+    training.update({"config": config_table(cfg) if config is None else config, "metrics": {k: float(v) for k, v in info.items()}, "sha256": {k: hashes[k] for k in FILES}})
+    amin = world.ACTION_MIN if action_min is None else action_min
+    amax = world.ACTION_MAX if action_max is None else action_max
     manifest = (
         f'name = "{name}"\n'
         'version = "1"\n\n'
@@ -102,8 +170,8 @@ def write_bundle(out_dir: str, enc, dec, online, ema, idm, cfg, info: dict, name
                 "kind": "cosmos",
                 "encoder": FILES["encoder"],
                 "decoder": FILES["decoder"],
-                "input_height": world.IMAGE_SIZE,
-                "input_width": world.IMAGE_SIZE,
+                "input_height": int(cfg.image_size),
+                "input_width": int(cfg.image_size),
                 "latent_scale": float(cfg.latent_scale),
                 "precision": "float32",
             },
@@ -126,33 +194,15 @@ def write_bundle(out_dir: str, enc, dec, online, ema, idm, cfg, info: dict, name
             "inverse_dynamics",
             {
                 "model": FILES["idm"],
-                "action_min": [float(x) for x in world.ACTION_MIN],
-                "action_max": [float(x) for x in world.ACTION_MAX],
+                "action_min": [float(x) for x in amin],
+                "action_max": [float(x) for x in amax],
                 "action_layout": list(world.ACTION_LAYOUT),
-                "control_rate_hz": float(world.CONTROL_RATE_HZ),
+                "control_rate_hz": float(world.CONTROL_RATE_HZ if control_rate_hz is None else control_rate_hz),
                 "precision": "float32",
             },
         )
         + "\n"
-        + _table(
-            "training",
-            {
-                "producer": "python -m cvp_train.build_bundle (training/)",
-                "torch_version": torch.__version__.split("+")[0],
-                "data_seed": int(cfg.data_seed),
-                "train_seed": int(cfg.train_seed),
-                "world": {
-                    "image_size": world.IMAGE_SIZE,
-                    "start_poses": [float(x) for x in world.START_NOMINAL.reshape(-1)],
-                    "goal_poses": [float(x) for x in world.GOAL_NOMINAL.reshape(-1)],
-                    "pose_radius": world.POSE_RADIUS,
-                    "ind_pairs": "start_i -> goal_i",
-                },
-                "config": {k: v for k, v in dataclasses.asdict(cfg).items()},
-                "metrics": {k: float(v) for k, v in info.items()},
-                "sha256": {k: hashes[k] for k in FILES},
-            },
-        )
+        + _table("training", training)
     )
     with open(os.path.join(out_dir, "bundle.toml"), "w") as f:
         f.write(manifest)

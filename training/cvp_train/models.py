@@ -30,9 +30,9 @@ import torch.nn.functional as F
 
 
 class Encoder(nn.Module):
-    """[B,3,64,64] -> space-to-depth 4x4 -> convs at 16x16 / 8x8 -> [B,C,4,4] (16x compression)."""
+    """[B,3,S,S] -> space-to-depth 4x4 -> convs at S/4 / S/8 -> [B,C,S/16,S/16] (16x compression; S = 64 in the demo)."""
 
-    def __init__(self, latent_channels: int = 4, width: int = 64):
+    def __init__(self, latent_channels: int = 4, width: int = 64, image_size: int = 64):
         super().__init__()
         w = width
         self.net = nn.Sequential(
@@ -45,7 +45,7 @@ class Encoder(nn.Module):
             nn.Conv2d(w, latent_channels, 1),
         )
         # learned scene image subtracted from the input (initialised with the mean training frame)
-        self.bg = nn.Parameter(torch.zeros(1, 3, 64, 64))
+        self.bg = nn.Parameter(torch.zeros(1, 3, image_size, image_size))
         self.register_buffer("shift", torch.zeros(1, latent_channels, 1, 1))
         self.register_buffer("scale", torch.ones(1))
 
@@ -58,9 +58,9 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """[B,C,4,4] -> convs at 4x4 / 8x8 / 16x16 -> depth-to-space 4x4 -> [B,3,64,64] in [-1,1]."""
+    """[B,C,S/16,S/16] -> convs at S/16 / S/8 / S/4 -> depth-to-space 4x4 -> [B,3,S,S] in [-1,1]."""
 
-    def __init__(self, latent_channels: int = 4, width: int = 64):
+    def __init__(self, latent_channels: int = 4, width: int = 64, image_size: int = 64):
         super().__init__()
         w = width
         self.net = nn.Sequential(
@@ -75,7 +75,7 @@ class Decoder(nn.Module):
             nn.PixelShuffle(4),  # [B,3,64,64]
         )
         # learned scene image (pre-tanh) the decoder adds its output to
-        self.bg = nn.Parameter(torch.zeros(1, 3, 64, 64))
+        self.bg = nn.Parameter(torch.zeros(1, 3, image_size, image_size))
         self.register_buffer("shift", torch.zeros(1, latent_channels, 1, 1))
         self.register_buffer("scale", torch.ones(1))
 

@@ -507,9 +507,20 @@ def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
+def snap_times(t: np.ndarray, tq: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """Query times within tol of a sample time (lerobot's tolerance_s) become that sample time exactly,
+    so that resampling at the dataset's own rate returns its rows unchanged (timestamps are float32)."""
+    tq = np.clip(np.asarray(tq, np.float64), t[0], t[-1])
+    if len(t) < 2:
+        return np.full_like(tq, t[0])
+    j = np.clip(np.searchsorted(t, tq), 1, len(t) - 1)
+    j = np.where(np.abs(t[j - 1] - tq) <= np.abs(t[j] - tq), j - 1, j)
+    return np.where(np.abs(t[j] - tq) < tol, t[j], tq)
+
+
 def interp_pose(t: np.ndarray, pose: np.ndarray, tq: np.ndarray) -> np.ndarray:
     """8-D poses [n, 8] at times t -> at times tq (clamped to the ends): linear xyz/gripper, slerp quaternion."""
-    tq = np.clip(tq, t[0], t[-1])
+    tq = snap_times(t, tq)
     j = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, len(t) - 1)
     j1 = np.minimum(j + 1, len(t) - 1)
     dt = t[j1] - t[j]
@@ -522,7 +533,7 @@ def interp_pose(t: np.ndarray, pose: np.ndarray, tq: np.ndarray) -> np.ndarray:
 
 
 def interp_linear(t: np.ndarray, x: np.ndarray, tq: np.ndarray) -> np.ndarray:
-    tq = np.clip(tq, t[0], t[-1])
+    tq = snap_times(t, tq)
     return np.stack([np.interp(tq, t, x[:, d]) for d in range(x.shape[1])], 1) if x.shape[1] else np.zeros((len(tq), 0))
 
 
@@ -691,8 +702,9 @@ def load_training_data(
 
 def _stats(x: np.ndarray) -> dict:
     """lerobot's per-feature stats: min, max, mean, std, count and the q01..q99 quantiles (axis 0)."""
-    x = np.asarray(x, np.float64)
-    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    raw = np.asarray(x)  # min / max keep an integer column's dtype, as lerobot's do
+    x = raw.astype(np.float64)
+    out = {"min": raw.min(0), "max": raw.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
     for q in (0.01, 0.10, 0.50, 0.90, 0.99):
         out[f"q{int(q * 100):02d}"] = np.quantile(x, q, axis=0)
     return out
@@ -764,21 +776,22 @@ def _video_info(path: str) -> dict:
     return info
 
 
-def _pandas_tasks_schema(n_rows: int):
-    """The schema pandas writes for lerobot's tasks DataFrame (task strings as the index, task_index column)."""
+def _pandas_tasks_schema():
+    """The schema pandas 3 writes for lerobot's tasks DataFrame (task strings as the index, task_index column)."""
     import pyarrow as pa
 
     meta = {
         "index_columns": ["__index_level_0__"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "str", "metadata": {"encoding": "UTF-8"}}],
         "columns": [
             {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+            {"name": None, "field_name": "__index_level_0__", "pandas_type": "object", "numpy_type": "str", "metadata": None},
         ],
+        "attributes": {},
         "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.3.3",
+        "pandas_version": "3.1.2",
     }
-    return pa.schema([("task_index", pa.int64()), ("__index_level_0__", pa.string())], metadata={b"pandas": json.dumps(meta).encode()})
+    return pa.schema([("task_index", pa.int64()), ("__index_level_0__", pa.large_string())], metadata={b"pandas": json.dumps(meta).encode()})
 
 
 def _hf_features_meta(features: dict) -> bytes:
@@ -873,11 +886,15 @@ def write_dataset(
         meta_cols[k] = []
     stat_cols: dict = {}
     for (e, n, start), ep in zip(ep_rows, episodes):
-        st = {k: _stats(np.asarray(ep[k], np.float64)) for k in numeric}
-        st[camera] = _image_stats(ep["frames"])
+        st = {}  # in the order of the features, as lerobot's compute_episode_stats
+        for k in features:
+            if k == camera:
+                st[k] = _image_stats(ep["frames"])
+            elif k in numeric:
+                st[k] = _stats(np.asarray(ep[k], np.float64))
         sl = slice(start, start + n)
         for k, arr in (("timestamp", np.concatenate(ts)[sl]), ("frame_index", np.concatenate(fi)[sl]), ("episode_index", np.concatenate(ei)[sl]), ("index", np.concatenate(ix)[sl]), ("task_index", np.concatenate(ti)[sl])):
-            st[k] = _stats(arr.reshape(-1, 1).astype(np.float64))
+            st[k] = _stats(arr.reshape(-1, 1))
         ep_stats.append(st)
         meta_cols["episode_index"].append(e)
         meta_cols["tasks"].append([ep["task"]])
@@ -905,7 +922,7 @@ def write_dataset(
         ep_fields.append(pa.field(k, arr.type))
     for k, v in stat_cols.items():
         a = np.stack(v)
-        dt = np.int64 if k.endswith("/count") else np.float64
+        dt = np.int64 if np.issubdtype(a.dtype, np.integer) else np.float64
         a = a.astype(dt)
         arr = pa.array(a.reshape(len(a), -1).tolist(), pa.list_(pa.from_numpy_dtype(dt)))
         if a.ndim == 4:  # image stats [3, 1, 1]: list<list<list<double>>>
@@ -920,7 +937,7 @@ def write_dataset(
     os.makedirs(os.path.dirname(os.path.join(out, ep_rel)), exist_ok=True)
     pq.write_table(pa.Table.from_arrays(ep_arrays, schema=pa.schema(ep_fields)), os.path.join(out, ep_rel))
     # tasks
-    tt = pa.Table.from_arrays([pa.array(np.arange(len(tasks), dtype=np.int64)), pa.array(tasks, pa.string())], schema=_pandas_tasks_schema(len(tasks)))
+    tt = pa.Table.from_arrays([pa.array(np.arange(len(tasks), dtype=np.int64)), pa.array(tasks, pa.large_string())], schema=_pandas_tasks_schema())
     pq.write_table(tt, os.path.join(out, TASKS_PATH))
     # stats.json, info.json
     agg = {k: _merge_stats([s[k] for s in ep_stats]) for k in ep_stats[0]}

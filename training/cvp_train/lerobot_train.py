@@ -333,7 +333,7 @@ def parser() -> argparse.ArgumentParser:
         if f.name in _NOT_OPTIONS:
             continue
         d = getattr(defaults, f.name)
-        g.add_argument(_opt_name(f.name), dest=f.name, type=type(d), default=None, help=f"(TrainConfig.{f.name}; demo {d})")
+        g.add_argument(_opt_name(f.name), dest=f.name, type=type(d), default=argparse.SUPPRESS, help=f"TrainConfig.{f.name} (default: the preset's; demo preset {d})")
     e = sub.add_parser("export", help="write the bundle from a run's final checkpoints", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     e.add_argument("--out", required=True, help="bundle directory")
     e.add_argument("--checkpoints", default=None, help="checkpoint directory of the run (default: OUT.ckpt)")

@@ -98,6 +98,68 @@ def _column_to_numpy(col, n: int) -> np.ndarray:
     return np.asarray(col.to_numpy(zero_copy_only=False), np.float64).reshape(n, 1)
 
 
+class _VideoCursor:
+    """Sequential access to the frames of one MP4 by presentation time (PyAV).
+
+    A LeRobot video file holds many episodes (up to ~200 MB); only the frames of the window asked
+    for are converted to RGB. Windows asked for in increasing time continue decoding where the
+    last one stopped; a window behind (or far ahead of) the decoder seeks to the keyframe before it.
+    """
+
+    def __init__(self, path: str, camera: str):
+        import av
+
+        self.path, self.camera = path, camera
+        self.c = av.open(path)
+        if not self.c.streams.video:
+            raise DatasetError(path, camera, "no video stream")
+        self.s = self.c.streams.video[0]
+        self.it = None
+        self.pending = None  # the first decoded frame past the last window (not consumed)
+        self.consumed = -math.inf  # presentation time of the last frame returned or skipped
+
+    def close(self) -> None:
+        self.c.close()
+
+    def _seek(self, t: float) -> None:
+        tb = float(self.s.time_base)
+        self.c.seek(max(0, int(math.floor(t / tb))), stream=self.s, backward=True, any_frame=False)
+        self.it = self.c.decode(self.s)
+        self.pending = None
+        self.consumed = -math.inf
+
+    def window(self, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+        """Frames (uint8 [n, H, W, 3]) and times of the frames with presentation time in [lo, hi)."""
+        if self.it is None or self.consumed >= lo or lo - self.consumed > 10.0:
+            self._seek(lo)  # frames at >= lo may be behind the decoder, or the window is far ahead
+        frames, times = [], []
+        while True:
+            if self.pending is not None:
+                fr, self.pending = self.pending, None
+            else:
+                try:
+                    fr = next(self.it)
+                except StopIteration:
+                    self.it = iter(())
+                    break
+                except Exception as e:  # noqa: BLE001 - a decoder error names the file
+                    raise DatasetError(self.path, self.camera, f"cannot decode: {e}") from None
+            if fr.time is None:
+                raise DatasetError(self.path, self.camera, "a frame without a presentation timestamp")
+            t = float(fr.time)
+            if t >= hi:
+                self.pending = fr
+                break
+            self.consumed = t
+            if t < lo:
+                continue
+            frames.append(fr.to_ndarray(format="rgb24"))
+            times.append(t)
+        if not frames:
+            return np.zeros((0, self.s.height, self.s.width, 3), np.uint8), np.zeros(0)
+        return np.stack(frames), np.asarray(times, np.float64)
+
+
 class Reader:
     """A local LeRobot v3.0 dataset directory."""
 
@@ -262,23 +324,15 @@ class Reader:
             out.append(np.asarray(Image.open(io.BytesIO(v["bytes"])).convert("RGB")))
         return np.stack(out)
 
-    def _decode_video(self, path: str, camera: str):
-        import av
-
-        if path not in self._videos:
+    def _cursor(self, path: str, camera: str) -> "_VideoCursor":
+        cur = self._videos.get(camera)
+        if cur is None or cur.path != path:
+            if cur is not None:
+                cur.close()
             if not os.path.exists(path):
                 raise DatasetError(path, camera, "video file not found")
-            self._videos = {k: v for k, v in self._videos.items() if v[2] != camera}  # one file per camera at a time
-            frames, times = [], []
-            with av.open(path) as c:
-                if not c.streams.video:
-                    raise DatasetError(path, camera, "no video stream")
-                for fr in c.decode(video=0):
-                    frames.append(fr.to_ndarray(format="rgb24"))
-                    times.append(float(fr.time))
-            order = np.argsort(np.asarray(times), kind="stable")
-            self._videos[path] = (np.stack(frames)[order], np.asarray(times, np.float64)[order], camera)
-        return self._videos[path]
+            cur = self._videos[camera] = _VideoCursor(path, camera)
+        return cur
 
     def _video_frames(self, ep: dict, camera: str, ts: np.ndarray) -> np.ndarray:
         e = int(ep["episode_index"])
@@ -290,10 +344,10 @@ class Reader:
             raise DatasetError(self._p(INFO_PATH), "video_path", f"null, but {camera} is a video feature")
         rel = self.video_path.format(video_key=camera, chunk_index=int(ep[need[0]]), file_index=int(ep[need[1]]))
         path = self._p(rel)
-        frames, times, _ = self._decode_video(path, camera)
         t0, t1 = float(ep[need[2]]), float(ep[need[3]])
         half = 0.5 / self.fps
-        inside = np.nonzero((times >= t0 - half) & (times < t1 - half))[0]
+        frames, times = self._cursor(path, camera).window(t0 - half, t1 - half)
+        inside = np.arange(len(times))
         if len(inside) != len(ts):
             raise DatasetError(
                 path, camera,
@@ -301,8 +355,11 @@ class Reader:
                 f"but {len(ts)} rows in the data file (meta length {ep['length']}): unequal episode lengths",
             )
         q = t0 + ts
-        j = np.clip(np.searchsorted(times, q), 1, len(times) - 1)
-        j = np.where(np.abs(times[j - 1] - q) <= np.abs(times[j] - q), j - 1, j)
+        if len(times) == 1:
+            j = np.zeros(len(q), np.int64)
+        else:
+            j = np.clip(np.searchsorted(times, q), 1, len(times) - 1)
+            j = np.where(np.abs(times[j - 1] - q) <= np.abs(times[j] - q), j - 1, j)
         err = np.abs(times[j] - q)
         if np.any(err > max(self.tolerance_s, 1e-3 / self.fps)):
             k = int(np.argmax(err))

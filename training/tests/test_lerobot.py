@@ -444,3 +444,22 @@ def test_cli_reports_dataset_errors(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "info.json: features.observation.images.wrist: camera key not in the dataset" in err
+
+
+def test_video_windows_in_any_order_with_long_gops(tmp_path):
+    """Episodes share one MP4; reading them out of order (seeks back to a keyframe) gives the same frames."""
+    rng = np.random.default_rng(3)
+    feats = {"observation.images.cam": {"dtype": "video", "shape": (16, 16, 3), "names": ["height", "width", "channels"]},
+             "observation.state": {"dtype": "float32", "shape": (1,), "names": ["s"]}}
+    eps = []
+    for e, n in enumerate((37, 5, 52)):
+        frames = np.repeat(((np.arange(n) * 4 + 60 * e) % 250).astype(np.uint8)[:, None, None, None], 16, 1).repeat(16, 2).repeat(3, 3)
+        eps.append({"frames": frames, "task": "t", "observation.state": rng.normal(size=(n, 1)).astype(np.float32)})
+    out = str(tmp_path / "gop")
+    L.write_dataset(out, eps, feats, 10, "synthetic", "observation.images.cam", vcodec="h264", pix_fmt="yuv444p", crf=0, g=None)
+    rd = L.Reader(out)
+    for e in (2, 0, 1, 2, 1, 0):
+        ep = rd.read_episode(e, ["observation.state"], "observation.images.cam")
+        assert len(ep.frames) == len(eps[e]["frames"])
+        assert np.abs(ep.frames.astype(int) - eps[e]["frames"]).max() <= 2, e
+        np.testing.assert_array_equal(ep.columns["observation.state"].astype(np.float32), eps[e]["observation.state"])

@@ -68,6 +68,29 @@ class InverseDynamics(nn.Module):
         return torch.tanh(self.net(x))
 
 
+class AdversarialInverseDynamics(nn.Module):
+    """For the safety gate's tests: a constant safe pose (x = y = 0, z = 0.15 m, identity
+    orientation, gripper 0.5), except for the transition into a frame whose last latent channel
+    is near 100 k (only the goal frame of a plan is: its ends are the anchors), which gets fault
+    k: 1 NaN, 2 a 30 cm jump, 3 a target 2 m outside the box, 4 a non-unit quaternion, 5 the
+    quaternion's sign flipped. Outputs are normalised to [-1, 1] like every IDM's."""
+
+    def forward(self, z_t: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        b = z_t.shape[0]
+        signal = z_next.reshape(b, -1)[:, -1]
+        mode = torch.round(signal / 100.0)
+        on = (signal - 100.0 * mode).abs() < 10.0
+        out = torch.zeros(b, 8, dtype=z_t.dtype, device=z_t.device)
+        out[:, 6] = 1.0  # qw = 1
+        nan = torch.full_like(signal, float("nan"))
+        out[:, 0] = torch.where(on & (mode == 1), nan, out[:, 0])
+        out[:, 0] = torch.where(on & (mode == 2), torch.full_like(signal, 0.6), out[:, 0])  # x = 0.3 m
+        out[:, 0] = torch.where(on & (mode == 3), torch.full_like(signal, 4.0), out[:, 0])  # x = 2 m
+        out[:, 3] = torch.where(on & (mode == 4), torch.full_like(signal, 0.5), out[:, 3])  # qx = 0.5
+        out[:, 6] = torch.where(on & (mode == 5), torch.full_like(signal, -1.0), out[:, 6])  # qw = -1
+        return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("out")
@@ -80,6 +103,8 @@ def main() -> None:
     p.add_argument("--train-steps", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--separate-online", action="store_true", default=True)
+    p.add_argument("--idm", choices=["random", "adversarial"], default="random",
+                   help="adversarial: faults on demand for the safety gate's tests (AdversarialInverseDynamics)")
     p.add_argument("--denoiser", choices=["mlp-tanh-scripted", "mlp-silu-traced"], default="mlp-tanh-scripted",
                    help="the denoisers' activation and how they are exported (TorchScript script or trace)")
     a = p.parse_args()
@@ -123,9 +148,10 @@ latent_scale = 0.5
         else:
             exported = torch.jit.script(m)
         exported.save(str(out / f"denoiser/{name}.jit"))
-    torch.jit.script(InverseDynamics(frame_numel, action_dim)).save(str(out / "idm.jit"))
+    idm = InverseDynamics(frame_numel, action_dim) if a.idm == "random" else AdversarialInverseDynamics()
+    torch.jit.script(idm).save(str(out / "idm.jit"))
 
-    (out / "bundle.toml").write_text(f"""name = "random-{a.tokenizer}"
+    (out / "bundle.toml").write_text(f"""name = "{'adversarial' if a.idm == 'adversarial' else 'random'}-{a.tokenizer}"
 version = "0"
 {tok}
 [denoiser]

@@ -7,18 +7,6 @@ use std::time::{Duration, Instant};
 
 use cvp_integration_tests::*;
 
-fn bin(name: &str) -> PathBuf {
-    // target/<profile>/deps/<test> -> target/<profile>/<name>
-    let exe = std::env::current_exe().unwrap();
-    let path = exe.parent().unwrap().parent().unwrap().join(name);
-    assert!(
-        path.is_file(),
-        "{} not built: run `cargo build --workspace --bins` first",
-        path.display()
-    );
-    path
-}
-
 fn needed(path: &PathBuf) -> Vec<String> {
     let out = Command::new("readelf")
         .arg("-d")
@@ -52,7 +40,7 @@ fn torch_lib_dir() -> PathBuf {
 
 #[test]
 fn server_links_libtorch_cuda_when_the_wheel_has_it_and_client_links_no_libtorch() {
-    let server = needed(&bin("cvp-server"));
+    let server = needed(&binary("cvp-server"));
     assert!(server.iter().any(|l| l == "libtorch_cpu.so"), "{server:?}");
     if torch_lib_dir().join("libtorch_cuda.so").exists() {
         assert!(
@@ -60,7 +48,7 @@ fn server_links_libtorch_cuda_when_the_wheel_has_it_and_client_links_no_libtorch
             "cvp-server must keep libtorch_cuda in NEEDED: {server:?}"
         );
     }
-    let client = needed(&bin("cvp-client"));
+    let client = needed(&binary("cvp-client"));
     assert!(
         !client
             .iter()
@@ -160,7 +148,7 @@ fn copy_dir(from: &PathBuf, to: &PathBuf) {
 
 /// Runs cvp-server with `bundle` and `extra` flags, expects a start-up failure, returns stderr.
 fn start_error(bundle: &std::path::Path, extra: &[&str]) -> String {
-    let out = Command::new(bin("cvp-server"))
+    let out = Command::new(binary("cvp-server"))
         .args([
             "--bundle",
             bundle.to_str().unwrap(),
@@ -179,7 +167,7 @@ fn start_error(bundle: &std::path::Path, extra: &[&str]) -> String {
 #[tokio::test]
 async fn sigterm_finishes_the_in_flight_plan_then_exits_zero() {
     let port = free_port();
-    let mut child = Command::new(bin("cvp-server"))
+    let mut child = Command::new(binary("cvp-server"))
         .args([
             "--bundle",
             random_bundle("cosmos").to_str().unwrap(),

@@ -4,7 +4,8 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Duration;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
 
 use clap::Parser;
 use cvp_proto::v1::{self as pb, planner_client::PlannerClient};
@@ -30,7 +31,30 @@ fn python() -> PathBuf {
 /// A tiny random-weight bundle with the real interfaces: `"cosmos"` (image tokenizer) or
 /// `"none"` (state-space). Generated atomically so parallel test binaries can share it.
 pub fn random_bundle(tokenizer: &str) -> PathBuf {
-    let dir = repo_root().join("target/test-bundles").join(tokenizer);
+    generated_bundle(tokenizer, &["--tokenizer", tokenizer])
+}
+
+/// A state-space bundle (latent [8, 1, 1]) whose inverse dynamics emits faults on demand
+/// (`AdversarialInverseDynamics` in scripts/make-random-bundle.py): the goal latent's last
+/// channel at 100 k gives the last action fault k (1 NaN, 2 jump, 3 outside the box,
+/// 4 non-unit quaternion, 5 quaternion sign flip).
+pub fn adversarial_bundle() -> PathBuf {
+    generated_bundle(
+        "adversarial",
+        &[
+            "--tokenizer",
+            "none",
+            "--state-dim",
+            "8",
+            "--idm",
+            "adversarial",
+        ],
+    )
+}
+
+/// `scripts/make-random-bundle.py ARGS` into target/test-bundles/NAME, once per machine.
+fn generated_bundle(name: &str, args: &[&str]) -> PathBuf {
+    let dir = repo_root().join("target/test-bundles").join(name);
     static GENERATE: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _one_at_a_time = GENERATE.lock().unwrap_or_else(|e| e.into_inner());
     if dir.join("bundle.toml").is_file() {
@@ -40,7 +64,7 @@ pub fn random_bundle(tokenizer: &str) -> PathBuf {
     let status = Command::new(python())
         .arg(repo_root().join("scripts/make-random-bundle.py"))
         .arg(&tmp)
-        .args(["--tokenizer", tokenizer])
+        .args(args)
         .status()
         .expect("run scripts/make-random-bundle.py with the project venv (scripts/setup-venv.sh)");
     assert!(status.success(), "make-random-bundle.py failed");
@@ -147,6 +171,19 @@ pub async fn model_info(client: &mut PlannerClient<Channel>) -> pb::ModelInfo {
         .into_inner()
 }
 
+/// A binary of the workspace (built by `cargo build --workspace --bins`, as scripts/test.sh does).
+pub fn binary(name: &str) -> PathBuf {
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let exe = std::env::current_exe().unwrap();
+    let path = exe.parent().unwrap().parent().unwrap().join(name);
+    assert!(
+        path.is_file(),
+        "{} not built: run `cargo build --workspace --bins` first",
+        path.display()
+    );
+    path
+}
+
 /// A free loopback port (bound, read, released).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -154,6 +191,26 @@ pub fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
+}
+
+/// One metrics exporter per test process (the recorder is global): every server here uses it.
+pub fn metrics_port() -> u16 {
+    static PORT: OnceLock<u16> = OnceLock::new();
+    *PORT.get_or_init(|| {
+        // Install the exporter before any server binds 127.0.0.1:0, so no gRPC listener can
+        // be handed the same port in between.
+        let port = free_port();
+        cvp_server::metrics::install(Some(([127, 0, 0, 1], port).into())).unwrap();
+        let t0 = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "metrics exporter did not start"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        port
+    })
 }
 
 /// `GET /metrics` from a Prometheus exporter on loopback.
@@ -214,6 +271,7 @@ pub fn image_request(options: pb::PlanOptions) -> pb::PlanRequest {
         goal: Some(image_obs(png_image(48, 40, 40))),
         options: Some(options),
         request_id: String::new(),
+        current_pose: vec![],
     }
 }
 

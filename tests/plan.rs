@@ -149,7 +149,7 @@ async fn every_method_runs_and_same_seed_gives_the_same_actions() {
         o.method = m as i32;
         o.message_passing = mp as i32;
         let a = client
-            .plan_once(image_request(o))
+            .plan_once(image_request(o.clone()))
             .await
             .unwrap()
             .into_inner();
@@ -218,6 +218,7 @@ async fn state_space_bundle_plans_from_latents() {
         goal: Some(latent_obs(&info.latent_shape, 0.5)),
         options: Some(options(4, 10, 3)),
         request_id: "state-space".into(),
+        current_pose: vec![],
     };
     let r = client.plan_once(req).await.unwrap().into_inner();
     assert_eq!(r.request_id, "state-space");
@@ -238,7 +239,7 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
     let mut client = srv.client().await;
     let base = options(2, 4, 1);
     let with = |f: &dyn Fn(&mut proto::PlanOptions)| {
-        let mut o = base;
+        let mut o = base.clone();
         f(&mut o);
         image_request(o)
     };
@@ -297,70 +298,70 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
             "request_id",
             proto::PlanRequest {
                 request_id: "x".repeat(129),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "request_id",
             proto::PlanRequest {
                 request_id: "ok\n2026-01-01T00:00:00Z  INFO cvp_server: FAKE".into(),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "request_id",
             proto::PlanRequest {
                 request_id: "esc\u{1b}[31m".into(),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: None,
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(image_obs(corrupt)),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(image_obs(b"GIF89a-not-really".to_vec())),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(raw_bad),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(bomb),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "start",
             proto::PlanRequest {
                 start: Some(latent_obs(&[1, 2, 3], 0.0)),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
         (
             "goal",
             proto::PlanRequest {
                 goal: Some(latent_obs(&[4, 4, 4], f32::INFINITY)),
-                ..image_request(base)
+                ..image_request(base.clone())
             },
         ),
     ];
@@ -390,7 +391,7 @@ async fn invalid_requests_are_invalid_argument_and_the_server_keeps_serving() {
     let r = client
         .plan_once(proto::PlanRequest {
             request_id: id.clone(),
-            ..image_request(base)
+            ..image_request(base.clone())
         })
         .await
         .unwrap()

@@ -1,7 +1,6 @@
 //! Serving-engine behaviour: admission, deadlines, cancellation, numerical failures, batch
 //! invariance, terminal events under concurrency, metrics, drain, TLS and bearer tokens.
 
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
@@ -9,26 +8,6 @@ use cvp_integration_tests::*;
 use futures::StreamExt;
 use proto::plan_event::Event;
 use tonic::Code;
-
-/// One metrics exporter per test process (the recorder is global): every server here uses it.
-fn metrics_port() -> u16 {
-    static PORT: OnceLock<u16> = OnceLock::new();
-    *PORT.get_or_init(|| {
-        // Install the exporter before any server binds 127.0.0.1:0, so no gRPC listener can
-        // be handed the same port in between.
-        let port = free_port();
-        cvp_server::metrics::install(Some(([127, 0, 0, 1], port).into())).unwrap();
-        let t0 = Instant::now();
-        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-            assert!(
-                t0.elapsed() < Duration::from_secs(5),
-                "metrics exporter did not start"
-            );
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        port
-    })
-}
 
 async fn server(extra: &[&str]) -> TestServer {
     server_on(&random_bundle("cosmos"), extra).await
@@ -208,6 +187,7 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
         goal: Some(latent_obs(&info.latent_shape, -3.0e38)),
         options: Some(poisoned_options),
         request_id: String::new(),
+        current_pose: vec![],
     };
     let (events, status) = collect_plan(&mut c1, poisoned).await.unwrap();
     let status = status.expect("poisoned request must fail");
@@ -915,6 +895,7 @@ async fn gzip_and_zstd_requests_are_accepted_and_responses_compressed_on_request
         goal: Some(latent_obs(&shape, 0.5)),
         options: Some(options(2, 3, 5)),
         request_id: String::new(),
+        current_pose: vec![],
     };
     let plain = srv.client().await.plan_once(request.clone()).await.unwrap();
     assert!(

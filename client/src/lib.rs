@@ -59,6 +59,12 @@ pub struct ClientOptions {
     /// Compress requests (gzip) once a server's `grpc-accept-encoding` says it takes gzip (read
     /// from the first GetModelInfo answer); responses are accepted gzip- or zstd-compressed.
     pub compress: bool,
+    /// The controller's own safety gate (cvp-safety, the server's math): every plan `plan`
+    /// hands out is checked against it, whatever the server did. Policy reject (or NaN/Inf):
+    /// the plan is an error, FAILED_PRECONDITION with the verdict in its details
+    /// (`cvp_safety::verdict_of`); clip: offending actions are projected and marked `clipped`;
+    /// annotate: violations are logged. `Client::local_profile` reads one from a TOML file.
+    pub safety: Option<Arc<cvp_safety::Profile>>,
 }
 
 impl Default for ClientOptions {
@@ -73,6 +79,7 @@ impl Default for ClientOptions {
             expand_dns: true,
             resolve_every: Duration::from_secs(30),
             compress: true,
+            safety: None,
         }
     }
 }
@@ -104,6 +111,8 @@ fn system_resolver() -> Resolver {
 #[derive(Clone)]
 pub struct Client {
     inner: Arc<Inner>,
+    /// The local safety gate (from `ClientOptions::safety`, or `with_safety`).
+    safety: Option<Arc<cvp_safety::Profile>>,
 }
 
 struct Inner {
@@ -391,6 +400,7 @@ impl Client {
             AbortOnDrop(task.abort_handle())
         });
         Ok(Self {
+            safety: options.safety.clone(),
             inner: Arc::new(Inner {
                 channel,
                 members,
@@ -532,7 +542,7 @@ impl Client {
             let attempt = self.plan_once(request.clone(), left, &mut on_update);
             let status = match tokio::time::timeout(left, attempt).await {
                 Err(_) => return Err(exceeded()),
-                Ok(Ok(result)) => return Ok(result),
+                Ok(Ok(result)) => return self.gate(&request, result),
                 Ok(Err(s)) if retryable(&s) => s,
                 Ok(Err(s)) => return Err(s),
             };
@@ -548,6 +558,76 @@ impl Client {
             tracing::warn!(%endpoint, code = ?status.code(), ?delay, "replica unavailable; retrying");
             tokio::time::sleep(delay).await;
         }
+    }
+
+    /// The local safety gate (`ClientOptions::safety`) on a plan about to be handed out.
+    fn gate(
+        &self,
+        request: &pb::PlanRequest,
+        mut result: pb::PlanResult,
+    ) -> Result<pb::PlanResult, Status> {
+        let Some(profile) = &self.safety else {
+            return Ok(result);
+        };
+        let layout = cvp_safety::ActionLayout::from_names(&result.action_layout);
+        let current = (!request.current_pose.is_empty()).then_some(request.current_pose.as_slice());
+        let mut actions = cvp_safety::actions_of(&result);
+        let verdict = cvp_safety::gate(profile, &layout, current, &mut actions);
+        match verdict.outcome {
+            cvp_safety::Outcome::Rejected => {
+                return Err(cvp_safety::rejection_status("client", &verdict))
+            }
+            cvp_safety::Outcome::Clipped => {
+                for (a, values) in result.actions.iter_mut().zip(actions) {
+                    a.values = values;
+                }
+                for &k in &verdict.clipped {
+                    result.actions[k].clipped = true;
+                }
+                tracing::warn!("client safety gate clipped the plan: {}", verdict.summary());
+            }
+            cvp_safety::Outcome::Annotated => {
+                tracing::warn!("client safety gate: {}", verdict.summary())
+            }
+            cvp_safety::Outcome::Passed => {}
+        }
+        Ok(result)
+    }
+
+    /// A local safety profile from a TOML file (docs/operations.md, "Action safety gate"):
+    /// workspace and gripper must be given; control_rate_hz, when absent, is the server's
+    /// (GetModelInfo).
+    pub async fn local_profile(
+        &self,
+        path: &std::path::Path,
+    ) -> anyhow::Result<cvp_safety::Profile> {
+        let file = cvp_safety::ProfileFile::read(path)?;
+        let control_rate_hz = match file.control_rate_hz {
+            Some(r) => Some(r),
+            None => Some(
+                self.model_info()
+                    .await
+                    .map_err(|s| {
+                        anyhow::anyhow!(
+                            "{}: control_rate_hz not given, and GetModelInfo failed: {}",
+                            path.display(),
+                            s.message()
+                        )
+                    })?
+                    .control_rate_hz,
+            ),
+        };
+        let cell = cvp_safety::CellDefaults {
+            control_rate_hz,
+            ..Default::default()
+        };
+        Ok(file.resolve(&cell, &path.display().to_string())?)
+    }
+
+    /// This client (same connections) with `profile` as its local safety gate.
+    pub fn with_safety(mut self, profile: cvp_safety::Profile) -> Self {
+        self.safety = Some(Arc::new(profile));
+        self
     }
 
     async fn plan_once(

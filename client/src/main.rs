@@ -94,6 +94,14 @@ struct PlanOpts {
     /// Ask for a Progress event after every K-th step (and the last); 0: none (server default: 1).
     #[arg(long)]
     progress_every: Option<u32>,
+    /// The server's safety profile to gate the plan by (GetModelInfo lists them; server default
+    /// when unset).
+    #[arg(long)]
+    server_safety_profile: Option<String>,
+    /// The end-effector pose now, in the bundle's action layout (comma-separated, e.g.
+    /// x,y,z,qx,qy,qz,qw,gripper): the first action is gated as one step from it.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    current_pose: Option<Vec<f32>>,
 }
 
 impl PlanOpts {
@@ -116,6 +124,7 @@ impl PlanOpts {
             seed: self.seed,
             preview_every: self.preview_every,
             progress_every: self.progress_every,
+            safety_profile: self.server_safety_profile.clone().unwrap_or_default(),
             return_frames,
         }
     }
@@ -136,8 +145,10 @@ enum Command {
 /// The start/goal images and plan options every planning subcommand takes.
 #[derive(Args)]
 struct Task {
+    /// Start observation: a PNG/JPEG image, or a latent as JSON ({"shape": [C,h,w], "data": [...]}).
     #[arg(long)]
     start: PathBuf,
+    /// Goal observation, as --start.
     #[arg(long)]
     goal: PathBuf,
     #[command(flatten)]
@@ -160,6 +171,11 @@ struct PlanCmd {
     /// Frames per contact-sheet row.
     #[arg(long, default_value_t = 8)]
     sheet_columns: u32,
+    /// Local safety profile (TOML; docs/operations.md, "Action safety gate"): the plan is
+    /// checked here too, whatever the server did, and no actions are written if it breaks a
+    /// limit (policy reject; exit code 3, the violations printed).
+    #[arg(long)]
+    safety_profile: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -206,17 +222,44 @@ fn client(conn: &Conn) -> anyhow::Result<Client> {
     )
 }
 
+/// An observation file: a PNG/JPEG image, or a latent as JSON (`{"shape": [C, h, w], "data":
+/// [...]}`, as examples/start_latent.json).
+fn observation_file(path: &PathBuf) -> anyhow::Result<pb::Observation> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if path.extension().is_some_and(|e| e == "json") {
+        #[derive(serde::Deserialize)]
+        struct Latent {
+            shape: Vec<i64>,
+            data: Vec<f32>,
+        }
+        let l: Latent = serde_json::from_slice(&bytes).with_context(|| {
+            format!(
+                "{}: a latent {{\"shape\": [...], \"data\": [...]}}",
+                path.display()
+            )
+        })?;
+        return Ok(pb::Observation {
+            kind: Some(pb::observation::Kind::Latent(pb::Tensor {
+                shape: l.shape,
+                data: l.data,
+            })),
+        });
+    }
+    Ok(image_observation(bytes))
+}
+
 fn plan_request(
     start: &PathBuf,
     goal: &PathBuf,
-    opts: pb::PlanOptions,
+    opts: &PlanOpts,
+    return_frames: bool,
 ) -> anyhow::Result<pb::PlanRequest> {
-    let read = |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
     Ok(pb::PlanRequest {
-        start: Some(image_observation(read(start)?)),
-        goal: Some(image_observation(read(goal)?)),
-        options: Some(opts),
+        start: Some(observation_file(start)?),
+        goal: Some(observation_file(goal)?),
+        options: Some(opts.to_proto(return_frames)),
         request_id: String::new(),
+        current_pose: opts.current_pose.clone().unwrap_or_default(),
     })
 }
 
@@ -226,7 +269,8 @@ fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serd
         "request_id": result.request_id,
         "bundle_hash": result.bundle_hash,
         "action_layout": result.action_layout,
-        "actions": result.actions.iter().map(|a| serde_json::json!({"time_s": a.time_s, "values": a.values})).collect::<Vec<_>>(),
+        "actions": result.actions.iter().map(|a| serde_json::json!({"time_s": a.time_s, "values": a.values, "clipped": a.clipped})).collect::<Vec<_>>(),
+        "safety": result.safety.as_ref().map(verdict_json),
         "merged_frames": result.latent_plan.as_ref().map(|t| t.shape.first().copied().unwrap_or(0)).unwrap_or(0),
         "options": accepted.and_then(|a| a.options.as_ref()).map(|o| serde_json::json!({
             "method": pb::Method::try_from(o.method).map(|m| m.as_str_name()).unwrap_or("?"),
@@ -244,6 +288,27 @@ fn result_json(result: &pb::PlanResult, accepted: Option<&pb::Accepted>) -> serd
     })
 }
 
+fn verdict_json(v: &pb::SafetyVerdict) -> serde_json::Value {
+    let name = |k: i32| {
+        pb::ViolationKind::try_from(k)
+            .map(|k| k.as_str_name())
+            .unwrap_or("?")
+    };
+    serde_json::json!({
+        "profile": v.profile,
+        "policy": pb::SafetyPolicy::try_from(v.policy).map(|p| p.as_str_name()).unwrap_or("?"),
+        "outcome": pb::SafetyOutcome::try_from(v.outcome).map(|o| o.as_str_name()).unwrap_or("?"),
+        "violations": v.violations.iter().map(|x| serde_json::json!({
+            "action_index": x.action_index, "kind": name(x.kind), "component": x.component,
+            "value": x.value, "limit": x.limit,
+        })).collect::<Vec<_>>(),
+        "clipped_actions": v.clipped_actions,
+    })
+}
+
+/// Exit code of a plan the safety gate (client's or server's) rejected.
+const EXIT_UNSAFE: i32 = 3;
+
 async fn run_plan(client: &Client, cmd: PlanCmd) -> anyhow::Result<()> {
     let PlanCmd {
         task: Task { start, goal, opts },
@@ -251,8 +316,15 @@ async fn run_plan(client: &Client, cmd: PlanCmd) -> anyhow::Result<()> {
         csv,
         frames_dir,
         sheet_columns,
+        safety_profile,
     } = cmd;
-    let request = plan_request(&start, &goal, opts.to_proto(frames_dir.is_some()))?;
+    let client = match &safety_profile {
+        Some(path) => client
+            .clone()
+            .with_safety(client.local_profile(path).await?),
+        None => client.clone(),
+    };
+    let request = plan_request(&start, &goal, &opts, frames_dir.is_some())?;
     let bar = ProgressBar::new(0);
     bar.set_style(ProgressStyle::with_template(
         "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}",
@@ -285,6 +357,14 @@ async fn run_plan(client: &Client, cmd: PlanCmd) -> anyhow::Result<()> {
         })
         .await;
     bar.finish_and_clear();
+    if let Err(s) = &result {
+        if let Some(verdict) = cvp_safety::verdict_of(s) {
+            eprintln!("{}", s.message());
+            eprintln!("{}", serde_json::to_string_pretty(&verdict_json(&verdict))?);
+            eprintln!("no actions written");
+            std::process::exit(EXIT_UNSAFE);
+        }
+    }
     let result =
         result.map_err(|s| anyhow::anyhow!("plan failed: {:?}: {}", s.code(), s.message()))?;
     std::fs::write(
@@ -328,7 +408,7 @@ async fn run_bench(client: Client, cmd: BenchCmd) -> anyhow::Result<()> {
         mix_methods: mix,
         json,
     } = cmd;
-    let base = plan_request(&start, &goal, opts.to_proto(false))?;
+    let base = plan_request(&start, &goal, &opts, false)?;
     let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let t0 = Instant::now();
     let mut tasks = Vec::new();

@@ -46,11 +46,11 @@ FILL_RULES = {"instance:cvp_queue_fill:ratio": "cvp_max_queue",
               "instance:cvp_batch_fill:ratio_rate5m": "cvp_max_batch_factors",
               "job:cvp_batch_fill:ratio_rate5m": "cvp_max_batch_factors"}
 REQUIRED_ALERTS = ("CvpReplicaDown", "CvpLatencyP95High", "CvpErrorRatioHigh", "CvpQueueSaturated",
-                   "CvpNotBatchInvariant")
+                   "CvpNotBatchInvariant", "CvpSafetyRejectionsHigh", "CvpSafetyNonFiniteActions")
 # What the fleet dashboard must show something of (suffixes _bucket/_sum/_count/_total dropped).
 DASHBOARD_COVERS = ("cvp_requests", "cvp_request_duration_seconds", "cvp_queue_depth",
                     "cvp_batch_factors", "cvp_step_duration_seconds", "cvp_device_memory_used_bytes",
-                    "cvp_bundle_info")
+                    "cvp_bundle_info", "cvp_safety_plans", "cvp_safety_violations")
 CI_SCRIPTS = ("scripts/setup-venv.sh", "scripts/build.sh")
 # Series Prometheus itself makes for every target.
 PROMETHEUS_SYNTHETIC = {"up", "scrape_duration_seconds", "scrape_samples_scraped"}

@@ -40,6 +40,9 @@ pub struct Manifest {
     pub inverse_dynamics: InverseDynamicsManifest,
     #[serde(default)]
     pub training: Option<toml::Table>,
+    /// The cell's default safety profile (read by the server's gate, docs/operations.md).
+    #[serde(default)]
+    pub safety: Option<toml::Table>,
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -104,6 +104,19 @@ pub struct ServerArgs {
     /// depend on this value [default: 12].
     #[arg(long, env = "CVP_REPLAY_BLOCK_FACTORS")]
     pub replay_block_factors: Option<usize>,
+    /// Safety profile files (TOML, one profile each; docs/operations.md, "Action safety gate"),
+    /// offered besides the bundle's own profile and builtin-panda-half; repeat the flag, or
+    /// separate with commas in the environment.
+    #[arg(
+        long = "safety-profile",
+        env = "CVP_SAFETY_PROFILES",
+        value_delimiter = ','
+    )]
+    pub safety_profiles: Option<Vec<PathBuf>>,
+    /// The safety profile of requests that name none [default: the bundle's profile, else
+    /// builtin-panda-half].
+    #[arg(long, env = "CVP_DEFAULT_SAFETY_PROFILE")]
+    pub default_safety_profile: Option<String>,
     /// Log format: plain or json [default: plain].
     #[arg(long, env = "CVP_LOG_FORMAT")]
     pub log_format: Option<String>,
@@ -139,6 +152,8 @@ pub struct ServerConfig {
     pub execution: cvp_planner::Execution,
     pub replay_block_factors: usize,
     pub json_logs: bool,
+    pub safety_profiles: Vec<PathBuf>,
+    pub default_safety_profile: Option<String>,
     pub tls: Option<TlsFiles>,
     pub auth_token: Option<String>,
 }
@@ -228,6 +243,12 @@ impl ServerArgs {
             replay_block_factors <= MAX_FACTORS_LIMIT as usize,
             "--replay-block-factors must be in [0, {MAX_FACTORS_LIMIT}], got {replay_block_factors}"
         );
+        let safety_profiles = pick!(safety_profiles).unwrap_or_default();
+        // Read now, so that a broken file stops the start at once (resolved against the
+        // bundle's defaults once it is loaded).
+        for path in &safety_profiles {
+            cvp_safety::ProfileFile::read(path)?;
+        }
         Ok(ServerConfig {
             bundle: pick!(bundle).unwrap_or_else(default_bundle),
             device: pick!(device).unwrap_or_else(|| defaults::DEVICE.into()),
@@ -246,6 +267,8 @@ impl ServerArgs {
             execution: pick!(execution).unwrap_or_default(),
             replay_block_factors,
             json_logs: log_format == "json",
+            safety_profiles,
+            default_safety_profile: pick!(default_safety_profile),
             tls,
             auth_token: pick!(auth_token),
         })

@@ -70,6 +70,8 @@ pub fn accepted(
             preview_every: valid.preview_every as u32,
             progress_every: Some(valid.progress_every as u32),
             return_frames: valid.return_frames,
+            safety_profile: valid.safety.profile.name.clone(),
+            safety_policy: cvp_safety::policy_to_proto(valid.safety.profile.policy) as i32,
         }),
         bundle_name: info.bundle_name.clone(),
         bundle_hash: info.bundle_hash.clone(),
@@ -104,9 +106,13 @@ pub fn preview(p: PlanPreview) -> pb::Preview {
     }
 }
 
-/// The result of a finished plan; the bundle's constants (action layout, control rate, hash)
-/// come from `info`.
-pub fn plan_result(out: PlanOutput, info: &pb::ModelInfo) -> pb::PlanResult {
+/// The result of a finished plan that passed the safety gate (`verdict`; its actions as the gate
+/// left them); the bundle's constants (action layout, control rate, hash) come from `info`.
+pub fn plan_result(
+    out: PlanOutput,
+    info: &pb::ModelInfo,
+    verdict: &cvp_safety::Verdict,
+) -> pb::PlanResult {
     let PlanOutput {
         request_id,
         spec,
@@ -125,6 +131,7 @@ pub fn plan_result(out: PlanOutput, info: &pb::ModelInfo) -> pb::PlanResult {
             .map(|(k, values)| pb::Action {
                 time_s: k as f64 / rate,
                 values,
+                clipped: verdict.clipped.contains(&k),
             })
             .collect(),
         action_layout: info.action_layout.clone(),
@@ -148,6 +155,7 @@ pub fn plan_result(out: PlanOutput, info: &pb::ModelInfo) -> pb::PlanResult {
             replay_exact,
         }),
         bundle_hash: info.bundle_hash.clone(),
+        safety: Some(cvp_safety::verdict_to_proto(verdict)),
     }
 }
 

@@ -70,6 +70,20 @@ pub enum ValidationError {
         #[source]
         source: ImageError,
     },
+    #[error("invalid {field}: unknown {value:?} (known: {known})")]
+    UnknownName {
+        field: &'static str,
+        value: String,
+        known: String,
+    },
+    #[error("invalid {field}: {values} values, expected {expected} (the bundle's action_layout)")]
+    PoseLength {
+        field: &'static str,
+        values: usize,
+        expected: usize,
+    },
+    #[error("invalid {field}: contains NaN or Inf")]
+    NotFinite { field: &'static str },
     /// An input the planner refused (its own defensive checks).
     #[error("invalid {field}: {message}")]
     Refused {
@@ -94,6 +108,9 @@ impl ValidationError {
             | Self::LatentLength { field, .. }
             | Self::LatentNotFinite { field }
             | Self::Image { field, .. }
+            | Self::UnknownName { field, .. }
+            | Self::PoseLength { field, .. }
+            | Self::NotFinite { field }
             | Self::Refused { field, .. } => field,
         }
     }
@@ -111,6 +128,10 @@ pub enum ServiceError {
     Unavailable(String),
     #[error("unauthenticated: {0}")]
     Unauthenticated(String),
+    /// The safety gate rejected the finished plan (FAILED_PRECONDITION, the verdict in the
+    /// status details).
+    #[error("{}", .0.summary())]
+    Unsafe(Box<cvp_safety::Verdict>),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -124,6 +145,7 @@ impl ServiceError {
             Self::DeadlineExceeded { .. } => Outcome::DeadlineExceeded,
             Self::Unavailable(_) => Outcome::Unavailable,
             Self::Unauthenticated(_) => Outcome::Unauthenticated,
+            Self::Unsafe(_) => Outcome::FailedPrecondition,
             Self::Internal(_) => Outcome::Internal,
         }
     }
@@ -135,6 +157,7 @@ impl ServiceError {
             Self::DeadlineExceeded { .. } => Code::DeadlineExceeded,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Unauthenticated(_) => Code::Unauthenticated,
+            Self::Unsafe(_) => Code::FailedPrecondition,
             Self::Internal(_) => Code::Internal,
         }
     }
@@ -198,7 +221,10 @@ pub fn edge_response<B>(mut response: http::Response<B>) -> http::Response<B> {
 
 impl From<ServiceError> for Status {
     fn from(e: ServiceError) -> Self {
-        Status::new(e.code(), e.to_string())
+        match e {
+            ServiceError::Unsafe(verdict) => cvp_safety::rejection_status("server", &verdict),
+            e => Status::new(e.code(), e.to_string()),
+        }
     }
 }
 

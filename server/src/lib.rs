@@ -8,6 +8,7 @@ pub mod deadline;
 pub mod engine;
 pub mod error;
 pub mod metrics;
+pub mod safety;
 pub mod service;
 pub mod validation;
 
@@ -47,7 +48,7 @@ fn loaded(
     manifest: &Manifest,
     bundle_hash: String,
     warm_up: engine::WarmUp,
-) -> Loaded {
+) -> anyhow::Result<Loaded> {
     let d = &manifest.denoiser;
     let image_size = match &manifest.tokenizer {
         TokenizerManifest::Cosmos {
@@ -57,6 +58,12 @@ fn loaded(
         } => Some((*input_height, *input_width)),
         TokenizerManifest::None => None,
     };
+    let safety = safety::SafetyProfiles::load(
+        &manifest.inverse_dynamics,
+        manifest.safety.as_ref(),
+        &config.safety_profiles,
+        config.default_safety_profile.as_deref(),
+    )?;
     let limits = Limits {
         max_factors: config.max_factors,
         train_steps: d.schedule.train_steps as u32,
@@ -67,6 +74,7 @@ fn loaded(
             max_pixels: config.max_image_pixels,
             max_bytes: config.max_image_bytes,
         },
+        safety: Arc::new(safety),
     };
     let idm = &manifest.inverse_dynamics;
     let info = pb::ModelInfo {
@@ -91,12 +99,14 @@ fn loaded(
         execution: warm_up.execution.label().into(),
         replay_block_factors: warm_up.replay_block_factors as u32,
         max_batch_factors: config.max_batch_factors as u32,
+        safety_profiles: limits.safety.info(),
+        default_safety_profile: limits.safety.default_name().to_string(),
     };
-    Loaded {
+    Ok(Loaded {
         limits,
         info,
         warm_up,
-    }
+    })
 }
 
 fn bearer_check(
@@ -233,7 +243,7 @@ pub async fn serve(
         r = ready => {
             let ready = r.map_err(|_| anyhow::anyhow!("engine thread died during start-up"))??;
             let warm = ready.warm_up;
-            let loaded = loaded(&config, &device_name, &ready.manifest, ready.bundle_hash, warm);
+            let loaded = loaded(&config, &device_name, &ready.manifest, ready.bundle_hash, warm)?;
             let info = loaded.info.clone();
             let _ = shared.loaded.set(loaded);
             ::metrics::gauge!(metrics::BATCH_INVARIANT).set(warm.batch_invariant as u8 as f64);

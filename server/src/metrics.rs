@@ -23,6 +23,8 @@ pub const DEVICE_MEMORY: &str = "cvp_device_memory_used_bytes";
 pub const BATCH_INVARIANT: &str = "cvp_batch_invariant";
 pub const MAX_BATCH_FACTORS: &str = "cvp_max_batch_factors";
 pub const MAX_QUEUE: &str = "cvp_max_queue";
+pub const SAFETY_VIOLATIONS: &str = "cvp_safety_violations_total";
+pub const SAFETY_PLANS: &str = "cvp_safety_plans_total";
 
 /// The `outcome` label of `cvp_requests_total`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,6 +37,8 @@ pub enum Outcome {
     Cancelled,
     Unavailable,
     Unauthenticated,
+    /// The safety gate rejected the plan (FAILED_PRECONDITION).
+    FailedPrecondition,
     Internal,
 }
 
@@ -48,6 +52,7 @@ impl Outcome {
             Self::Cancelled => "cancelled",
             Self::Unavailable => "unavailable",
             Self::Unauthenticated => "unauthenticated",
+            Self::FailedPrecondition => "failed_precondition",
             Self::Internal => "internal",
         }
     }
@@ -56,6 +61,17 @@ impl Outcome {
 /// Counts one finished (or refused) plan request.
 pub fn count_request(method: &'static str, outcome: Outcome) {
     metrics::counter!(REQUESTS, "method" => method, "outcome" => outcome.label()).increment(1);
+}
+
+/// Counts a safety verdict: the plan by outcome, and each violation by kind.
+pub fn count_safety(v: &cvp_safety::Verdict) {
+    let (profile, policy) = (v.profile.clone(), v.policy.label());
+    metrics::counter!(SAFETY_PLANS, "profile" => profile.clone(), "policy" => policy, "outcome" => v.outcome.label())
+        .increment(1);
+    for x in &v.violations {
+        metrics::counter!(SAFETY_VIOLATIONS, "kind" => x.kind.label(), "profile" => profile.clone(), "policy" => policy)
+            .increment(1);
+    }
 }
 
 fn describe() {
@@ -109,6 +125,16 @@ fn describe() {
         MAX_BATCH_FACTORS,
         Unit::Count,
         "Configured factor budget of one batch"
+    );
+    describe_counter!(
+        SAFETY_PLANS,
+        Unit::Count,
+        "Finished plans through the safety gate by profile, policy and outcome (passed, annotated, clipped, rejected)"
+    );
+    describe_counter!(
+        SAFETY_VIOLATIONS,
+        Unit::Count,
+        "Safety limits broken by finished plans (before clipping), by kind, profile and policy"
     );
     describe_gauge!(
         MAX_QUEUE,

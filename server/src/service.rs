@@ -16,6 +16,7 @@ use crate::deadline::{within_deadline, Timing};
 use crate::engine::{EngineEvent, EngineHandle, Job, PreviewSlot, WarmUp};
 use crate::error::ServiceError;
 use crate::metrics::{self as m, Outcome};
+use crate::safety::{self, SafetyRequest};
 use crate::validation::Limits;
 
 /// What the server knows once the engine is ready: the bundle's limits and description, and the
@@ -92,14 +93,16 @@ struct Accepted {
     accepted: pb::Accepted,
     events: mpsc::UnboundedReceiver<EngineEvent>,
     preview: Arc<PreviewSlot>,
+    gate: SafetyRequest,
     guard: RequestGuard,
 }
 
-/// What `submit` hands back: the first event, and where the engine's events come.
+/// What `submit` hands back: the first event, where the engine's events come, and the gate.
 type Submitted = (
     pb::Accepted,
     mpsc::UnboundedReceiver<EngineEvent>,
     Arc<PreviewSlot>,
+    SafetyRequest,
 );
 
 impl PlannerService {
@@ -139,10 +142,11 @@ impl PlannerService {
             _permit: permit,
         };
         match self.submit(request, stream, &mut guard).await {
-            Ok((accepted, events, preview)) => Ok(Accepted {
+            Ok((accepted, events, preview, gate)) => Ok(Accepted {
                 accepted,
                 events,
                 preview,
+                gate,
                 guard,
             }),
             Err(e) => {
@@ -196,6 +200,7 @@ impl PlannerService {
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
         let (tx, events) = mpsc::unbounded_channel();
         let preview = Arc::new(PreviewSlot::default());
+        let gate = valid.safety.clone();
         s.engine.submit(Job {
             request: valid,
             timing: guard.timing,
@@ -204,7 +209,7 @@ impl PlannerService {
             span,
         })?;
         guard.submitted = true;
-        Ok((accepted, events, preview))
+        Ok((accepted, events, preview, gate))
     }
 
     async fn accept_or_log(
@@ -221,19 +226,28 @@ impl PlannerService {
 }
 
 /// Engine event -> API event; `None` for a preview already sent (a later one took its place).
+/// A finished plan passes the safety gate here (previews carry no actions).
 fn to_event(
     event: EngineEvent,
     guard: &mut RequestGuard,
-    info: &pb::ModelInfo,
+    loaded: &Loaded,
     preview: &PreviewSlot,
+    gate: &SafetyRequest,
 ) -> Option<Result<pb::PlanEvent, Status>> {
     use pb::plan_event::Event;
     let event = match event {
         EngineEvent::Progress(r) => Event::Progress(convert::progress(&r)),
         EngineEvent::Preview => Event::Preview(convert::preview(preview.take()?)),
-        EngineEvent::Done(out) => {
+        EngineEvent::Done(mut out) => {
+            let verdict = loaded.limits.safety.apply(gate, &mut out.plan.actions);
+            if !safety::passes(&verdict) {
+                tracing::warn!(request_id = %out.request_id, "{}", verdict.summary());
+                let e = ServiceError::Unsafe(Box::new(verdict));
+                guard.outcome = Some(e.outcome());
+                return Some(Err(e.into()));
+            }
             guard.outcome = Some(Outcome::Ok);
-            Event::Result(convert::plan_result(*out, info))
+            Event::Result(convert::plan_result(*out, &loaded.info, &verdict))
         }
         EngineEvent::Failed(e) => {
             guard.outcome = Some(e.outcome());
@@ -260,6 +274,7 @@ impl Planner for PlannerService {
             accepted,
             events,
             preview,
+            gate,
             guard,
         } = within_deadline(timing, self.accept_or_log(request, timing, true)).await?;
         let first = pb::PlanEvent {
@@ -269,7 +284,7 @@ impl Planner for PlannerService {
         let stream = futures::stream::unfold(
             (Some(first), events, guard, false),
             move |(first, mut events, mut guard, done)| {
-                let (shared, preview) = (shared.clone(), preview.clone());
+                let (shared, preview, gate) = (shared.clone(), preview.clone(), gate.clone());
                 async move {
                     if let Some(f) = first {
                         return Some((Ok(f), (None, events, guard, false)));
@@ -280,7 +295,7 @@ impl Planner for PlannerService {
                     let item = loop {
                         match (events.recv().await, shared.loaded.get()) {
                             (Some(e), Some(loaded)) => {
-                                match to_event(e, &mut guard, &loaded.info, &preview) {
+                                match to_event(e, &mut guard, loaded, &preview, &gate) {
                                     Some(item) => break item,
                                     None => continue,
                                 }
@@ -309,12 +324,13 @@ impl Planner for PlannerService {
                 mut events,
                 mut guard,
                 preview,
+                gate,
                 ..
             } = self.accept_or_log(request, timing, false).await?;
-            let info = &self.shared.loaded.get().expect("accepted, so loaded").info;
+            let loaded = self.shared.loaded.get().expect("accepted, so loaded");
             while let Some(e) = events.recv().await {
                 if let Some(pb::plan_event::Event::Result(r)) =
-                    to_event(e, &mut guard, info, &preview)
+                    to_event(e, &mut guard, loaded, &preview, &gate)
                         .transpose()?
                         .and_then(|e| e.event)
                 {

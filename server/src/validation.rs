@@ -6,9 +6,12 @@ use cvp_planner::plan::defaults;
 use cvp_planner::PlanSpec;
 use cvp_proto::v1 as pb;
 
+use std::sync::Arc;
+
 use crate::convert;
 pub use crate::engine::ValidPlanRequest;
 pub use crate::error::ValidationError;
+use crate::safety::{SafetyProfiles, SafetyRequest};
 
 /// Longest `request_id`, in characters (the proto's limit).
 pub const MAX_REQUEST_ID_CHARS: usize = 128;
@@ -23,6 +26,7 @@ pub struct Limits {
     /// Tokenizer input `(height, width)`; `None` for state-space bundles.
     pub image_size: Option<(u32, u32)>,
     pub image: ImageLimits,
+    pub safety: Arc<SafetyProfiles>,
 }
 
 impl Limits {
@@ -144,6 +148,10 @@ impl Limits {
         } else {
             req.request_id
         };
+        let safety = SafetyRequest {
+            profile: self.safety.select(&o.safety_profile)?,
+            current_pose: self.current_pose(req.current_pose)?,
+        };
         let seed = o
             .seed
             .unwrap_or_else(|| uuid::Uuid::new_v4().as_u64_pair().0);
@@ -162,7 +170,28 @@ impl Limits {
             preview_every,
             progress_every,
             return_frames: o.return_frames,
+            safety,
         })
+    }
+
+    /// `current_pose`: absent (empty), or one finite value per action component.
+    fn current_pose(&self, pose: Vec<f32>) -> Result<Option<Vec<f32>>, ValidationError> {
+        let field = "current_pose";
+        if pose.is_empty() {
+            return Ok(None);
+        }
+        let expected = self.safety.layout.dim();
+        if pose.len() != expected {
+            return Err(ValidationError::PoseLength {
+                field,
+                values: pose.len(),
+                expected,
+            });
+        }
+        if pose.iter().any(|v| !v.is_finite()) {
+            return Err(ValidationError::NotFinite { field });
+        }
+        Ok(Some(pose))
     }
 
     fn observation(
@@ -233,7 +262,20 @@ mod tests {
                 max_pixels: 4096,
                 max_bytes: 1 << 16,
             },
+            safety: Arc::new(demo_profiles()),
         }
+    }
+
+    fn demo_profiles() -> SafetyProfiles {
+        let idm: cvp_planner::bundle::InverseDynamicsManifest = toml::from_str(
+            r#"model = "idm.jit"
+action_min = [-0.5, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0]
+action_max = [0.5, 0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0]
+control_rate_hz = 10.0"#,
+        )
+        .unwrap();
+        let cell: toml::Table = toml::from_str("name = \"cell\"\npolicy = \"clip\"").unwrap();
+        SafetyProfiles::load(&idm, Some(&cell), &[], None).unwrap()
     }
 
     fn latent(shape: &[i64], value: f32) -> Option<pb::Observation> {
@@ -263,6 +305,7 @@ mod tests {
     fn request(options: pb::PlanOptions) -> pb::PlanRequest {
         pb::PlanRequest {
             request_id: String::new(),
+            current_pose: vec![],
             start: latent(&[4, 4, 4], -0.5),
             goal: latent(&[4, 4, 4], 0.5),
             options: Some(options),
@@ -276,6 +319,47 @@ mod tests {
         };
         f(&mut o);
         request(o)
+    }
+
+    #[test]
+    fn the_safety_profile_and_current_pose_are_checked() {
+        let l = limits(true);
+        let v = l.validate(request(Default::default())).unwrap();
+        assert_eq!(
+            v.safety.profile.name, "cell",
+            "the bundle's profile is the default"
+        );
+        assert!(v.safety.current_pose.is_none());
+        let named = l
+            .validate(options(|o| o.safety_profile = "builtin-panda-half".into()))
+            .unwrap();
+        assert_eq!(named.safety.profile.name, "builtin-panda-half");
+        let e = l
+            .validate(options(|o| o.safety_profile = "nope".into()))
+            .unwrap_err();
+        assert_eq!(e.field(), "options.safety_profile");
+        assert!(e.to_string().contains("cell, builtin-panda-half"), "{e}");
+        for (pose, why) in [
+            (vec![0.0; 7], "7 values, expected 8"),
+            (vec![f32::INFINITY; 8], "NaN or Inf"),
+        ] {
+            let e = l
+                .validate(pb::PlanRequest {
+                    current_pose: pose,
+                    ..request(Default::default())
+                })
+                .unwrap_err();
+            assert_eq!(e.field(), "current_pose");
+            assert!(e.to_string().contains(why), "{e}");
+        }
+        let pose = vec![0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.5];
+        let v = l
+            .validate(pb::PlanRequest {
+                current_pose: pose.clone(),
+                ..request(Default::default())
+            })
+            .unwrap();
+        assert_eq!(v.safety.current_pose, Some(pose));
     }
 
     #[test]

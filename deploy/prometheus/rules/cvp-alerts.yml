@@ -43,6 +43,24 @@ groups:
         annotations:
           summary: "cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full"
           description: "cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool."
+      - alert: CvpSafetyRejectionsHigh
+        # The gate stops plans the cell's limits forbid; many of them mean a model or a profile
+        # is wrong for the cell (runbook: deploy/README.md, "Alerts").
+        expr: job_profile:cvp_safety_rejected:ratio_rate5m > 0.05
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of plans rejected by safety profile {{ $labels.profile }}"
+          description: "More than 5% of the plans gated by profile {{ $labels.profile }} were rejected (FAILED_PRECONDITION) over 10 minutes. cvp_safety_violations_total by kind says which limit: non_finite means the model diverged; workspace or step kinds mean the bundle and the profile disagree about the cell."
+      - alert: CvpSafetyNonFiniteActions
+        # A NaN/Inf action is never handed out, but it means the inverse dynamics diverged.
+        expr: sum by (job, profile) (increase(cvp_safety_violations_total{kind="non_finite"}[10m])) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "the inverse dynamics emitted NaN/Inf actions (profile {{ $labels.profile }})"
+          description: "The safety gate rejected plans with non-finite actions in the last 10 minutes. The plans were not handed out; check the bundle and the device (numerical failure)."
       - alert: CvpNotBatchInvariant
         # Set once, after warm-up (absent before): 0 = the start-up check found the denoiser's
         # output depends on the batch. Expected on CUDA (cuBLAS picks kernels by shape), hence

@@ -22,6 +22,24 @@ groups:
       - record: job:cvp_request_errors:ratio_rate5m
         expr: job:cvp_request_errors:rate5m / job:cvp_requests:rate5m
 
+      # --- safety gate (docs/operations.md, "Action safety gate") ---------------------------
+      - record: job_profile_outcome:cvp_safety_plans:rate5m
+        expr: sum by (job, profile, policy, outcome) (rate(cvp_safety_plans_total[5m]))
+      - record: job_kind:cvp_safety_violations:rate5m
+        expr: sum by (job, kind, profile, policy) (rate(cvp_safety_violations_total[5m]))
+      # Shares of gated plans that were rejected / clipped, per profile (0, not absent, for a
+      # profile that never rejects / clips).
+      - record: job_profile:cvp_safety_rejected:ratio_rate5m
+        expr: >-
+          (sum by (job, profile) (rate(cvp_safety_plans_total{outcome="rejected"}[5m]))
+            or sum by (job, profile) (rate(cvp_safety_plans_total[5m])) * 0)
+          / sum by (job, profile) (rate(cvp_safety_plans_total[5m]))
+      - record: job_profile:cvp_safety_clipped:ratio_rate5m
+        expr: >-
+          (sum by (job, profile) (rate(cvp_safety_plans_total{outcome="clipped"}[5m]))
+            or sum by (job, profile) (rate(cvp_safety_plans_total[5m])) * 0)
+          / sum by (job, profile) (rate(cvp_safety_plans_total[5m]))
+
       # --- latency (accept to terminal event) ---------------------------------------------
       - record: job_method:cvp_request_duration_seconds:p50_5m
         expr: histogram_quantile(0.50, sum by (job, method, le) (rate(cvp_request_duration_seconds_bucket[5m])))

@@ -247,3 +247,44 @@ tests:
             exp_annotations:
               summary: "cvp-server 10.0.0.2:9400 is not batch-invariant"
               description: "The start-up check of cvp/cvp-b (10.0.0.2:9400) found the denoiser batch-dependent (cvp_batch_invariant = 0): a plan run in a batch can differ in the last bits from the same plan run alone. On CUDA this is expected. On the CPU check that MKL_CBWR is unset or AUTO,STRICT in the container environment. See docs/sampler.md, \"Batch invariance on the device\"."
+
+  # The safety gate: profile demo-cell rejects 1 plan in 10 (and once a non-finite action),
+  # profile lab rejects none.
+  - interval: 1m
+    input_series:
+      - series: 'cvp_safety_plans_total{job="cvp-server", instance="a:9400", profile="demo-cell", policy="reject", outcome="rejected"}'
+        values: '0+1x30'
+      - series: 'cvp_safety_plans_total{job="cvp-server", instance="a:9400", profile="demo-cell", policy="reject", outcome="passed"}'
+        values: '0+9x30'
+      - series: 'cvp_safety_plans_total{job="cvp-server", instance="a:9400", profile="lab", policy="clip", outcome="clipped"}'
+        values: '0+2x30'
+      - series: 'cvp_safety_plans_total{job="cvp-server", instance="a:9400", profile="lab", policy="clip", outcome="passed"}'
+        values: '0+8x30'
+      - series: 'cvp_safety_violations_total{job="cvp-server", instance="a:9400", kind="non_finite", profile="demo-cell", policy="reject"}'
+        values: '0x15 1x15'
+    promql_expr_test:
+      - expr: job_profile:cvp_safety_clipped:ratio_rate5m
+        eval_time: 20m
+        exp_samples:
+          - labels: 'job_profile:cvp_safety_clipped:ratio_rate5m{job="cvp-server", profile="lab"}'
+            value: 0.2
+          - labels: 'job_profile:cvp_safety_clipped:ratio_rate5m{job="cvp-server", profile="demo-cell"}'
+            value: 0
+    alert_rule_test:
+      - alertname: CvpSafetyRejectionsHigh
+        eval_time: 20m
+        exp_alerts:
+          - exp_labels: {severity: warning, job: cvp-server, profile: demo-cell}
+            exp_annotations:
+              summary: "10% of plans rejected by safety profile demo-cell"
+              description: "More than 5% of the plans gated by profile demo-cell were rejected (FAILED_PRECONDITION) over 10 minutes. cvp_safety_violations_total by kind says which limit: non_finite means the model diverged; workspace or step kinds mean the bundle and the profile disagree about the cell."
+      - alertname: CvpSafetyNonFiniteActions
+        eval_time: 10m
+        exp_alerts: []
+      - alertname: CvpSafetyNonFiniteActions
+        eval_time: 20m
+        exp_alerts:
+          - exp_labels: {severity: critical, job: cvp-server, profile: demo-cell}
+            exp_annotations:
+              summary: "the inverse dynamics emitted NaN/Inf actions (profile demo-cell)"
+              description: "The safety gate rejected plans with non-finite actions in the last 10 minutes. The plans were not handed out; check the bundle and the device (numerical failure)."

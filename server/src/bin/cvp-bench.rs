@@ -343,6 +343,7 @@ fn main() -> anyhow::Result<()> {
                 ..Default::default()
             }),
             request_id: String::new(),
+            current_pose: vec![],
         };
         let mut quiet = request.clone();
         quiet.options.as_mut().unwrap().progress_every = Some(0);

@@ -59,6 +59,8 @@ pub struct ValidPlanRequest {
     /// 0: no Progress events; K: after every K-th step and the last.
     pub progress_every: usize,
     pub return_frames: bool,
+    /// The gate the finished plan passes (in the service; the engine only carries it).
+    pub safety: crate::safety::SafetyRequest,
 }
 
 /// A preview of a running plan: its merged Tweedie estimate after `step`.

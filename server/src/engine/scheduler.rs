@@ -116,6 +116,7 @@ pub(super) mod tests {
             preview_every: 0,
             progress_every: 1,
             return_frames: false,
+            safety: crate::safety::test_request(),
         };
         let timing = Timing {
             arrived: Instant::now(),

@@ -53,6 +53,24 @@ spec:
         summary: cvp-server {{ $labels.instance }} queue {{ $value | humanizePercentage }} full
         description: 'cvp_queue_depth has stayed above 80% of max_queue for 5 minutes; new plans will soon be refused with
           RESOURCE_EXHAUSTED. The HPA should be adding replicas: check it and the GPU pool.'
+    - alert: CvpSafetyRejectionsHigh
+      expr: job_profile:cvp_safety_rejected:ratio_rate5m > 0.05
+      for: 10m
+      labels:
+        severity: warning
+      annotations:
+        summary: '{{ $value | humanizePercentage }} of plans rejected by safety profile {{ $labels.profile }}'
+        description: 'More than 5% of the plans gated by profile {{ $labels.profile }} were rejected (FAILED_PRECONDITION)
+          over 10 minutes. cvp_safety_violations_total by kind says which limit: non_finite means the model diverged; workspace
+          or step kinds mean the bundle and the profile disagree about the cell.'
+    - alert: CvpSafetyNonFiniteActions
+      expr: sum by (job, profile) (increase(cvp_safety_violations_total{kind="non_finite"}[10m])) > 0
+      labels:
+        severity: critical
+      annotations:
+        summary: the inverse dynamics emitted NaN/Inf actions (profile {{ $labels.profile }})
+        description: The safety gate rejected plans with non-finite actions in the last 10 minutes. The plans were not handed
+          out; check the bundle and the device (numerical failure).
     - alert: CvpNotBatchInvariant
       expr: cvp_batch_invariant == 0
       for: 5m
@@ -77,6 +95,16 @@ spec:
         or job:cvp_requests:rate5m * 0
     - record: job:cvp_request_errors:ratio_rate5m
       expr: job:cvp_request_errors:rate5m / job:cvp_requests:rate5m
+    - record: job_profile_outcome:cvp_safety_plans:rate5m
+      expr: sum by (job, profile, policy, outcome) (rate(cvp_safety_plans_total[5m]))
+    - record: job_kind:cvp_safety_violations:rate5m
+      expr: sum by (job, kind, profile, policy) (rate(cvp_safety_violations_total[5m]))
+    - record: job_profile:cvp_safety_rejected:ratio_rate5m
+      expr: "(sum by (job, profile) (rate(cvp_safety_plans_total{outcome=\"rejected\"}[5m]))\n  or sum by (job, profile) (rate(cvp_safety_plans_total[5m]))\
+        \ * 0)\n/ sum by (job, profile) (rate(cvp_safety_plans_total[5m]))"
+    - record: job_profile:cvp_safety_clipped:ratio_rate5m
+      expr: "(sum by (job, profile) (rate(cvp_safety_plans_total{outcome=\"clipped\"}[5m]))\n  or sum by (job, profile) (rate(cvp_safety_plans_total[5m]))\
+        \ * 0)\n/ sum by (job, profile) (rate(cvp_safety_plans_total[5m]))"
     - record: job_method:cvp_request_duration_seconds:p50_5m
       expr: histogram_quantile(0.50, sum by (job, method, le) (rate(cvp_request_duration_seconds_bucket[5m])))
     - record: job_method:cvp_request_duration_seconds:p95_5m

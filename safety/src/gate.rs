@@ -1,0 +1,652 @@
+//! The gate: `check` lists what a plan breaks, `clip` projects it onto the limits, `gate` applies
+//! a profile's policy. Actions are absolute end-effector targets in the bundle's layout; limits
+//! between consecutive targets are taken at the profile's control rate (dt = 1 / rate):
+//! step d_k = p_k - p_{k-1}, velocity |d_k| / dt, acceleration |d_k - d_{k-1}| / dt²; rotations
+//! the same on ω_k = log(q_{k-1}* ⊗ q_k). With a current pose, it is p_{-1} (the first target is
+//! one step from it, and at most `max_start_distance_m` away).
+
+use crate::geometry::{self as g, ConvexSet, Quat, V3};
+use crate::profile::{Policy, Profile};
+
+/// Where the gate finds position, orientation and gripper in an action; groups the layout
+/// lacks are not checked (`unchecked`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActionLayout {
+    names: Vec<String>,
+    position: Option<[usize; 3]>,
+    quaternion: Option<[usize; 4]>,
+    gripper: Option<usize>,
+}
+
+impl ActionLayout {
+    /// From the bundle's `action_layout` names: `x y z`, `qx qy qz qw`, `gripper`.
+    pub fn from_names<S: AsRef<str>>(names: &[S]) -> Self {
+        let names: Vec<String> = names.iter().map(|s| s.as_ref().to_string()).collect();
+        let find = |n: &str| names.iter().position(|x| x == n);
+        let all = |ns: &[&str]| ns.iter().map(|n| find(n)).collect::<Option<Vec<_>>>();
+        Self {
+            position: all(&["x", "y", "z"]).map(|v| [v[0], v[1], v[2]]),
+            quaternion: all(&["qx", "qy", "qz", "qw"]).map(|v| [v[0], v[1], v[2], v[3]]),
+            gripper: find("gripper"),
+            names,
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.names.len()
+    }
+
+    /// The groups of limits this layout cannot be checked against.
+    pub fn unchecked(&self) -> Vec<&'static str> {
+        let mut out = vec![];
+        if self.position.is_none() {
+            out.push("position (x, y, z)");
+        }
+        if self.quaternion.is_none() {
+            out.push("orientation (qx, qy, qz, qw)");
+        }
+        if self.gripper.is_none() {
+            out.push("gripper");
+        }
+        out
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ViolationKind {
+    /// NaN or Inf: always a rejection.
+    NonFinite,
+    /// Not the layout's number of values: always a rejection.
+    Malformed,
+    Workspace,
+    TranslationStep,
+    LinearVelocity,
+    LinearAcceleration,
+    RotationStep,
+    AngularVelocity,
+    AngularAcceleration,
+    GripperRange,
+    QuaternionNorm,
+    /// q_k · q_{k-1} < 0: the same rotation, but an interpolating controller would swing.
+    QuaternionSign,
+    StartDistance,
+    /// `clip` found no action within every limit here (e.g. too fast to stop before a wall).
+    Unclippable,
+}
+
+impl ViolationKind {
+    pub const ALL: [ViolationKind; 14] = [
+        Self::NonFinite,
+        Self::Malformed,
+        Self::Workspace,
+        Self::TranslationStep,
+        Self::LinearVelocity,
+        Self::LinearAcceleration,
+        Self::RotationStep,
+        Self::AngularVelocity,
+        Self::AngularAcceleration,
+        Self::GripperRange,
+        Self::QuaternionNorm,
+        Self::QuaternionSign,
+        Self::StartDistance,
+        Self::Unclippable,
+    ];
+
+    /// The metric label (snake_case).
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::NonFinite => "non_finite",
+            Self::Malformed => "malformed",
+            Self::Workspace => "workspace",
+            Self::TranslationStep => "translation_step",
+            Self::LinearVelocity => "linear_velocity",
+            Self::LinearAcceleration => "linear_acceleration",
+            Self::RotationStep => "rotation_step",
+            Self::AngularVelocity => "angular_velocity",
+            Self::AngularAcceleration => "angular_acceleration",
+            Self::GripperRange => "gripper_range",
+            Self::QuaternionNorm => "quaternion_norm",
+            Self::QuaternionSign => "quaternion_sign",
+            Self::StartDistance => "start_distance",
+            Self::Unclippable => "unclippable",
+        }
+    }
+
+    pub fn unit(self) -> &'static str {
+        match self {
+            Self::Workspace | Self::TranslationStep | Self::StartDistance => "m",
+            Self::LinearVelocity => "m/s",
+            Self::LinearAcceleration => "m/s²",
+            Self::RotationStep => "rad",
+            Self::AngularVelocity => "rad/s",
+            Self::AngularAcceleration => "rad/s²",
+            _ => "",
+        }
+    }
+
+    fn always_rejected(self) -> bool {
+        matches!(self, Self::NonFinite | Self::Malformed)
+    }
+}
+
+/// One broken limit: action `action` (0-based), the value found and the limit it breaks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Violation {
+    pub action: usize,
+    pub kind: ViolationKind,
+    /// The action component (`x`, `gripper`, `qw`...) or group (`position`, `quaternion`).
+    pub component: String,
+    pub value: f64,
+    pub limit: f64,
+}
+
+impl std::fmt::Display for Violation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let u = self.kind.unit();
+        write!(
+            f,
+            "action {} {} ({}): {:.4}{u} beyond limit {:.4}{u}",
+            self.action,
+            self.kind.label(),
+            self.component,
+            self.value,
+            self.limit
+        )
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    Passed,
+    Annotated,
+    Clipped,
+    Rejected,
+}
+
+impl Outcome {
+    pub fn label(self) -> &'static str {
+        match self {
+            Outcome::Passed => "passed",
+            Outcome::Annotated => "annotated",
+            Outcome::Clipped => "clipped",
+            Outcome::Rejected => "rejected",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verdict {
+    pub profile: String,
+    pub policy: Policy,
+    pub outcome: Outcome,
+    /// What the plan as made broke (before any clipping).
+    pub violations: Vec<Violation>,
+    /// Indices of the actions `clip` changed.
+    pub clipped: Vec<usize>,
+}
+
+impl Verdict {
+    /// "profile 'x' (policy reject): 2 violations: action 3 ...; action 4 ..." (the first 8).
+    pub fn summary(&self) -> String {
+        let shown: Vec<String> = self
+            .violations
+            .iter()
+            .take(8)
+            .map(|v| v.to_string())
+            .collect();
+        let more = self.violations.len().saturating_sub(shown.len());
+        format!(
+            "safety profile '{}' (policy {}): {} violation{}: {}{}",
+            self.profile,
+            self.policy.label(),
+            self.violations.len(),
+            if self.violations.len() == 1 { "" } else { "s" },
+            shown.join("; "),
+            if more > 0 {
+                format!("; and {more} more")
+            } else {
+                String::new()
+            }
+        )
+    }
+}
+
+/// The last target, as the next one is judged against.
+#[derive(Debug, Clone, Copy, Default)]
+struct Previous {
+    position: Option<V3>,
+    step: Option<V3>,
+    /// Normalised, with the action's own sign.
+    quaternion: Option<Quat>,
+    omega: Option<V3>,
+}
+
+impl Previous {
+    fn of_current(layout: &ActionLayout, current: Option<&[f32]>) -> Self {
+        let Some(c) =
+            current.filter(|c| c.len() == layout.dim() && c.iter().all(|x| x.is_finite()))
+        else {
+            return Self::default();
+        };
+        Self {
+            position: layout.position.map(|i| i.map(|i| c[i] as f64)),
+            quaternion: layout
+                .quaternion
+                .map(|i| i.map(|i| c[i] as f64))
+                .filter(|q| g::quat_norm(*q) > 1e-6)
+                .map(g::normalized),
+            ..Self::default()
+        }
+    }
+}
+
+/// What one action breaks, given the previous target; and the state it leaves.
+fn check_action(
+    p: &Profile,
+    layout: &ActionLayout,
+    k: usize,
+    action: &[f32],
+    prev: &Previous,
+    first_from_current: bool,
+    out: &mut Vec<Violation>,
+) -> Previous {
+    let push = |out: &mut Vec<Violation>, kind, component: &str, value: f64, limit: f64| {
+        out.push(Violation {
+            action: k,
+            kind,
+            component: component.into(),
+            value,
+            limit,
+        })
+    };
+    if action.len() != layout.dim() {
+        push(
+            out,
+            ViolationKind::Malformed,
+            "action",
+            action.len() as f64,
+            layout.dim() as f64,
+        );
+        return Previous::default();
+    }
+    if let Some(i) = action.iter().position(|x| !x.is_finite()) {
+        push(
+            out,
+            ViolationKind::NonFinite,
+            &layout.names[i],
+            action[i] as f64,
+            0.0,
+        );
+        return Previous::default();
+    }
+    let dt = p.dt();
+    let mut next = Previous::default();
+    if let Some(idx) = layout.position {
+        let pos = idx.map(|i| action[i] as f64);
+        for (axis, &i) in idx.iter().enumerate() {
+            let (lo, hi) = (p.workspace.min[axis], p.workspace.max[axis]);
+            if pos[axis] < lo {
+                push(
+                    out,
+                    ViolationKind::Workspace,
+                    &layout.names[i],
+                    pos[axis],
+                    lo,
+                );
+            } else if pos[axis] > hi {
+                push(
+                    out,
+                    ViolationKind::Workspace,
+                    &layout.names[i],
+                    pos[axis],
+                    hi,
+                );
+            }
+        }
+        if let Some(before) = prev.position {
+            let d = g::sub(pos, before);
+            let n = g::norm(d);
+            if n > p.max_translation_step_m {
+                push(
+                    out,
+                    ViolationKind::TranslationStep,
+                    "position",
+                    n,
+                    p.max_translation_step_m,
+                );
+            }
+            if n / dt > p.max_linear_velocity_m_s {
+                push(
+                    out,
+                    ViolationKind::LinearVelocity,
+                    "position",
+                    n / dt,
+                    p.max_linear_velocity_m_s,
+                );
+            }
+            if first_from_current && n > p.max_start_distance_m {
+                push(
+                    out,
+                    ViolationKind::StartDistance,
+                    "position",
+                    n,
+                    p.max_start_distance_m,
+                );
+            }
+            if let Some(step) = prev.step {
+                let a = g::norm(g::sub(d, step)) / (dt * dt);
+                if a > p.max_linear_acceleration_m_s2 {
+                    push(
+                        out,
+                        ViolationKind::LinearAcceleration,
+                        "position",
+                        a,
+                        p.max_linear_acceleration_m_s2,
+                    );
+                }
+            }
+            next.step = Some(d);
+        }
+        next.position = Some(pos);
+    }
+    if let Some(idx) = layout.quaternion {
+        let q = idx.map(|i| action[i] as f64);
+        let n = g::quat_norm(q);
+        if (n - 1.0).abs() > p.quaternion_norm_tolerance {
+            push(
+                out,
+                ViolationKind::QuaternionNorm,
+                "quaternion",
+                n,
+                p.quaternion_norm_tolerance,
+            );
+        }
+        if n > 1e-6 {
+            let qn = g::normalized(q);
+            if let Some(before) = prev.quaternion {
+                if g::quat_dot(qn, before) < 0.0 {
+                    push(
+                        out,
+                        ViolationKind::QuaternionSign,
+                        "quaternion",
+                        g::quat_dot(qn, before),
+                        0.0,
+                    );
+                }
+                let w = g::rotation_between(before, qn);
+                let angle = g::norm(w);
+                if angle > p.max_rotation_step_rad {
+                    push(
+                        out,
+                        ViolationKind::RotationStep,
+                        "quaternion",
+                        angle,
+                        p.max_rotation_step_rad,
+                    );
+                }
+                if angle / dt > p.max_angular_velocity_rad_s {
+                    push(
+                        out,
+                        ViolationKind::AngularVelocity,
+                        "quaternion",
+                        angle / dt,
+                        p.max_angular_velocity_rad_s,
+                    );
+                }
+                if let Some(omega) = prev.omega {
+                    let a = g::norm(g::sub(w, omega)) / (dt * dt);
+                    if a > p.max_angular_acceleration_rad_s2 {
+                        push(
+                            out,
+                            ViolationKind::AngularAcceleration,
+                            "quaternion",
+                            a,
+                            p.max_angular_acceleration_rad_s2,
+                        );
+                    }
+                }
+                next.omega = Some(w);
+            }
+            next.quaternion = Some(qn);
+        }
+    }
+    if let Some(i) = layout.gripper {
+        let v = action[i] as f64;
+        if v < p.gripper[0] {
+            push(out, ViolationKind::GripperRange, "gripper", v, p.gripper[0]);
+        } else if v > p.gripper[1] {
+            push(out, ViolationKind::GripperRange, "gripper", v, p.gripper[1]);
+        }
+    }
+    next
+}
+
+/// Every limit `actions` break under `profile`, in action order.
+pub fn check(
+    profile: &Profile,
+    layout: &ActionLayout,
+    current: Option<&[f32]>,
+    actions: &[Vec<f32>],
+) -> Vec<Violation> {
+    let mut out = vec![];
+    let mut prev = Previous::of_current(layout, current);
+    let from_current = prev.position.is_some();
+    for (k, a) in actions.iter().enumerate() {
+        prev = check_action(
+            profile,
+            layout,
+            k,
+            a,
+            &prev,
+            k == 0 && from_current,
+            &mut out,
+        );
+    }
+    out
+}
+
+/// Clipping aims this much inside every limit, so that rounding to f32 stays within it.
+fn tighten(limit: f64) -> f64 {
+    limit * (1.0 - 1e-5) - 1e-6
+}
+
+/// `v` as the nearest f32 within `[lo, hi]` (both as f64).
+fn f32_within(v: f64, lo: f64, hi: f64) -> f32 {
+    let mut x = v.clamp(lo, hi) as f32;
+    if (x as f64) > hi {
+        x = f32::from_bits(if x > 0.0 {
+            x.to_bits() - 1
+        } else {
+            x.to_bits() + 1
+        });
+    }
+    if (x as f64) < lo {
+        x = f32::from_bits(if x > 0.0 {
+            x.to_bits() + 1
+        } else {
+            x.to_bits() - 1
+        });
+    }
+    x
+}
+
+/// `actions` projected onto the limits, from the first to the last: an action that breaks none
+/// (given the already clipped ones before it) is kept bit for bit; otherwise only the groups at
+/// fault are moved, to the nearest target within every limit (position: the step ball, the
+/// acceleration ball around the last step and the workspace; rotation likewise; gripper
+/// clamped; quaternion normalised and its sign made continuous). Returns the indices changed,
+/// or the first action where no target meets every limit.
+pub fn clip(
+    profile: &Profile,
+    layout: &ActionLayout,
+    current: Option<&[f32]>,
+    actions: &mut [Vec<f32>],
+) -> Result<Vec<usize>, usize> {
+    let p = profile;
+    let dt = p.dt();
+    let mut prev = Previous::of_current(layout, current);
+    let from_current = prev.position.is_some();
+    let mut changed = vec![];
+    for (k, a) in actions.iter_mut().enumerate() {
+        let first = k == 0 && from_current;
+        let mut found = vec![];
+        let next = check_action(p, layout, k, a, &prev, first, &mut found);
+        if found.is_empty() {
+            prev = next;
+            continue;
+        }
+        if found.iter().any(|v| v.kind.always_rejected()) {
+            return Err(k);
+        }
+        let has = |kinds: &[ViolationKind]| found.iter().any(|v| kinds.contains(&v.kind));
+        use ViolationKind as K;
+        if let (Some(idx), true) = (
+            layout.position,
+            has(&[
+                K::Workspace,
+                K::TranslationStep,
+                K::LinearVelocity,
+                K::LinearAcceleration,
+                K::StartDistance,
+            ]),
+        ) {
+            let (lo, hi) = (p.workspace.min, p.workspace.max);
+            let pos = idx.map(|i| a[i] as f64);
+            let target = match prev.position {
+                None => pos,
+                Some(before) => {
+                    let mut radius = p.max_translation_step_m.min(p.max_linear_velocity_m_s * dt);
+                    if first {
+                        radius = radius.min(p.max_start_distance_m);
+                    }
+                    let mut sets = vec![ConvexSet::Ball {
+                        centre: [0.0; 3],
+                        radius: tighten(radius),
+                    }];
+                    if let Some(step) = prev.step {
+                        let r = tighten(p.max_linear_acceleration_m_s2 * dt * dt);
+                        sets.push(ConvexSet::Ball {
+                            centre: step,
+                            radius: r,
+                        });
+                    }
+                    sets.push(ConvexSet::Box {
+                        min: g::sub(lo, before),
+                        max: g::sub(hi, before),
+                    });
+                    let d =
+                        g::project_onto_intersection(g::sub(pos, before), &sets, 1e-9).ok_or(k)?;
+                    g::add(before, d)
+                }
+            };
+            for (axis, &i) in idx.iter().enumerate() {
+                a[i] = f32_within(target[axis], lo[axis], hi[axis]);
+            }
+        }
+        if let Some(idx) = layout.quaternion {
+            if has(&[
+                K::QuaternionNorm,
+                K::QuaternionSign,
+                K::RotationStep,
+                K::AngularVelocity,
+                K::AngularAcceleration,
+            ]) {
+                let q = idx.map(|i| a[i] as f64);
+                let mut qn = if g::quat_norm(q) > 1e-6 {
+                    g::normalized(q)
+                } else {
+                    prev.quaternion.ok_or(k)?
+                };
+                if let Some(before) = prev.quaternion {
+                    if has(&[K::RotationStep, K::AngularVelocity, K::AngularAcceleration]) {
+                        let radius = p
+                            .max_rotation_step_rad
+                            .min(p.max_angular_velocity_rad_s * dt);
+                        let mut sets = vec![ConvexSet::Ball {
+                            centre: [0.0; 3],
+                            radius: tighten(radius),
+                        }];
+                        if let Some(omega) = prev.omega {
+                            let r = tighten(p.max_angular_acceleration_rad_s2 * dt * dt);
+                            sets.push(ConvexSet::Ball {
+                                centre: omega,
+                                radius: r,
+                            });
+                        }
+                        let w = g::project_onto_intersection(
+                            g::rotation_between(before, qn),
+                            &sets,
+                            1e-9,
+                        )
+                        .ok_or(k)?;
+                        qn = g::rotate(before, w);
+                    }
+                    if g::quat_dot(qn, before) < 0.0 {
+                        qn = qn.map(|c| -c);
+                    }
+                }
+                for (c, &i) in idx.iter().enumerate() {
+                    a[i] = qn[c] as f32;
+                }
+            }
+        }
+        if let (Some(i), true) = (layout.gripper, has(&[K::GripperRange])) {
+            a[i] = f32_within(a[i] as f64, p.gripper[0], p.gripper[1]);
+        }
+        let mut left = vec![];
+        prev = check_action(p, layout, k, a, &prev, first, &mut left);
+        if !left.is_empty() {
+            return Err(k);
+        }
+        changed.push(k);
+    }
+    Ok(changed)
+}
+
+/// Applies `profile`'s policy to `actions` (changed in place only when clipped).
+pub fn gate(
+    profile: &Profile,
+    layout: &ActionLayout,
+    current: Option<&[f32]>,
+    actions: &mut Vec<Vec<f32>>,
+) -> Verdict {
+    let mut verdict = Verdict {
+        profile: profile.name.clone(),
+        policy: profile.policy,
+        outcome: Outcome::Passed,
+        violations: check(profile, layout, current, actions),
+        clipped: vec![],
+    };
+    if verdict.violations.is_empty() {
+        return verdict;
+    }
+    verdict.outcome = if verdict.violations.iter().any(|v| v.kind.always_rejected()) {
+        Outcome::Rejected
+    } else {
+        match profile.policy {
+            Policy::Reject => Outcome::Rejected,
+            Policy::Annotate => Outcome::Annotated,
+            Policy::Clip => {
+                let mut clipped = actions.clone();
+                match clip(profile, layout, current, &mut clipped) {
+                    Ok(changed) => {
+                        *actions = clipped;
+                        verdict.clipped = changed;
+                        Outcome::Clipped
+                    }
+                    Err(k) => {
+                        verdict.violations.push(Violation {
+                            action: k,
+                            kind: ViolationKind::Unclippable,
+                            component: "action".into(),
+                            value: 0.0,
+                            limit: 0.0,
+                        });
+                        Outcome::Rejected
+                    }
+                }
+            }
+        }
+    };
+    verdict
+}

@@ -1,0 +1,272 @@
+use proptest::prelude::*;
+
+use super::*;
+use crate::geometry as g;
+
+const LAYOUT: [&str; 8] = ["x", "y", "z", "qx", "qy", "qz", "qw", "gripper"];
+
+fn layout() -> ActionLayout {
+    ActionLayout::from_names(&LAYOUT)
+}
+
+fn profile(policy: Policy) -> Profile {
+    ProfileFile {
+        name: Some("test-cell".into()),
+        policy: Some(policy),
+        ..Default::default()
+    }
+    .resolve(
+        &CellDefaults {
+            workspace: Some(Workspace {
+                min: [-0.5, -0.5, 0.0],
+                max: [0.5, 0.5, 0.3],
+            }),
+            gripper: Some([0.0, 1.0]),
+            control_rate_hz: Some(10.0),
+        },
+        "test",
+    )
+    .unwrap()
+}
+
+fn action(p: [f64; 3], q: [f64; 4], grip: f64) -> Vec<f32> {
+    vec![
+        p[0] as f32,
+        p[1] as f32,
+        p[2] as f32,
+        q[0] as f32,
+        q[1] as f32,
+        q[2] as f32,
+        q[3] as f32,
+        grip as f32,
+    ]
+}
+
+/// A smooth trajectory well within the test profile: steps and turns of at most a third of
+/// the limits, changing slowly, bouncing off the box's walls.
+fn safe_plan(seed: &[(f64, f64, f64, f64)]) -> Vec<Vec<f32>> {
+    let mut p = [0.0, 0.0, 0.15];
+    let mut q = [0.0, 0.0, 0.0, 1.0];
+    let mut v = [0.0; 3];
+    let mut w = [0.0; 3];
+    seed.iter()
+        .map(|&(a, b, c, grip)| {
+            // |Δv| <= 0.01 m and |v| <= 0.03 m per step (limits 0.065 and 0.085)
+            v = [v[0] + 0.01 * a, v[1] + 0.01 * b, v[2] + 0.005 * c];
+            let n = g::norm(v);
+            if n > 0.03 {
+                v = g::scale(v, 0.03 / n);
+            }
+            for i in 0..3 {
+                let (lo, hi) = ([-0.45, -0.45, 0.05][i], [0.45, 0.45, 0.25][i]);
+                if p[i] + v[i] < lo || p[i] + v[i] > hi {
+                    v[i] = 0.0;
+                }
+            }
+            p = g::add(p, v);
+            w = [w[0] + 0.01 * b, w[1] + 0.01 * c, w[2] + 0.01 * a];
+            let n = g::norm(w);
+            if n > 0.04 {
+                w = g::scale(w, 0.04 / n);
+            }
+            q = g::rotate(q, w);
+            action(p, q, 0.5 + 0.4 * grip)
+        })
+        .collect()
+}
+
+fn unit() -> impl Strategy<Value = f64> {
+    -1.0f64..1.0
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+
+    #[test]
+    fn a_plan_within_the_limits_passes_bit_for_bit(
+        seed in prop::collection::vec((unit(), unit(), unit(), unit()), 1..80),
+        policy in prop::sample::select(vec![Policy::Reject, Policy::Clip, Policy::Annotate]),
+    ) {
+        let plan = safe_plan(&seed);
+        let mut gated = plan.clone();
+        let verdict = gate(&profile(policy), &layout(), None, &mut gated);
+        prop_assert_eq!(verdict.outcome, Outcome::Passed, "{}", verdict.summary());
+        let bits = |p: &Vec<Vec<f32>>| p.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        prop_assert_eq!(bits(&gated), bits(&plan));
+    }
+
+    #[test]
+    fn any_clipped_plan_meets_every_limit(
+        seed in prop::collection::vec((unit(), unit(), unit(), unit()), 2..60),
+        faults in prop::collection::vec((0usize..60, 0u8..6, unit(), unit()), 0..8),
+        current in prop::option::of((unit(), unit())),
+    ) {
+        let mut plan = safe_plan(&seed);
+        for (k, kind, a, b) in faults {
+            let Some(act) = plan.get_mut(k) else { continue };
+            match kind {
+                0 => { act[0] += (0.4 * a) as f32; act[1] += (0.4 * b) as f32 } // jump
+                1 => act[0] = (0.8 * a.signum() + 0.1 * b) as f32,               // outside the box
+                2 => for c in &mut act[3..7] { *c *= (1.0 + a.abs()) as f32 },   // non-unit quaternion
+                3 => for c in &mut act[3..7] { *c = -*c },                       // sign flip
+                4 => { act[3] += (0.5 * a) as f32; act[6] -= (0.3 * b.abs()) as f32 } // twist
+                _ => act[7] = (1.0 + a.abs()) as f32,                            // gripper
+            }
+        }
+        let current = current.map(|(a, b)| action([0.3 * a, 0.3 * b, 0.15], [0.0, 0.0, 0.0, 1.0], 0.5));
+        let p = profile(Policy::Clip);
+        let mut clipped = plan.clone();
+        if let Ok(changed) = clip(&p, &layout(), current.as_deref(), &mut clipped) {
+            let left = check(&p, &layout(), current.as_deref(), &clipped);
+            prop_assert!(left.is_empty(), "after clipping: {:?}", left);
+            for k in 0..plan.len() {
+                let same = plan[k].iter().zip(&clipped[k]).all(|(a, b)| a.to_bits() == b.to_bits());
+                prop_assert_eq!(same, !changed.contains(&k), "action {} marked wrongly", k);
+            }
+        }
+    }
+}
+
+#[test]
+fn clipping_almost_always_succeeds_and_keeps_the_trajectory_continuous() {
+    // A deterministic sweep of jumps (a 30 cm jump, then back): every plan clips, and no step
+    // of the clipped plan is longer than the limit.
+    let p = profile(Policy::Clip);
+    let mut ok = 0;
+    for s in 0..200 {
+        let seed: Vec<_> = (0..40)
+            .map(|k| {
+                let x = ((s * 31 + k * 17) % 97) as f64 / 48.5 - 1.0;
+                (x, -x * 0.5, 0.3 * x, x)
+            })
+            .collect();
+        let mut plan = safe_plan(&seed);
+        plan[10][0] += 0.3;
+        plan[20][1] -= 0.3;
+        let mut gated = plan.clone();
+        let v = gate(&p, &layout(), None, &mut gated);
+        if v.outcome == Outcome::Clipped {
+            ok += 1;
+            assert!(
+                v.clipped.contains(&10)
+                    && v.violations
+                        .iter()
+                        .any(|x| x.kind == ViolationKind::TranslationStep)
+            );
+            for w in gated.windows(2) {
+                let d = g::norm([0, 1, 2].map(|i| (w[1][i] - w[0][i]) as f64));
+                assert!(d <= p.max_translation_step_m, "{d}");
+            }
+        }
+    }
+    assert_eq!(ok, 200, "every plan with two jumps clips");
+}
+
+#[test]
+fn nan_is_rejected_whatever_the_policy() {
+    for policy in [Policy::Reject, Policy::Clip, Policy::Annotate] {
+        let mut plan = safe_plan(&[(0.1, 0.2, 0.3, 0.4); 5]);
+        plan[3][1] = f32::NAN;
+        let before = plan.clone();
+        let v = gate(&profile(policy), &layout(), None, &mut plan);
+        assert_eq!(v.outcome, Outcome::Rejected);
+        assert_eq!(v.violations[0].kind, ViolationKind::NonFinite);
+        assert_eq!(
+            (v.violations[0].action, v.violations[0].component.as_str()),
+            (3, "y")
+        );
+        assert_eq!(
+            format!("{plan:?}"),
+            format!("{before:?}"),
+            "a rejected plan is not changed"
+        );
+    }
+}
+
+#[test]
+fn each_policy_does_what_it_says() {
+    let mut plan = safe_plan(&[(0.1, 0.2, 0.3, 0.4); 6]);
+    plan[4][0] = 0.9; // outside the box and a long step
+    let mut annotated = plan.clone();
+    let v = gate(&profile(Policy::Annotate), &layout(), None, &mut annotated);
+    assert_eq!(v.outcome, Outcome::Annotated);
+    assert!(v
+        .violations
+        .iter()
+        .any(|x| x.kind == ViolationKind::Workspace && x.action == 4 && x.limit == 0.5));
+    assert_eq!(format!("{annotated:?}"), format!("{plan:?}"));
+    let mut rejected = plan.clone();
+    let v = gate(&profile(Policy::Reject), &layout(), None, &mut rejected);
+    assert_eq!(v.outcome, Outcome::Rejected);
+    assert!(v.summary().contains("workspace"), "{}", v.summary());
+    let mut clipped = plan.clone();
+    let v = gate(&profile(Policy::Clip), &layout(), None, &mut clipped);
+    assert_eq!(v.outcome, Outcome::Clipped);
+    assert!(clipped[4][0] <= 0.5 && v.clipped.contains(&4));
+    // the status a rejection becomes carries the verdict
+    let status = rejection_status(
+        "server",
+        &gate(&profile(Policy::Reject), &layout(), None, &mut plan.clone()),
+    );
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+    let back = verdict_of(&status).expect("verdict in the details");
+    assert_eq!(back.outcome, cvp_proto::v1::SafetyOutcome::Rejected as i32);
+    assert!(!back.violations.is_empty());
+}
+
+#[test]
+fn quaternions_are_normalised_and_their_sign_kept_continuous() {
+    let mut plan = safe_plan(&[(0.0, 0.0, 0.0, 0.0); 4]);
+    for c in &mut plan[2][3..7] {
+        *c = -*c;
+    }
+    for c in &mut plan[3][3..7] {
+        *c *= 1.5;
+    }
+    let v = gate(&profile(Policy::Clip), &layout(), None, &mut plan);
+    assert_eq!(v.outcome, Outcome::Clipped, "{}", v.summary());
+    let kinds: Vec<_> = v.violations.iter().map(|x| x.kind).collect();
+    assert!(
+        kinds.contains(&ViolationKind::QuaternionSign)
+            && kinds.contains(&ViolationKind::QuaternionNorm)
+    );
+    let q = |k: usize| [3, 4, 5, 6].map(|i| plan[k][i] as f64);
+    assert!(g::quat_dot(q(1), q(2)) > 0.0 && g::quat_dot(q(2), q(3)) > 0.0);
+    assert!((g::quat_norm(q(3)) - 1.0).abs() < 1e-6);
+}
+
+#[test]
+fn the_current_pose_bounds_the_first_action() {
+    let plan = vec![action([0.2, 0.0, 0.1], [0.0, 0.0, 0.0, 1.0], 0.5)];
+    let current = action([0.0, 0.0, 0.1], [0.0, 0.0, 0.0, 1.0], 0.5);
+    let found = check(&profile(Policy::Reject), &layout(), Some(&current), &plan);
+    assert!(found
+        .iter()
+        .any(|v| v.kind == ViolationKind::StartDistance && (v.value - 0.2).abs() < 1e-6));
+    let mut clipped = plan.clone();
+    clip(
+        &profile(Policy::Clip),
+        &layout(),
+        Some(&current),
+        &mut clipped,
+    )
+    .unwrap();
+    assert!((clipped[0][0] as f64) <= 0.05 && clipped[0][0] > 0.049);
+    // without it, the first action is only checked against the box
+    assert!(check(&profile(Policy::Reject), &layout(), None, &plan).is_empty());
+}
+
+#[test]
+fn a_layout_without_a_group_leaves_it_unchecked() {
+    let l = ActionLayout::from_names(&["x", "y", "z", "gripper"]);
+    assert_eq!(l.unchecked(), vec!["orientation (qx, qy, qz, qw)"]);
+    let plan = vec![vec![0.0, 0.0, 0.1, 0.5], vec![0.0, 0.0, 0.1, 2.0]];
+    let found = check(&profile(Policy::Reject), &l, None, &plan);
+    assert_eq!(found.len(), 1);
+    assert_eq!(found[0].kind, ViolationKind::GripperRange);
+    let short = vec![vec![0.0, 0.0]];
+    assert_eq!(
+        check(&profile(Policy::Reject), &l, None, &short)[0].kind,
+        ViolationKind::Malformed
+    );
+}

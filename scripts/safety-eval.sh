@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The safety gate on the demo cell (docs/results.md, "Safety gate"): a release cvp-server on the demo
+# bundle, offering an annotate copy of the bundle's profile too, and training/cvp_train/safety_eval.py
+# against it. Arguments go to safety_eval.py (e.g. --episodes 2 --methods sync_async unguided).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+source scripts/env.sh
+source scripts/lib.sh
+[ -x target/release/cvp-server ] || bash scripts/build.sh --release
+tmp=$(mktemp -d)
+# The demo profile with policy annotate (the plans as made, with their violations).
+"$CVP_VENV/bin/python" - bundles/demo/bundle.toml "$tmp/annotate.toml" <<'PY'
+import json, sys, tomllib
+p = tomllib.load(open(sys.argv[1], "rb"))["safety"]
+p.update(name=p["name"] + "-annotate", policy="annotate")
+def value(v):
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+    return json.dumps(v)
+open(sys.argv[2], "w").write("".join(f"{k} = {value(v)}\n" for k, v in p.items()))
+PY
+port=$(free_port)
+./target/release/cvp-server --listen "127.0.0.1:$port" --metrics-listen off \
+  --safety-profile "$tmp/annotate.toml" 2>"$tmp/server.log" &
+server=$!
+trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$tmp"' EXIT
+wait_serving ./target/release/cvp-client "http://127.0.0.1:$port" $server
+cd training
+"$CVP_VENV/bin/python" -m cvp_train.safety_eval --server "127.0.0.1:$port" --out ../docs/results.md "$@"

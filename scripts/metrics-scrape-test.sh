@@ -6,7 +6,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 source scripts/env.sh
 source scripts/lib.sh
-bundle=target/test-bundles/cosmos
+bundle=target/test-bundles/cosmos-sh-$(sha256sum scripts/make-random-bundle.py | cut -c1-12)
 [ -f "$bundle/bundle.toml" ] || "$CVP_VENV/bin/python" scripts/make-random-bundle.py "$bundle" >/dev/null
 grpc=$(free_port); mport=$(free_port)
 ./target/debug/cvp-server --bundle "$bundle" --listen "127.0.0.1:$grpc" --metrics-listen "127.0.0.1:$mport" --threads 1 2>/dev/null &

@@ -52,9 +52,19 @@ pub fn adversarial_bundle() -> PathBuf {
     )
 }
 
-/// `scripts/make-random-bundle.py ARGS` into target/test-bundles/NAME, once per machine.
+/// `scripts/make-random-bundle.py ARGS` into target/test-bundles/NAME-KEY, once per machine and
+/// version of the script (KEY hashes the script and the arguments).
 fn generated_bundle(name: &str, args: &[&str]) -> PathBuf {
-    let dir = repo_root().join("target/test-bundles").join(name);
+    use std::hash::{Hash, Hasher};
+    let script = repo_root().join("scripts/make-random-bundle.py");
+    let mut key = std::collections::hash_map::DefaultHasher::new();
+    std::fs::read(&script)
+        .expect("scripts/make-random-bundle.py")
+        .hash(&mut key);
+    args.hash(&mut key);
+    let dir = repo_root()
+        .join("target/test-bundles")
+        .join(format!("{name}-{:016x}", key.finish()));
     static GENERATE: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _one_at_a_time = GENERATE.lock().unwrap_or_else(|e| e.into_inner());
     if dir.join("bundle.toml").is_file() {
@@ -62,7 +72,7 @@ fn generated_bundle(name: &str, args: &[&str]) -> PathBuf {
     }
     let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
     let status = Command::new(python())
-        .arg(repo_root().join("scripts/make-random-bundle.py"))
+        .arg(&script)
         .arg(&tmp)
         .args(args)
         .status()
@@ -272,6 +282,7 @@ pub fn image_request(options: pb::PlanOptions) -> pb::PlanRequest {
         options: Some(options),
         request_id: String::new(),
         current_pose: vec![],
+        replan: None,
     }
 }
 

@@ -219,6 +219,7 @@ async fn state_space_bundle_plans_from_latents() {
         options: Some(options(4, 10, 3)),
         request_id: "state-space".into(),
         current_pose: vec![],
+        replan: None,
     };
     let r = client.plan_once(req).await.unwrap().into_inner();
     assert_eq!(r.request_id, "state-space");

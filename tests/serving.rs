@@ -188,6 +188,7 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
         options: Some(poisoned_options),
         request_id: String::new(),
         current_pose: vec![],
+        replan: None,
     };
     let (events, status) = collect_plan(&mut c1, poisoned).await.unwrap();
     let status = status.expect("poisoned request must fail");
@@ -896,6 +897,7 @@ async fn gzip_and_zstd_requests_are_accepted_and_responses_compressed_on_request
         options: Some(options(2, 3, 5)),
         request_id: String::new(),
         current_pose: vec![],
+        replan: None,
     };
     let plain = srv.client().await.plan_once(request.clone()).await.unwrap();
     assert!(

@@ -260,6 +260,7 @@ fn plan_request(
         options: Some(opts.to_proto(return_frames)),
         request_id: String::new(),
         current_pose: opts.current_pose.clone().unwrap_or_default(),
+        replan: None,
     })
 }
 

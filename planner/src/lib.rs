@@ -24,7 +24,7 @@ pub use error::{PlannerError, Result};
 pub use execution::{configure_thread, Execution};
 pub use host::HostTensor;
 pub use online_thread::ThreadPlan;
-pub use plan::{MessagePassing, Method, PlanSpec};
+pub use plan::{MessagePassing, Method, PlanSpec, WarmStart};
 pub use sampler::{FinishedPlan, PlanState, Sampler, StepReport, StepTimings};
 pub use tch::Device;
 

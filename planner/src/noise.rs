@@ -21,6 +21,11 @@ pub fn step_stream(step: usize) -> u64 {
     step as u64 + 1
 }
 
+/// The noise of a warm start's frozen frames after step `step` (disjoint from the step streams).
+pub fn frozen_stream(step: usize) -> u64 {
+    (1 << 40) + step as u64
+}
+
 /// `torch.manual_seed(noise_seed(seed, stream)); torch.randn(shape)` on the CPU, then to `device`.
 /// The reseed and the draw happen under one process-wide lock: the generator is global, and a
 /// process may run several engines (the integration tests do).

@@ -50,6 +50,21 @@ pub struct PlanSpec {
     /// `gamma` in (0, 1].
     pub discount: f64,
     pub seed: u64,
+    /// Replanning: start from a previous plan instead of pure noise.
+    pub warm: Option<WarmStart>,
+}
+
+/// A replan's warm start from the previous plan (SDEdit-style; docs/sampler.md, "Warm starts"):
+/// the prior is noised to `t* = level (N - 1)` and denoised from there, so only the sampling
+/// steps at or below t* run; frames 1..=`frozen_frames` are held to the prior at every step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WarmStart {
+    /// The previous plan's merged latents from the frame the robot is at on, `[L', C, h, w]`:
+    /// the prior x0 of the new plan's first L' frames (past L', the goal; frame 0, the start).
+    pub prior: crate::HostTensor,
+    /// t* / (N - 1), in (0, 1]; 1 is a cold start from the prior's noise level N - 1.
+    pub level: f64,
+    pub frozen_frames: usize,
 }
 
 impl PlanSpec {

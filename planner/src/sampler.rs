@@ -29,7 +29,7 @@ use crate::layout::LatentLayout;
 use crate::noise;
 use crate::observation::Observation;
 use crate::online_thread::{ThreadPlan, ThreadSharing};
-use crate::plan::{MessagePassing, Method, PlanSpec};
+use crate::plan::{MessagePassing, Method, PlanSpec, WarmStart};
 use crate::schedule::CosineSchedule;
 
 /// One request's sampling state between steps.
@@ -49,6 +49,8 @@ pub struct PlanState {
     /// Per-factor Tweedie estimate of the last step (previews, the chain's residuals); merged
     /// only when a preview asks for it.
     factor_tweedie: Option<Tensor>,
+    /// A warm start's prior chain `[L,C,h,w]`, when frames 1..=frozen are held to it.
+    frozen: Option<(Tensor, usize)>,
 }
 
 impl PlanState {
@@ -104,6 +106,8 @@ pub struct FinishedPlan<L = Tensor> {
     pub goal_residual: f64,
     pub decode_seconds: f64,
     pub inverse_dynamics_seconds: f64,
+    /// Denoising steps run (fewer than `sampling_steps` after a warm start).
+    pub denoising_steps: usize,
 }
 
 impl FinishedPlan {
@@ -118,6 +122,7 @@ impl FinishedPlan {
             goal_residual: self.goal_residual,
             decode_seconds: self.decode_seconds,
             inverse_dynamics_seconds: self.inverse_dynamics_seconds,
+            denoising_steps: self.denoising_steps,
         }
     }
 }
@@ -339,8 +344,25 @@ impl Sampler {
         shape.extend(self.frame_shape());
         let z = noise::draw(spec.seed, noise::INITIAL_STREAM, &shape, self.device());
         let layout = LatentLayout::of(spec.method);
+        let mut timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
+        let mut frozen = None;
+        let z = match &spec.warm {
+            None => z,
+            Some(w) => {
+                let (prior, t_star) = self.warm_prior(w, &start, &goal, shape[0])?;
+                timesteps.retain(|&s| s <= t_star);
+                if timesteps.is_empty() {
+                    timesteps.push(0);
+                }
+                let a = self.bundle.schedule.alpha_bar(timesteps[0]);
+                let x = &prior * a.sqrt() + z * (1.0 - a).sqrt();
+                if w.frozen_frames > 0 {
+                    frozen = Some((prior, w.frozen_frames));
+                }
+                x
+            }
+        };
         let x = layout.from_chain(z, n, t);
-        let timesteps = self.bundle.schedule.timesteps(spec.sampling_steps);
         let anchors = Vec::<f32>::try_from(
             Tensor::stack(&[&start, &goal], 0)
                 .to_kind(Kind::Float)
@@ -358,7 +380,44 @@ impl Sampler {
             timesteps,
             step: 0,
             factor_tweedie: None,
+            frozen,
         })
+    }
+
+    /// A warm start's prior chain `[L,C,h,w]` (the previous plan's frames, then the goal; frame
+    /// 0 the start) and t*.
+    fn warm_prior(
+        &self,
+        w: &WarmStart,
+        start: &Tensor,
+        goal: &Tensor,
+        frames: i64,
+    ) -> Result<(Tensor, i64)> {
+        let mut shape = w.prior.shape.clone();
+        let frame = self.frame_shape();
+        if shape.len() != 4 || shape[1..] != frame[..] || shape[0] < 1 || shape[0] > frames {
+            return Err(PlannerError::invalid(
+                "replan.previous.latent_plan",
+                format!("shape {shape:?}, expected [1..={frames}, {frame:?}]"),
+            ));
+        }
+        let prior = Tensor::from_slice(&w.prior.data)
+            .to_device(self.device())
+            .reshape(&shape);
+        let pad = frames - shape[0];
+        let goal = goal.to_kind(Kind::Float).reshape(&frame).unsqueeze(0);
+        let chain = if pad > 0 {
+            shape[0] = pad;
+            Tensor::cat(&[prior, goal.expand(&shape, false)], 0)
+        } else {
+            prior
+        };
+        chain
+            .get(0)
+            .copy_(&start.to_kind(Kind::Float).reshape(&frame));
+        let n = self.bundle.schedule.train_steps() as f64;
+        let t_star = (w.level.clamp(0.0, 1.0) * (n - 1.0)).round() as i64;
+        Ok((chain, t_star))
     }
 
     /// What a step needs of the bundle (no tensors, so the replay lanes can share it).
@@ -549,6 +608,7 @@ impl Sampler {
                 goal_residual,
                 decode_seconds,
                 inverse_dynamics_seconds: idm_seconds,
+                denoising_steps: s.timesteps.len(),
             });
         }
         Ok(out)
@@ -973,7 +1033,35 @@ impl StepModels<'_> {
         }
         state.x = x_new;
         state.step += 1;
+        self.hold_frozen(state);
         Ok(report)
+    }
+
+    /// Frames 1..=F of a warm start held to its prior, noised to the level the next step starts
+    /// from (the prior itself after the last step): RePaint-style inpainting of the frozen prefix.
+    fn hold_frozen(&self, state: &mut PlanState) {
+        let Some((prior, count)) = &state.frozen else {
+            return;
+        };
+        let count = *count as i64;
+        let a = match state.timesteps.get(state.step) {
+            Some(&t) => self.schedule.alpha_bar(t),
+            None => 1.0f64,
+        };
+        let held = prior.narrow(0, 1, count);
+        let z = noise::draw(
+            state.spec.seed,
+            noise::frozen_stream(state.step),
+            &held.size(),
+            self.device,
+        );
+        let frames = held * a.sqrt() + z * (1.0 - a).sqrt();
+        let target = match state.layout {
+            LatentLayout::Factors => state.x.get(0).narrow(0, 1, count),
+            LatentLayout::Chain => state.x.narrow(0, 1, count),
+        };
+        let _guard = tch::no_grad_guard();
+        target.detach().copy_(&frames.to_kind(target.kind()));
     }
 
     /// Per request, whether its factors of `x_new` `[F, ...]` are all finite (one device -> host
@@ -1156,6 +1244,7 @@ mod tests {
             guidance_weight: 0.6,
             discount: 0.6,
             seed,
+            warm: None,
         }
     }
 

@@ -106,6 +106,27 @@ pub fn preview(p: PlanPreview) -> pb::Preview {
     }
 }
 
+/// A plan's id: the first 128 bits of SHA-256 over the bundle hash, the latent plan (shape and
+/// data) and the actions' values, in hex (replans check their previous plan by it).
+pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    h.update(bundle_hash.as_bytes());
+    for s in &latent.shape {
+        h.update(s.to_le_bytes());
+    }
+    for v in &latent.data {
+        h.update(v.to_le_bytes());
+    }
+    for a in actions {
+        h.update((a.values.len() as u64).to_le_bytes());
+        for v in &a.values {
+            h.update(v.to_le_bytes());
+        }
+    }
+    hex::encode(&h.finalize()[..16])
+}
+
 /// The result of a finished plan that passed the safety gate (`verdict`; its actions as the gate
 /// left them); the bundle's constants (action layout, control rate, hash) come from `info`.
 pub fn plan_result(
@@ -122,7 +143,9 @@ pub fn plan_result(
     } = out;
     let (method, message_passing) = method_to_proto(spec.method);
     let rate = info.control_rate_hz;
-    pb::PlanResult {
+    let denoising_steps = plan.denoising_steps as u32;
+    let frozen_actions = spec.warm.as_ref().map_or(0, |w| w.frozen_frames as u32);
+    let mut result = pb::PlanResult {
         request_id,
         actions: plan
             .actions
@@ -156,7 +179,16 @@ pub fn plan_result(
         }),
         bundle_hash: info.bundle_hash.clone(),
         safety: Some(cvp_safety::verdict_to_proto(verdict)),
-    }
+        plan_id: String::new(),
+        denoising_steps,
+        frozen_actions,
+    };
+    result.plan_id = plan_id(
+        &info.bundle_hash,
+        result.latent_plan.as_ref().expect("set above"),
+        &result.actions,
+    );
+    result
 }
 
 #[cfg(test)]

@@ -84,6 +84,8 @@ pub enum ValidationError {
     },
     #[error("invalid {field}: contains NaN or Inf")]
     NotFinite { field: &'static str },
+    #[error("invalid {field}: {reason}")]
+    Replan { field: &'static str, reason: String },
     /// An input the planner refused (its own defensive checks).
     #[error("invalid {field}: {message}")]
     Refused {
@@ -111,6 +113,7 @@ impl ValidationError {
             | Self::UnknownName { field, .. }
             | Self::PoseLength { field, .. }
             | Self::NotFinite { field }
+            | Self::Replan { field, .. }
             | Self::Refused { field, .. } => field,
         }
     }

@@ -75,6 +75,8 @@ fn loaded(
             max_bytes: config.max_image_bytes,
         },
         safety: Arc::new(safety),
+        clip_frames: d.clip_frames as u32,
+        bundle_hash: bundle_hash.clone(),
     };
     let idm = &manifest.inverse_dynamics;
     let info = pb::ModelInfo {

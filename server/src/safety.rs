@@ -14,7 +14,9 @@ use cvp_safety::{
 use crate::error::ValidationError;
 use crate::metrics as m;
 
-/// Always there: half the Panda's Cartesian limits in the bundle's action range, policy reject.
+/// Always there: half the Panda's Cartesian limits in the bundle's action range, policy annotate
+/// (a server knows no cell until it is given one: the bundle's profile or `--safety-profile`;
+/// NaN/Inf is rejected all the same).
 pub const BUILTIN_PROFILE: &str = "builtin-panda-half";
 
 /// The profiles a server offers, and the one a request gets when it names none.
@@ -76,7 +78,7 @@ impl SafetyProfiles {
         }
         let builtin = ProfileFile {
             name: Some(BUILTIN_PROFILE.into()),
-            policy: Some(Policy::Reject),
+            policy: Some(Policy::Annotate),
             ..Default::default()
         };
         // A bundle whose layout has no x/y/z or gripper still gets the velocity limits etc.
@@ -112,6 +114,13 @@ impl SafetyProfiles {
                 })?,
             None => 0,
         };
+        if profiles[default].0.name == BUILTIN_PROFILE {
+            tracing::warn!(
+                "no safety profile for this cell (none in the bundle, no --default-safety-profile): \
+                 plans are only annotated against {BUILTIN_PROFILE} (NaN/Inf still rejected); \
+                 give the cell's limits with --safety-profile FILE --default-safety-profile NAME"
+            );
+        }
         let unchecked = layout.unchecked();
         if !unchecked.is_empty() {
             tracing::warn!(

@@ -3,7 +3,7 @@
 
 use cvp_planner::observation::{self, ImageLimits, Observation};
 use cvp_planner::plan::defaults;
-use cvp_planner::PlanSpec;
+use cvp_planner::{HostTensor, PlanSpec, WarmStart};
 use cvp_proto::v1 as pb;
 
 use std::sync::Arc;
@@ -27,7 +27,14 @@ pub struct Limits {
     pub image_size: Option<(u32, u32)>,
     pub image: ImageLimits,
     pub safety: Arc<SafetyProfiles>,
+    pub clip_frames: u32,
+    /// Replans name their previous plan by an id that includes it (`convert::plan_id`).
+    pub bundle_hash: String,
 }
+
+/// A replan's warm start when `ReplanContext.warm_start_level` is unset (docs/sampler.md,
+/// "Warm starts").
+pub const DEFAULT_WARM_START_LEVEL: f32 = 0.3;
 
 impl Limits {
     /// Factors when a request gives none: the paper's 3, at most `max_factors`.
@@ -148,6 +155,10 @@ impl Limits {
         } else {
             req.request_id
         };
+        let (warm, frozen_actions) = match req.replan {
+            None => (None, vec![]),
+            Some(r) => self.replan(r, factors)?,
+        };
         let safety = SafetyRequest {
             profile: self.safety.select(&o.safety_profile)?,
             current_pose: self.current_pose(req.current_pose)?,
@@ -164,6 +175,7 @@ impl Limits {
                 guidance_weight: g_r as f64,
                 discount: gamma as f64,
                 seed,
+                warm,
             },
             start: self.observation("start", req.start)?,
             goal: self.observation("goal", req.goal)?,
@@ -171,7 +183,95 @@ impl Limits {
             progress_every,
             return_frames: o.return_frames,
             safety,
+            frozen_actions,
         })
+    }
+
+    /// A replan's warm start and frozen actions, checked against the previous plan it carries.
+    fn replan(
+        &self,
+        r: pb::ReplanContext,
+        factors: u32,
+    ) -> Result<(Option<WarmStart>, Vec<Vec<f32>>), ValidationError> {
+        let invalid = |field, reason: String| ValidationError::Replan { field, reason };
+        let previous = r.previous.ok_or_else(|| {
+            invalid(
+                "replan.previous",
+                "missing (the previous plan's result)".into(),
+            )
+        })?;
+        let latent = previous.latent_plan.clone().unwrap_or_default();
+        if convert::plan_id(&self.bundle_hash, &latent, &previous.actions) != previous.plan_id {
+            return Err(invalid(
+                "replan.previous.plan_id",
+                "does not match the plan's latent_plan and actions on this bundle (a plan of \
+                 another bundle, or changed)"
+                    .into(),
+            ));
+        }
+        let actions = previous.actions.len();
+        let frame: i64 = self.latent_shape.iter().product();
+        let frames = latent.shape.first().copied().unwrap_or(0);
+        if latent.shape.len() != 4
+            || latent.shape[1..] != self.latent_shape[..]
+            || frames != actions as i64 + 1
+            || latent.data.len() as i64 != frames * frame
+        {
+            return Err(invalid(
+                "replan.previous.latent_plan",
+                format!(
+                    "shape {:?}, expected [{}, {:?}] (one frame more than its actions)",
+                    latent.shape,
+                    actions + 1,
+                    self.latent_shape
+                ),
+            ));
+        }
+        let k = r.executed_actions as usize;
+        if k > actions {
+            return Err(invalid(
+                "replan.executed_actions",
+                format!("{k} is beyond the previous plan's {actions} actions"),
+            ));
+        }
+        let f = r.frozen_actions as usize;
+        let new_actions = factors as usize * (self.clip_frames as usize - 1);
+        let most = (actions - k)
+            .min(self.clip_frames as usize - 1)
+            .min(new_actions - 1);
+        if f > most {
+            return Err(invalid(
+                "replan.frozen_actions",
+                format!("{f} is more than {most} (the previous plan's actions left after the executed ones, clip_frames - 1 and the new plan's actions - 1)"),
+            ));
+        }
+        let level = r.warm_start_level.unwrap_or(DEFAULT_WARM_START_LEVEL);
+        if !(level > 0.0 && level <= 1.0) {
+            return Err(ValidationError::RealOutOfRange {
+                field: "replan.warm_start_level",
+                value: level,
+                range: "(0, 1]",
+            });
+        }
+        let prior = HostTensor {
+            shape: [vec![frames - k as i64], self.latent_shape.to_vec()].concat(),
+            data: latent.data[k * frame as usize..].to_vec(),
+        };
+        if prior.data.iter().any(|v| !v.is_finite()) {
+            return Err(ValidationError::NotFinite {
+                field: "replan.previous.latent_plan",
+            });
+        }
+        let frozen: Vec<Vec<f32>> = previous.actions[k..k + f]
+            .iter()
+            .map(|a| a.values.clone())
+            .collect();
+        let warm = WarmStart {
+            prior,
+            level: level as f64,
+            frozen_frames: f,
+        };
+        Ok((Some(warm), frozen))
     }
 
     /// `current_pose`: absent (empty), or one finite value per action component.
@@ -263,6 +363,8 @@ mod tests {
                 max_bytes: 1 << 16,
             },
             safety: Arc::new(demo_profiles()),
+            clip_frames: 8,
+            bundle_hash: "test-bundle".into(),
         }
     }
 
@@ -306,6 +408,7 @@ control_rate_hz = 10.0"#,
         pb::PlanRequest {
             request_id: String::new(),
             current_pose: vec![],
+            replan: None,
             start: latent(&[4, 4, 4], -0.5),
             goal: latent(&[4, 4, 4], 0.5),
             options: Some(options),
@@ -346,6 +449,7 @@ control_rate_hz = 10.0"#,
             let e = l
                 .validate(pb::PlanRequest {
                     current_pose: pose,
+                    replan: None,
                     ..request(Default::default())
                 })
                 .unwrap_err();
@@ -356,6 +460,7 @@ control_rate_hz = 10.0"#,
         let v = l
             .validate(pb::PlanRequest {
                 current_pose: pose.clone(),
+                replan: None,
                 ..request(Default::default())
             })
             .unwrap();

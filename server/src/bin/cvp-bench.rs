@@ -305,6 +305,7 @@ fn main() -> anyhow::Result<()> {
         guidance_weight: 0.6f32 as f64,
         discount: 0.6f32 as f64,
         seed: 1,
+        warm: None,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
 
@@ -344,6 +345,7 @@ fn main() -> anyhow::Result<()> {
             }),
             request_id: String::new(),
             current_pose: vec![],
+            replan: None,
         };
         let mut quiet = request.clone();
         quiet.options.as_mut().unwrap().progress_every = Some(0);

@@ -61,6 +61,8 @@ pub struct ValidPlanRequest {
     pub return_frames: bool,
     /// The gate the finished plan passes (in the service; the engine only carries it).
     pub safety: crate::safety::SafetyRequest,
+    /// A replan's frozen prefix: the new plan's first actions, as the previous plan had them.
+    pub frozen_actions: Vec<Vec<f32>>,
 }
 
 /// A preview of a running plan: its merged Tweedie estimate after `step`.

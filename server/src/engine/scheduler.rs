@@ -110,12 +110,14 @@ pub(super) mod tests {
                 guidance_weight: 0.6,
                 discount: 0.6,
                 seed,
+                warm: None,
             },
             start: Observation::Latent(vec![-0.5; 64]),
             goal: Observation::Latent(vec![0.5; 64]),
             preview_every: 0,
             progress_every: 1,
             return_frames: false,
+            frozen_actions: vec![],
             safety: crate::safety::test_request(),
         };
         let timing = Timing {

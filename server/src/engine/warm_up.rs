@@ -79,6 +79,7 @@ pub fn warm_up(sampler: &Sampler, max_batch_factors: usize) -> cvp_planner::Resu
         guidance_weight: defaults::GUIDANCE_WEIGHT as f64,
         discount: defaults::DISCOUNT as f64,
         seed: 0,
+        warm: None,
     };
     let guided = Method::Compositional(MessagePassing::SyncAsync);
     for factors in [1, max_batch_factors.max(1)] {

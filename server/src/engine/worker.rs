@@ -264,8 +264,13 @@ impl<B: Backend> Worker<B> {
                 }
             }
             Ok(plans) => {
-                for (a, plan) in finished.into_iter().zip(plans) {
+                for (a, mut plan) in finished.into_iter().zip(plans) {
                     let spec = B::spec(&a.state).clone();
+                    // A replan's frozen prefix: the previous plan's actions, bit for bit.
+                    let frozen = &a.job.request.frozen_actions;
+                    if let Some(head) = plan.actions.get_mut(..frozen.len()) {
+                        head.clone_from_slice(frozen);
+                    }
                     metrics::histogram!(m::FINAL_BOUNDARY_RESIDUAL, "method" => spec.method.label())
                         .record(plan.boundary_residual);
                     let timings = PlanTimings {
@@ -387,6 +392,7 @@ mod tests {
                     goal_residual: 0.0,
                     decode_seconds: 0.0,
                     inverse_dynamics_seconds: 0.0,
+                    denoising_steps: 0,
                 })
                 .collect())
         }

@@ -49,7 +49,8 @@ def episode(backend, args, name, seed, i, j, e):
     sp, gp, plan_seed = benchmark.episode_setup(seed, i, j, e)
     acts, kinds, _ = plan(backend, sp, gp, method, mp, args, plan_seed, args.annotate_profile)
     fin, _ = world.execute(sp, acts)
-    rec = {"method": name, "ind": world.in_distribution(i, j), "flagged": bool(kinds), "kinds": kinds,
+    motion = [k for k in kinds if k not in ("quaternion_norm", "quaternion_sign")]
+    rec = {"method": name, "ind": world.in_distribution(i, j), "flagged": bool(kinds), "flagged_motion": bool(motion), "kinds": kinds,
            "success": bool(world.success(fin, gp)), "collided": bool(fin.collided)}
     if name in args.clip_methods:
         clipped, _, outcome = plan(backend, sp, gp, method, mp, args, plan_seed, args.clip_profile)
@@ -74,8 +75,9 @@ def section(records, args, elapsed, cmd):
              "`current_pose`",
              "- flagged: the plan as made breaks at least one limit of the demo profile (`demo-cell`, "
              "docs/operations.md); success without the gate executes the plan as made; with `clip` the "
-             "server's clipped plan (a rejected plan counts as a failure)", "",
-             "| method | plans | flagged % | flagged IND % | flagged OOD % | flagged among failures % | flagged among successes % | top violation kinds | success, no gate IND / OOD % | success, clip IND / OOD % |",
+             "server's clipped plan (a rejected plan counts as a failure); motion: a limit other than the "
+             "quaternion's norm and sign (which clip fixes by normalising, without moving the arm)", "",
+             "| method | plans | flagged % | flagged IND / OOD % | flagged, motion % | flagged among failures % | flagged among successes % | top violation kinds (plans) | success, no gate IND / OOD % | success, clip IND / OOD % |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name in args.methods:
         rs = [r for r in records if r["method"] == name]
@@ -89,7 +91,8 @@ def section(records, args, elapsed, cmd):
         if name in args.clip_methods:
             clip = f"{pct([r['clip_success'] for r in ind])} / {pct([r['clip_success'] for r in ood])}"
         lines.append(f"| {benchmark.METHOD_TITLES[name]} | {len(rs)} | {pct([r['flagged'] for r in rs])} | "
-                     f"{pct([r['flagged'] for r in ind])} | {pct([r['flagged'] for r in ood])} | {pct(fails)} | {pct(oks)} | {top} | "
+                     f"{pct([r['flagged'] for r in ind])} / {pct([r['flagged'] for r in ood])} | "
+                     f"{pct([r['flagged_motion'] for r in rs])} | {pct(fails)} | {pct(oks)} | {top} | "
                      f"{pct([r['success'] for r in ind])} / {pct([r['success'] for r in ood])} | {clip} |")
     clip_outcomes = collections.Counter(r["clip_outcome"] for r in records if "clip_outcome" in r)
     lines += ["", f"Outcomes of the clip requests: {dict(clip_outcomes)}.", "<!-- safety:end -->"]

@@ -266,6 +266,7 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
 
 #[tokio::test]
 async fn the_thin_client_gates_plans_itself() {
+    metrics_port(); // the exporter binds its port before any server here binds 127.0.0.1:0
     // The server lets everything through (annotate); the client's own profile rejects.
     let dir = std::env::temp_dir().join(format!("cvp-safety-client-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -318,6 +319,7 @@ async fn the_thin_client_gates_plans_itself() {
 
 #[tokio::test]
 async fn cvp_client_plan_with_a_safety_profile_refuses_to_write_unsafe_actions() {
+    metrics_port(); // the exporter binds its port before any server here binds 127.0.0.1:0
     let dir = std::env::temp_dir().join(format!("cvp-safety-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let files = write_profiles(&dir);

@@ -572,7 +572,9 @@ impl Client {
         let layout = cvp_safety::ActionLayout::from_names(&result.action_layout);
         let current = (!request.current_pose.is_empty()).then_some(request.current_pose.as_slice());
         let mut actions = cvp_safety::actions_of(&result);
-        let verdict = cvp_safety::gate(profile, &layout, current, &mut actions);
+        let frozen = result.frozen_actions as usize;
+        let verdict =
+            cvp_safety::gate_after_prefix(profile, &layout, current, &mut actions, frozen);
         match verdict.outcome {
             cvp_safety::Outcome::Rejected => {
                 return Err(cvp_safety::rejection_status("client", &verdict))

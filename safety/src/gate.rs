@@ -428,9 +428,26 @@ pub fn check(
     current: Option<&[f32]>,
     actions: &[Vec<f32>],
 ) -> Vec<Violation> {
+    check_from(
+        profile,
+        layout,
+        Previous::of_current(layout, current),
+        true,
+        actions,
+    )
+}
+
+/// `check` after `prev`; `start_limit`: whether the first action is bounded by the start
+/// distance (from a current pose; not at a replan's hand-over).
+fn check_from(
+    profile: &Profile,
+    layout: &ActionLayout,
+    mut prev: Previous,
+    start_limit: bool,
+    actions: &[Vec<f32>],
+) -> Vec<Violation> {
     let mut out = vec![];
-    let mut prev = Previous::of_current(layout, current);
-    let from_current = prev.position.is_some();
+    let from_current = start_limit && prev.position.is_some();
     for (k, a) in actions.iter().enumerate() {
         prev = check_action(
             profile,
@@ -482,10 +499,25 @@ pub fn clip(
     current: Option<&[f32]>,
     actions: &mut [Vec<f32>],
 ) -> Result<Vec<usize>, usize> {
+    clip_from(
+        profile,
+        layout,
+        Previous::of_current(layout, current),
+        true,
+        actions,
+    )
+}
+
+fn clip_from(
+    profile: &Profile,
+    layout: &ActionLayout,
+    mut prev: Previous,
+    start_limit: bool,
+    actions: &mut [Vec<f32>],
+) -> Result<Vec<usize>, usize> {
     let p = profile;
     let dt = p.dt();
-    let mut prev = Previous::of_current(layout, current);
-    let from_current = prev.position.is_some();
+    let from_current = start_limit && prev.position.is_some();
     let mut changed = vec![];
     for (k, a) in actions.iter_mut().enumerate() {
         let first = k == 0 && from_current;
@@ -610,11 +642,52 @@ pub fn gate(
     current: Option<&[f32]>,
     actions: &mut Vec<Vec<f32>>,
 ) -> Verdict {
+    gate_from(
+        profile,
+        layout,
+        Previous::of_current(layout, current),
+        true,
+        actions,
+    )
+}
+
+/// `gate` on a replan whose first `prefix` actions are the previous plan's, already gated and
+/// kept bit for bit: the rest is judged from the prefix's last action (a hand-over, no start
+/// distance); indices are the whole plan's. Without a prefix, `gate` from `current`.
+pub fn gate_after_prefix(
+    profile: &Profile,
+    layout: &ActionLayout,
+    current: Option<&[f32]>,
+    actions: &mut Vec<Vec<f32>>,
+    prefix: usize,
+) -> Verdict {
+    if prefix == 0 || prefix >= actions.len() {
+        return gate(profile, layout, current, actions);
+    }
+    let hand_over = Previous::of_current(layout, Some(&actions[prefix - 1]));
+    let mut rest = actions.split_off(prefix);
+    let mut verdict = gate_from(profile, layout, hand_over, false, &mut rest);
+    actions.extend(rest);
+    verdict
+        .violations
+        .iter_mut()
+        .for_each(|v| v.action += prefix);
+    verdict.clipped.iter_mut().for_each(|k| *k += prefix);
+    verdict
+}
+
+fn gate_from(
+    profile: &Profile,
+    layout: &ActionLayout,
+    prev: Previous,
+    start_limit: bool,
+    actions: &mut Vec<Vec<f32>>,
+) -> Verdict {
     let mut verdict = Verdict {
         profile: profile.name.clone(),
         policy: profile.policy,
         outcome: Outcome::Passed,
-        violations: check(profile, layout, current, actions),
+        violations: check_from(profile, layout, prev, start_limit, actions),
         clipped: vec![],
     };
     if verdict.violations.is_empty() {
@@ -628,7 +701,7 @@ pub fn gate(
             Policy::Annotate => Outcome::Annotated,
             Policy::Clip => {
                 let mut clipped = actions.clone();
-                match clip(profile, layout, current, &mut clipped) {
+                match clip_from(profile, layout, prev, start_limit, &mut clipped) {
                     Ok(changed) => {
                         *actions = clipped;
                         verdict.clipped = changed;

@@ -6,7 +6,9 @@ pub mod gate;
 pub mod geometry;
 pub mod profile;
 
-pub use gate::{check, clip, gate, ActionLayout, Outcome, Verdict, Violation, ViolationKind};
+pub use gate::{
+    check, clip, gate, gate_after_prefix, ActionLayout, Outcome, Verdict, Violation, ViolationKind,
+};
 pub use profile::{CellDefaults, Policy, Profile, ProfileError, ProfileFile, Workspace};
 
 use cvp_proto::v1 as pb;

@@ -257,6 +257,27 @@ fn the_current_pose_bounds_the_first_action() {
 }
 
 #[test]
+fn a_replans_frozen_prefix_is_kept_and_the_rest_judged_from_its_end() {
+    let mut plan = safe_plan(&[(0.2, 0.1, 0.0, 0.3); 8]);
+    plan[1][0] += 0.3; // inside the prefix: gated with the previous plan, left alone
+    plan[4][1] += 0.3; // after it: clipped
+    let before = plan.clone();
+    let far = action([0.4, 0.4, 0.1], [0.0, 0.0, 0.0, 1.0], 0.5);
+    let v = gate_after_prefix(&profile(Policy::Clip), &layout(), Some(&far), &mut plan, 3);
+    assert_eq!(v.outcome, Outcome::Clipped, "{}", v.summary());
+    assert_eq!(format!("{:?}", &plan[..3]), format!("{:?}", &before[..3]));
+    assert!(
+        v.violations
+            .iter()
+            .all(|x| x.action >= 3 && x.kind != ViolationKind::StartDistance),
+        "{}",
+        v.summary()
+    );
+    assert!(v.clipped.contains(&4));
+    assert!(check(&profile(Policy::Reject), &layout(), None, &plan[2..]).is_empty());
+}
+
+#[test]
 fn a_layout_without_a_group_leaves_it_unchecked() {
     let l = ActionLayout::from_names(&["x", "y", "z", "gripper"]);
     assert_eq!(l.unchecked(), vec!["orientation (qx, qy, qz, qw)"]);

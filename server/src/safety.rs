@@ -167,14 +167,17 @@ impl SafetyProfiles {
             .collect()
     }
 
-    /// Gates `actions` (clipped in place under policy clip) and counts the verdict.
-    pub fn apply(&self, request: &SafetyRequest, actions: &mut Vec<Vec<f32>>) -> Verdict {
-        let verdict = cvp_safety::gate(
-            &request.profile,
-            &self.layout,
-            request.current_pose.as_deref(),
-            actions,
-        );
+    /// Gates `actions` (clipped in place under policy clip) and counts the verdict; a replan's
+    /// `frozen` leading actions were gated with its previous plan and stay as they are.
+    pub fn apply(
+        &self,
+        request: &SafetyRequest,
+        actions: &mut Vec<Vec<f32>>,
+        frozen: usize,
+    ) -> Verdict {
+        let current = request.current_pose.as_deref();
+        let verdict =
+            cvp_safety::gate_after_prefix(&request.profile, &self.layout, current, actions, frozen);
         m::count_safety(&verdict);
         verdict
     }

@@ -239,7 +239,11 @@ fn to_event(
         EngineEvent::Progress(r) => Event::Progress(convert::progress(&r)),
         EngineEvent::Preview => Event::Preview(convert::preview(preview.take()?)),
         EngineEvent::Done(mut out) => {
-            let verdict = loaded.limits.safety.apply(gate, &mut out.plan.actions);
+            let frozen = out.spec.warm.as_ref().map_or(0, |w| w.frozen_frames);
+            let verdict = loaded
+                .limits
+                .safety
+                .apply(gate, &mut out.plan.actions, frozen);
             if !safety::passes(&verdict) {
                 tracing::warn!(request_id = %out.request_id, "{}", verdict.summary());
                 let e = ServiceError::Unsafe(Box::new(verdict));

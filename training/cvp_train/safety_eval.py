@@ -2,7 +2,7 @@
 success of the compositional method with the profile's clip policy beside no gate.
 
 Needs a running ``cvp-server`` on the demo bundle started with ``--safety-profile`` of an
-annotate copy of the demo profile (``scripts/safety-eval.sh`` does both). Every episode is planned
+annotate copy of the demo profile (``scripts/demo-eval.sh safety_eval`` does both). Every episode is planned
 with the annotate profile (actions as made, their violations) and executed; the compositional
 method's episodes are planned again with the demo profile (policy clip, same seed, so the same
 plan, clipped) and executed too. The request carries the current end-effector pose (the start pose),
@@ -66,7 +66,7 @@ def pct(xs):
 
 def section(records, args, elapsed, cmd):
     lines = ["<!-- safety:begin -->", "## Safety gate (demo profile)", "",
-             "Produced by `scripts/safety-eval.sh` (`training/cvp_train/safety_eval.py`); command:", "",
+             "Produced by `scripts/demo-eval.sh safety_eval` (`training/cvp_train/safety_eval.py`); command:", "",
              "```", cmd, "```", "",
              f"- {time.strftime('%Y-%m-%d')}, {benchmark_cpu()}, {os.cpu_count()} CPUs; "
              f"wall time {elapsed / 60:.1f} min",

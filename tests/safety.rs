@@ -54,6 +54,24 @@ fn write_profiles(dir: &std::path::Path) -> Vec<String> {
         .collect()
 }
 
+/// A server on the adversarial bundle whose default profile only annotates, and a scratch dir.
+async fn annotating_server(tag: &str) -> (std::path::PathBuf, TestServer) {
+    metrics_port(); // the exporter binds its port before any server here binds 127.0.0.1:0
+    let dir = std::env::temp_dir().join(format!("cvp-safety-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let files = write_profiles(&dir);
+    let args = [
+        "--safety-profile",
+        &files[2],
+        "--default-safety-profile",
+        "cell-annotate",
+    ];
+    (
+        dir.clone(),
+        TestServer::start(&adversarial_bundle(), &args).await,
+    )
+}
+
 fn kinds(v: &proto::SafetyVerdict) -> Vec<proto::ViolationKind> {
     v.violations
         .iter()
@@ -266,21 +284,8 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
 
 #[tokio::test]
 async fn the_thin_client_gates_plans_itself() {
-    metrics_port(); // the exporter binds its port before any server here binds 127.0.0.1:0
     // The server lets everything through (annotate); the client's own profile rejects.
-    let dir = std::env::temp_dir().join(format!("cvp-safety-client-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let files = write_profiles(&dir);
-    let srv = TestServer::start(
-        &adversarial_bundle(),
-        &[
-            "--safety-profile",
-            &files[2],
-            "--default-safety-profile",
-            "cell-annotate",
-        ],
-    )
-    .await;
+    let (dir, srv) = annotating_server("client").await;
     let local = dir.join("local.toml");
     std::fs::write(
         &local,
@@ -319,20 +324,7 @@ async fn the_thin_client_gates_plans_itself() {
 
 #[tokio::test]
 async fn cvp_client_plan_with_a_safety_profile_refuses_to_write_unsafe_actions() {
-    metrics_port(); // the exporter binds its port before any server here binds 127.0.0.1:0
-    let dir = std::env::temp_dir().join(format!("cvp-safety-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let files = write_profiles(&dir);
-    let srv = TestServer::start(
-        &adversarial_bundle(),
-        &[
-            "--safety-profile",
-            &files[2],
-            "--default-safety-profile",
-            "cell-annotate",
-        ],
-    )
-    .await;
+    let (dir, srv) = annotating_server("cli").await;
     let latent = |name: &str, last: f32| {
         let path = dir.join(name);
         let mut data = vec![0.0f32; 8];

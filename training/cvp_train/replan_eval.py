@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from . import benchmark, world
-from .safety_eval import benchmark_cpu
+from .safety_eval import benchmark_cpu, write_results_section
 
 
 def request(pb, s_png, g_png, args, seed, current, previous=None, level=None):
@@ -101,10 +101,7 @@ def main(argv=None) -> int:
     text = "\n".join(lines)
     print(text)
     if a.out:
-        sys.path.insert(0, os.path.join(benchmark.REPO, "scripts"))
-        from bench_stats import write_section
-
-        write_section("replan", text, doc=__import__("pathlib").Path(a.out))
+        write_results_section("replan", text, a.out)
     return 0
 
 

@@ -139,11 +139,16 @@ def main(argv=None) -> int:
     text = section(records, a, time.perf_counter() - t0, cmd)
     print(text)
     if a.out:
-        sys.path.insert(0, os.path.join(REPO, "scripts"))
-        from bench_stats import write_section
-
-        write_section("safety", text, doc=__import__("pathlib").Path(a.out))
+        write_results_section("safety", text, a.out)
     return 0
+
+
+def write_results_section(name: str, text: str, out: str) -> None:
+    """Replaces the `<!-- NAME:begin -->` section of `out` (scripts/bench_stats.py)."""
+    sys.path.insert(0, os.path.join(REPO, "scripts"))
+    from bench_stats import write_section
+
+    write_section(name, text, doc=__import__("pathlib").Path(out))
 
 
 if __name__ == "__main__":

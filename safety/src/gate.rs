@@ -305,45 +305,21 @@ fn check_action(
         }
         if let Some(before) = prev.position {
             let d = g::sub(pos, before);
-            let n = g::norm(d);
-            if n > p.max_translation_step_m {
+            use ViolationKind as K;
+            let limits = [
+                (K::TranslationStep, p.max_translation_step_m),
+                (K::LinearVelocity, p.max_linear_velocity_m_s),
+                (K::LinearAcceleration, p.max_linear_acceleration_m_s2),
+            ];
+            check_motion(out, k, "position", d, prev.step, dt, limits);
+            if first_from_current && g::norm(d) > p.max_start_distance_m {
                 push(
                     out,
-                    ViolationKind::TranslationStep,
+                    K::StartDistance,
                     "position",
-                    n,
-                    p.max_translation_step_m,
-                );
-            }
-            if n / dt > p.max_linear_velocity_m_s {
-                push(
-                    out,
-                    ViolationKind::LinearVelocity,
-                    "position",
-                    n / dt,
-                    p.max_linear_velocity_m_s,
-                );
-            }
-            if first_from_current && n > p.max_start_distance_m {
-                push(
-                    out,
-                    ViolationKind::StartDistance,
-                    "position",
-                    n,
+                    g::norm(d),
                     p.max_start_distance_m,
                 );
-            }
-            if let Some(step) = prev.step {
-                let a = g::norm(g::sub(d, step)) / (dt * dt);
-                if a > p.max_linear_acceleration_m_s2 {
-                    push(
-                        out,
-                        ViolationKind::LinearAcceleration,
-                        "position",
-                        a,
-                        p.max_linear_acceleration_m_s2,
-                    );
-                }
             }
             next.step = Some(d);
         }
@@ -374,37 +350,13 @@ fn check_action(
                     );
                 }
                 let w = g::rotation_between(before, qn);
-                let angle = g::norm(w);
-                if angle > p.max_rotation_step_rad {
-                    push(
-                        out,
-                        ViolationKind::RotationStep,
-                        "quaternion",
-                        angle,
-                        p.max_rotation_step_rad,
-                    );
-                }
-                if angle / dt > p.max_angular_velocity_rad_s {
-                    push(
-                        out,
-                        ViolationKind::AngularVelocity,
-                        "quaternion",
-                        angle / dt,
-                        p.max_angular_velocity_rad_s,
-                    );
-                }
-                if let Some(omega) = prev.omega {
-                    let a = g::norm(g::sub(w, omega)) / (dt * dt);
-                    if a > p.max_angular_acceleration_rad_s2 {
-                        push(
-                            out,
-                            ViolationKind::AngularAcceleration,
-                            "quaternion",
-                            a,
-                            p.max_angular_acceleration_rad_s2,
-                        );
-                    }
-                }
+                use ViolationKind as K;
+                let limits = [
+                    (K::RotationStep, p.max_rotation_step_rad),
+                    (K::AngularVelocity, p.max_angular_velocity_rad_s),
+                    (K::AngularAcceleration, p.max_angular_acceleration_rad_s2),
+                ];
+                check_motion(out, k, "quaternion", w, prev.omega, dt, limits);
                 next.omega = Some(w);
             }
             next.quaternion = Some(qn);
@@ -419,6 +371,35 @@ fn check_action(
         }
     }
     next
+}
+
+/// The step, velocity and acceleration limits of one motion `d` (a translation, or a rotation
+/// vector) after the previous one, `before`.
+fn check_motion(
+    out: &mut Vec<Violation>,
+    action: usize,
+    component: &str,
+    d: V3,
+    before: Option<V3>,
+    dt: f64,
+    [step, velocity, acceleration]: [(ViolationKind, f64); 3],
+) {
+    let n = g::norm(d);
+    let mut found = vec![(step, n), (velocity, n / dt)];
+    if let Some(b) = before {
+        found.push((acceleration, g::norm(g::sub(d, b)) / (dt * dt)));
+    }
+    for ((kind, limit), value) in found {
+        if value > limit {
+            out.push(Violation {
+                action,
+                kind,
+                component: component.into(),
+                value,
+                limit,
+            });
+        }
+    }
 }
 
 /// Every limit `actions` break under `profile`, in action order.

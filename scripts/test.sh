@@ -29,6 +29,8 @@ fi
 
 echo "== training smoke (train a few steps, export, load in cvp-server, plan)"
 bash scripts/training-smoke-test.sh
+echo "== LeRobot round trip (fixture -> train, interrupted and resumed -> export -> cvp-server -> plan)"
+bash scripts/lerobot-roundtrip-test.sh
 
 if [ -x scripts/check-deploy.sh ]; then
   echo "== deploy checks"

@@ -17,8 +17,9 @@ server=$!
 tmp=$(mktemp -d)
 trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true; rm -rf "$tmp"' EXIT
 wait_serving ./target/debug/cvp-client "http://127.0.0.1:$port" $server
+# The smoke bundle carries the demo cell's profile (clip) but is barely trained: annotate only.
 ./target/debug/cvp-client --server "http://127.0.0.1:$port" plan --start examples/start.png --goal examples/goal.png \
-  --factors 2 --steps 5 --out "$tmp/plan.json" --frames-dir "$tmp/frames"
+  --server-safety-profile builtin-panda-half --factors 2 --steps 5 --out "$tmp/plan.json" --frames-dir "$tmp/frames"
 "$CVP_VENV/bin/python" - "$tmp/plan.json" <<'PY'
 import json, sys
 plan = json.load(open(sys.argv[1]))

@@ -122,7 +122,7 @@ def build(out_dir: str, smoke: bool, threads: int, quiet: bool = False, examples
         for sub in ("tokenizer", "denoiser"):
             shutil.rmtree(os.path.join(out_dir, sub), ignore_errors=True)
     os.makedirs(out_dir, exist_ok=True)
-    hashes = export.write_bundle(out_dir, enc, dec, online, ema, idm, cfg, info)
+    hashes = export.write_bundle(out_dir, enc, dec, online, ema, idm, cfg, info, safety=export.demo_safety_table())
     verify = verify_bundle(out_dir)
     size = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in os.walk(out_dir) for f in fs)
     summary = {

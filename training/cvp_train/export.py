@@ -100,6 +100,28 @@ def copy_file(src: str, dst: str) -> None:
     torch.jit.load(dst)  # must load
 
 
+def demo_safety_table() -> str:
+    """The demo cell's safety profile, the `[safety]` table of its bundle (docs/operations.md,
+    "Action safety gate"); its numbers are the world's."""
+    edge = world.BORDER - world.EE_RADIUS
+    return f"""
+# The demo cell's safety profile (docs/operations.md, "Action safety gate"): the default profile
+# of a server on this bundle. Rotation limits are the defaults (half the Panda's).
+[safety]
+name = "demo-cell"
+policy = "clip"
+# the gripper's centre collides with the table rim beyond |x|, |y| = {world.BORDER} - {world.EE_RADIUS} m (world.py)
+workspace = {{ min = [-{edge:.2f}, -{edge:.2f}, 0.0], max = [{edge:.2f}, {edge:.2f}, 0.3] }}
+# the simulated controller moves at most {world.MAX_STEP * 100:.0f} cm per 0.1 s frame (world.MAX_STEP)
+max_translation_step_m = {world.MAX_STEP:.2f}
+max_linear_velocity_m_s = {world.MAX_STEP * world.CONTROL_RATE_HZ:.1f}
+# from rest to the full {world.MAX_STEP * 100:.0f} cm step in one frame; a reversal at speed breaks it
+max_linear_acceleration_m_s2 = {world.MAX_STEP * world.CONTROL_RATE_HZ ** 2:.1f}
+gripper = [0.0, 1.0]
+max_start_distance_m = 0.05
+"""
+
+
 def write_bundle(
     out_dir: str,
     enc,
@@ -119,13 +141,15 @@ def write_bundle(
     producer: str = "python -m cvp_train.build_bundle (training/)",
     provenance: dict | None = None,
     config: dict | None = None,
+    safety: str | None = None,
 ) -> dict:
     """Export all modules to out_dir and write bundle.toml; returns the file hashes.
 
     Defaults describe the demo bundle. For other data: tokenizer_files = (encoder.jit, decoder.jit)
     copies an external Cosmos-interface tokenizer instead of scripting enc/dec; action_min/max and
     control_rate_hz come from the dataset; provenance replaces the demo's data_seed/world entries
-    of [training] (e.g. the LeRobot dataset and pose mapping); config replaces [training.config].
+    of [training] (e.g. the LeRobot dataset and pose mapping); config replaces [training.config];
+    safety (TOML text of a `[safety]` table, e.g. demo_safety_table()) is the cell's profile.
     """
     paths = {k: os.path.join(out_dir, v) for k, v in FILES.items()}
     if tokenizer_files is not None:
@@ -203,6 +227,7 @@ def write_bundle(
         )
         + "\n"
         + _table("training", training)
+        + (safety or "")
     )
     with open(os.path.join(out_dir, "bundle.toml"), "w") as f:
         f.write(manifest)

@@ -283,6 +283,7 @@ pub fn image_request(options: pb::PlanOptions) -> pb::PlanRequest {
         request_id: String::new(),
         current_pose: vec![],
         replan: None,
+        clock: None,
     }
 }
 

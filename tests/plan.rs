@@ -218,8 +218,7 @@ async fn state_space_bundle_plans_from_latents() {
         goal: Some(latent_obs(&info.latent_shape, 0.5)),
         options: Some(options(4, 10, 3)),
         request_id: "state-space".into(),
-        current_pose: vec![],
-        replan: None,
+        ..Default::default()
     };
     let r = client.plan_once(req).await.unwrap().into_inner();
     assert_eq!(r.request_id, "state-space");

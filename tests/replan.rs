@@ -122,6 +122,30 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
             },
         ),
     ];
+    // Clock nonsense: a negative round trip, an observation a minute old or in the future.
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as i64;
+    let clocked = |round_trip_ns, age_ns: i64| proto::PlanRequest {
+        clock: Some(proto::ControllerClock {
+            offset_ns: now - 1_000_000_000_000,
+            round_trip_ns,
+            observation_time_ns: 1_000_000_000_000 - age_ns,
+        }),
+        ..replan(&cold, 1, 0, None)
+    };
+    let cases = cases.into_iter().chain([
+        ("clock.round_trip_ns", clocked(-5, 0)),
+        (
+            "clock.observation_time_ns",
+            clocked(1_000_000, 120_000_000_000),
+        ),
+        (
+            "clock.observation_time_ns",
+            clocked(1_000_000, -30_000_000_000),
+        ),
+    ]);
     for (field, request) in cases {
         let s = ca.plan_once(request).await.unwrap_err();
         assert_eq!(s.code(), Code::InvalidArgument, "{field}: {}", s.message());
@@ -141,4 +165,193 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
     for s in [a, b, other] {
         s.stop().await.unwrap();
     }
+}
+
+/// A closed-loop session through the client library's executor against two replicas: warm
+/// replans (fewer steps), frozen prefixes kept bit for bit, a replica stopped mid-session
+/// (replans go on warm on the other), and no action handed out of a plan past its valid_until.
+#[tokio::test]
+async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_stale_action() {
+    use cvp_client::{Command, Executor, ExecutorOptions, HoldReason};
+    use std::collections::HashMap;
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+
+    let bundle = random_bundle("cosmos");
+    let a = TestServer::start(&bundle, &[]).await;
+    let b = TestServer::start(&bundle, &[]).await;
+    let client = cvp_client::Client::new(
+        &[a.url.clone(), b.url.clone()],
+        cvp_client::ClientOptions {
+            expand_dns: false,
+            initial_backoff: Duration::from_millis(20),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let epoch = Instant::now();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let options = ExecutorOptions {
+        request: image_request(options(3, 20, 7)),
+        replan_every: 3,
+        deviation_m: f64::INFINITY,
+        ..Default::default()
+    };
+    let observe = |tick: u32| image_obs(png_image(48, 8 + tick % 30, 8 + tick % 20));
+    let mut ex = Executor::start(client, options, now_ns.clone(), observe(0), vec![])
+        .await
+        .unwrap();
+    assert!(ex.clock().round_trip_ns > 0);
+    let plan = ex.plan().unwrap().clone();
+    assert_eq!(plan.denoising_steps, 20, "the first plan is cold");
+    let schedule = plan.schedule.unwrap();
+    assert_eq!(schedule.clock.unwrap().offset_ns, ex.clock().offset_ns);
+    assert!(schedule.valid_until_ns > now_ns());
+
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let mut commanded: HashMap<u32, Vec<u32>> = HashMap::new();
+    let mut last_plan = plan;
+    let mut failover_at = None;
+    let mut a = Some(a);
+    let mut pose = vec![];
+    for tick in 0..40u32 {
+        let command = ex.tick(&pose, || observe(tick));
+        if let Command::Move {
+            index,
+            values,
+            time_ns,
+        } = &command
+        {
+            let until = ex.plan().unwrap().schedule.as_ref().unwrap().valid_until_ns;
+            assert!(
+                *time_ns < until,
+                "tick {tick}: an action at or after valid_until"
+            );
+            commanded.insert(*index, bits(values));
+            pose = values.clone();
+        }
+        // A replan merged: its frozen prefix is the previous plan's actions, bit for bit.
+        let current = ex.plan().unwrap().clone();
+        if current.plan_id != last_plan.plan_id {
+            let executed = current.schedule.as_ref().unwrap().first_action_index
+                - last_plan.schedule.as_ref().unwrap().first_action_index;
+            let f = current.frozen_actions as usize;
+            assert!(f >= 1, "tick {tick}: a replan freezes at least one action");
+            for k in 0..f {
+                assert_eq!(
+                    bits(&current.actions[k].values),
+                    bits(&last_plan.actions[executed as usize + k].values),
+                    "tick {tick}: frozen action {k}"
+                );
+            }
+            last_plan = current;
+        }
+        if tick == 15 {
+            a.take().unwrap().stop().await.unwrap();
+            failover_at = Some(ex.stats().warm_replans);
+        }
+        // The replan's latency passes, ticks go on at 10 Hz.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let s = ex.stats().clone();
+    eprintln!("executor: {s:?}");
+    assert!(s.warm_replans >= 6, "{s:?}");
+    assert_eq!(s.failed_replans, 0, "{s:?}");
+    assert!(
+        s.warm_replans > failover_at.unwrap() + 2,
+        "warm replans go on on the second replica: {s:?}"
+    );
+    assert!(
+        s.denoising_steps.iter().all(|&n| n == 6),
+        "warm replans run 6 of 20 steps: {s:?}"
+    );
+    // A hand-over per merged replan (the last one may not have reached its first new action).
+    assert!(
+        s.handover_jumps_m.len() as u64 + 1 >= s.warm_replans - s.stale_plans,
+        "{s:?}"
+    );
+    // Every action the executor handed out for an index is the one the current plan held then;
+    // no index ran twice.
+    assert_eq!(commanded.len() as u64, s.moves);
+
+    // No successor comes any more (the last replica goes): the plan runs out, the executor holds
+    // and never hands out an action past valid_until.
+    b.stop().await.unwrap();
+    let mut reasons = vec![];
+    for _ in 0..100 {
+        let before = now_ns();
+        match ex.tick(&pose, || observe(0)) {
+            Command::Move { time_ns, .. } => {
+                let until = ex.plan().unwrap().schedule.as_ref().unwrap().valid_until_ns;
+                assert!(before < until && time_ns < until, "a stale action");
+            }
+            Command::Hold { reason, .. } => reasons.push(reason),
+        }
+        if reasons.contains(&HoldReason::Stale) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(
+        reasons.contains(&HoldReason::Stale),
+        "the plan's valid_until passed: {reasons:?}"
+    );
+    for _ in 0..3 {
+        assert!(matches!(
+            ex.tick(&pose, || observe(0)),
+            Command::Hold {
+                reason: HoldReason::NoPlan,
+                ..
+            }
+        ));
+    }
+}
+
+/// `cvp-client session` on a recorded observation stream: one command per tick, warm replans.
+#[tokio::test]
+async fn the_cli_session_runs_the_executor_on_a_recorded_stream() {
+    let srv = TestServer::start(&random_bundle("cosmos"), &[]).await;
+    let dir = tempfile::tempdir().unwrap();
+    let stream = dir.path().join("stream");
+    std::fs::create_dir(&stream).unwrap();
+    for t in 0..6 {
+        std::fs::write(stream.join(format!("{t:04}.png")), png_image(48, 8 + t, 8)).unwrap();
+    }
+    let goal = dir.path().join("goal.png");
+    std::fs::write(&goal, png_image(48, 40, 40)).unwrap();
+    let csv = dir.path().join("session.csv");
+    let mut cmd = std::process::Command::new(binary("cvp-client"));
+    cmd.args([
+        "--server",
+        &srv.url,
+        "session",
+        "--ticks",
+        "16",
+        "--factors",
+        "3",
+    ])
+    .args(["--steps", "20", "--replan-every", "3", "--goal"])
+    .arg(&goal)
+    .arg("--observations")
+    .arg(&stream)
+    .arg("--out")
+    .arg(&csv);
+    let out = tokio::task::spawn_blocking(move || cmd.output().unwrap())
+        .await
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["ticks"], 16, "{summary}");
+    assert!(summary["warm_replans"].as_u64().unwrap() >= 2, "{summary}");
+    assert!(summary["denoising_steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|n| n == 6));
+    let rows = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(rows.lines().count(), 17, "a header and one row per tick");
+    assert!(rows.lines().nth(1).unwrap().starts_with("0,"));
+    srv.stop().await.unwrap();
 }

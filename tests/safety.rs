@@ -31,6 +31,7 @@ fn request(fault: u32, profile: &str) -> proto::PlanRequest {
         request_id: String::new(),
         current_pose: vec![],
         replan: None,
+        clock: None,
     }
 }
 

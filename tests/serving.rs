@@ -189,6 +189,7 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
         request_id: String::new(),
         current_pose: vec![],
         replan: None,
+        clock: None,
     };
     let (events, status) = collect_plan(&mut c1, poisoned).await.unwrap();
     let status = status.expect("poisoned request must fail");
@@ -898,6 +899,7 @@ async fn gzip_and_zstd_requests_are_accepted_and_responses_compressed_on_request
         request_id: String::new(),
         current_pose: vec![],
         replan: None,
+        clock: None,
     };
     let plain = srv.client().await.plan_once(request.clone()).await.unwrap();
     assert!(

@@ -31,6 +31,9 @@ use tonic::{Code, Status};
 
 pub use cvp_proto::v1 as proto;
 
+pub mod executor;
+pub use executor::{Command, Executor, ExecutorOptions, ExecutorStats, HoldReason};
+
 #[derive(Debug, Clone, Default)]
 pub struct TlsOptions {
     pub ca_pem: Option<Vec<u8>>,
@@ -488,6 +491,40 @@ impl Client {
             }
             Err(_) => Err(Status::deadline_exceeded("model info deadline exceeded")),
         }
+    }
+
+    /// The controller clock's offset from the server's, NTP-style: `samples` SyncClock
+    /// exchanges (t0 and t3 read from `now_ns`, the controller's clock; t1 and t2 the
+    /// server's), the one with the shortest round trip kept. `observation_time_ns` is left 0:
+    /// set it per plan.
+    pub async fn sync_clock(
+        &self,
+        now_ns: impl Fn() -> i64,
+        samples: usize,
+    ) -> Result<pb::ControllerClock, Status> {
+        let timeout = self.inner.options.connect_timeout;
+        let mut best: Option<pb::ControllerClock> = None;
+        for _ in 0..samples.max(1) {
+            let t0 = now_ns();
+            let mut stub = self.stub();
+            let call =
+                stub.sync_clock(self.request(pb::SyncClockRequest { client_send_ns: t0 }, timeout));
+            let r = match tokio::time::timeout(timeout, call).await {
+                Ok(r) => r?.into_inner(),
+                Err(_) => return Err(Status::deadline_exceeded("clock exchange timed out")),
+            };
+            let t3 = now_ns();
+            let (t1, t2) = (r.server_receive_ns, r.server_send_ns);
+            let sample = pb::ControllerClock {
+                offset_ns: ((t1 - t0) + (t2 - t3)) / 2,
+                round_trip_ns: ((t3 - t0) - (t2 - t1)).max(0),
+                observation_time_ns: 0,
+            };
+            if best.is_none_or(|b| sample.round_trip_ns < b.round_trip_ns) {
+                best = Some(sample);
+            }
+        }
+        Ok(best.expect("at least one sample"))
     }
 
     /// gRPC health (service "") of every endpoint known now: true when SERVING.

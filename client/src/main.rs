@@ -5,8 +5,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use cvp_client::{
-    actions_csv, contact_sheet, image_observation, proto as pb, Client, ClientOptions, PlanUpdate,
-    TlsOptions,
+    actions_csv, contact_sheet, image_observation, proto as pb, Client, ClientOptions, Command,
+    Executor, ExecutorOptions, PlanUpdate, TlsOptions,
 };
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -20,7 +20,7 @@ struct Cli {
     #[command(flatten)]
     conn: Conn,
     #[command(subcommand)]
-    command: Command,
+    command: Cmd,
 }
 
 #[derive(Args)]
@@ -131,7 +131,7 @@ impl PlanOpts {
 }
 
 #[derive(Subcommand)]
-enum Command {
+enum Cmd {
     /// Plan from a start and a goal image; writes actions (JSON, optional CSV) and frames.
     Plan(PlanCmd),
     /// Show the loaded bundle, shapes, limits and option defaults.
@@ -140,6 +140,9 @@ enum Command {
     Health,
     /// Load test: concurrent plans from one start/goal, latency percentiles and throughput.
     Bench(BenchCmd),
+    /// A closed-loop session (the client library's Executor) at the bundle's control rate, on a
+    /// recorded observation stream: one command per tick to CSV, the executor's stats as JSON.
+    Session(SessionCmd),
 }
 
 /// The start/goal images and plan options every planning subcommand takes.
@@ -192,6 +195,38 @@ struct BenchCmd {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct SessionCmd {
+    /// Goal observation (image, or latent JSON).
+    #[arg(long)]
+    goal: PathBuf,
+    /// The recorded observation stream: a directory of images (or latent JSON files), one per
+    /// control tick, in name order; the last one stands for every tick after it.
+    #[arg(long)]
+    observations: PathBuf,
+    /// Observed end-effector poses, one comma-separated row per tick (the bundle's layout; the
+    /// last row repeats). Without it the robot is taken to reach every commanded pose.
+    #[arg(long)]
+    poses: Option<PathBuf>,
+    /// Control ticks to run.
+    #[arg(long, default_value_t = 60)]
+    ticks: u32,
+    /// Replan after this many actions of the current plan.
+    #[arg(long, default_value_t = 4)]
+    replan_every: usize,
+    /// Also replan when the observed position is this far (m) from the last command.
+    #[arg(long, default_value_t = 0.05)]
+    deviation_m: f64,
+    /// Warm start level t*/(N-1) of replans (server default 0.3; 1: cold replans).
+    #[arg(long)]
+    warm_start_level: Option<f32>,
+    /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.
+    #[arg(long, default_value = "session.csv")]
+    out: PathBuf,
+    #[command(flatten)]
+    opts: PlanOpts,
 }
 
 fn client(conn: &Conn) -> anyhow::Result<Client> {
@@ -261,6 +296,7 @@ fn plan_request(
         request_id: String::new(),
         current_pose: opts.current_pose.clone().unwrap_or_default(),
         replan: None,
+        clock: None,
     })
 }
 
@@ -482,8 +518,8 @@ async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let client = client(&cli.conn)?;
     match cli.command {
-        Command::Plan(cmd) => run_plan(&client, cmd).await,
-        Command::Info => {
+        Cmd::Plan(cmd) => run_plan(&client, cmd).await,
+        Cmd::Info => {
             let info = client
                 .model_info()
                 .await
@@ -491,7 +527,7 @@ async fn main() -> anyhow::Result<()> {
             println!("{info:#?}");
             Ok(())
         }
-        Command::Health => {
+        Cmd::Health => {
             let mut all = true;
             for (url, r) in client.health().await {
                 match r {
@@ -512,6 +548,109 @@ async fn main() -> anyhow::Result<()> {
                 std::process::exit(1)
             }
         }
-        Command::Bench(cmd) => run_bench(client, cmd).await,
+        Cmd::Bench(cmd) => run_bench(client, cmd).await,
+        Cmd::Session(cmd) => run_session(client, cmd).await,
     }
+}
+
+async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
+    let mut frames: Vec<PathBuf> = std::fs::read_dir(&cmd.observations)
+        .with_context(|| format!("reading {}", cmd.observations.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .is_some_and(|e| ["png", "jpg", "jpeg", "json"].contains(&e.to_str().unwrap_or("")))
+        })
+        .collect();
+    frames.sort();
+    anyhow::ensure!(
+        !frames.is_empty(),
+        "{}: no observations (.png, .jpg, .json)",
+        cmd.observations.display()
+    );
+    let poses: Vec<Vec<f32>> = match &cmd.poses {
+        Some(p) => std::fs::read_to_string(p)
+            .with_context(|| format!("reading {}", p.display()))?
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| l.split(',').map(|v| v.trim().parse::<f32>()).collect())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("{}: one comma-separated pose per line", p.display()))?,
+        None => vec![],
+    };
+    let observe = |tick: usize| observation_file(&frames[tick.min(frames.len() - 1)]);
+    let pose_at = |tick: usize| poses.get(tick.min(poses.len().saturating_sub(1))).cloned();
+    let epoch = Instant::now();
+    let now_ns: cvp_client::executor::ControllerClock =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64);
+    let options = ExecutorOptions {
+        request: pb::PlanRequest {
+            goal: Some(observation_file(&cmd.goal)?),
+            options: Some(cmd.opts.to_proto(false)),
+            ..Default::default()
+        },
+        replan_every: cmd.replan_every,
+        deviation_m: cmd.deviation_m,
+        warm_start_level: cmd.warm_start_level,
+        ..Default::default()
+    };
+    let rate = client.model_info().await?.control_rate_hz;
+    let first_pose = pose_at(0)
+        .or(cmd.opts.current_pose.clone())
+        .unwrap_or_default();
+    let mut executor =
+        Executor::start(client, options, now_ns.clone(), observe(0)?, first_pose).await?;
+    eprintln!(
+        "session: clock offset {} ns, round trip {} ns; {} ticks at {rate} Hz",
+        executor.clock().offset_ns,
+        executor.clock().round_trip_ns,
+        cmd.ticks
+    );
+    let mut out = String::from("tick,time_ns,command,index_or_reason,values\n");
+    let mut interval = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+    interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut last: Vec<f32> = vec![];
+    for tick in 0..cmd.ticks as usize {
+        interval.tick().await;
+        // Without recorded poses the robot is where the last command sent it.
+        let pose = pose_at(tick).unwrap_or_else(|| last.clone());
+        let mut observation_error = None;
+        let command = executor.tick(&pose, || {
+            observe(tick).unwrap_or_else(|e| {
+                observation_error = Some(e);
+                observation_file(&frames[0]).unwrap_or_default()
+            })
+        });
+        if let Some(e) = observation_error {
+            return Err(e);
+        }
+        let (kind, what, values) = match &command {
+            Command::Move { index, values, .. } => ("move", index.to_string(), values),
+            Command::Hold { values, reason } => ("hold", format!("{reason:?}"), values),
+        };
+        let joined: Vec<String> = values.iter().map(|v| v.to_string()).collect();
+        out += &format!("{tick},{},{kind},{what},{}\n", now_ns(), joined.join(" "));
+        last = values.clone();
+    }
+    std::fs::write(&cmd.out, out).with_context(|| format!("writing {}", cmd.out.display()))?;
+    let s = executor.stats();
+    let pct = |q: f64| {
+        let mut l = s.replan_latencies_s.clone();
+        l.sort_by(f64::total_cmp);
+        l.get(((l.len() as f64 - 1.0) * q).round() as usize)
+            .copied()
+    };
+    let summary = serde_json::json!({
+        "ticks": s.ticks, "moves": s.moves, "holds": s.holds,
+        "replans": s.replans, "warm_replans": s.warm_replans, "cold_plans": s.cold_plans,
+        "failed_replans": s.failed_replans, "deviation_replans": s.deviation_replans,
+        "stale_plans": s.stale_plans, "overruns": s.overruns,
+        "replan_latency_p50_s": pct(0.5), "replan_latency_p95_s": pct(0.95),
+        "denoising_steps": s.denoising_steps,
+        "max_handover_jump_m": s.max_handover_jump_m(),
+        "last_error": s.last_error,
+        "commands_csv": cmd.out,
+    });
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }

@@ -51,6 +51,18 @@ impl Planner for Fake {
         Ok(Response::new(result()))
     }
 
+    async fn sync_clock(
+        &self,
+        request: Request<pb::SyncClockRequest>,
+    ) -> Result<Response<pb::SyncClockReply>, Status> {
+        let t = request.into_inner().client_send_ns;
+        Ok(Response::new(pb::SyncClockReply {
+            client_send_ns: t,
+            server_receive_ns: t,
+            server_send_ns: t,
+        }))
+    }
+
     async fn get_model_info(
         &self,
         _: Request<pb::GetModelInfoRequest>,

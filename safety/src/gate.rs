@@ -32,6 +32,11 @@ impl ActionLayout {
         }
     }
 
+    /// Indices of `x`, `y`, `z`, when the layout has all three.
+    pub fn position(&self) -> Option<[usize; 3]> {
+        self.position
+    }
+
     pub fn dim(&self) -> usize {
         self.names.len()
     }

@@ -5,6 +5,7 @@ use cvp_proto::v1 as pb;
 
 use crate::engine::{PlanOutput, PlanPreview, ValidPlanRequest};
 use crate::error::ValidationError;
+use crate::schedule::{server_now_ns, Schedule};
 
 /// The request's method and message passing (unspecified: the paper's sync+async); the message
 /// passing is checked whatever the method (the baselines ignore a known value).
@@ -107,7 +108,7 @@ pub fn preview(p: PlanPreview) -> pb::Preview {
 }
 
 /// A plan's id: the first 128 bits of SHA-256 over the bundle hash, the latent plan (shape and
-/// data) and the actions' values, in hex (replans check their previous plan by it).
+/// data) and the actions' indices and values, in hex (replans check their previous plan by it).
 pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
@@ -119,6 +120,7 @@ pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -
         h.update(v.to_le_bytes());
     }
     for a in actions {
+        h.update(a.index.to_le_bytes());
         h.update((a.values.len() as u64).to_le_bytes());
         for v in &a.values {
             h.update(v.to_le_bytes());
@@ -128,11 +130,13 @@ pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -
 }
 
 /// The result of a finished plan that passed the safety gate (`verdict`; its actions as the gate
-/// left them); the bundle's constants (action layout, control rate, hash) come from `info`.
+/// left them), stamped by its `schedule`; the bundle's constants (action layout, control rate,
+/// hash) come from `info`.
 pub fn plan_result(
     out: PlanOutput,
     info: &pb::ModelInfo,
     verdict: &cvp_safety::Verdict,
+    schedule: &Schedule,
 ) -> pb::PlanResult {
     let PlanOutput {
         request_id,
@@ -155,6 +159,7 @@ pub fn plan_result(
                 time_s: k as f64 / rate,
                 values,
                 clipped: verdict.clipped.contains(&k),
+                ..Default::default()
             })
             .collect(),
         action_layout: info.action_layout.clone(),
@@ -182,7 +187,9 @@ pub fn plan_result(
         plan_id: String::new(),
         denoising_steps,
         frozen_actions,
+        schedule: None,
     };
+    result.schedule = Some(schedule.stamp(&mut result.actions, rate, server_now_ns()));
     result.plan_id = plan_id(
         &info.bundle_hash,
         result.latent_plan.as_ref().expect("set above"),

@@ -86,6 +86,8 @@ pub enum ValidationError {
     NotFinite { field: &'static str },
     #[error("invalid {field}: {reason}")]
     Replan { field: &'static str, reason: String },
+    #[error("invalid {field}: {reason}")]
+    Clock { field: &'static str, reason: String },
     /// An input the planner refused (its own defensive checks).
     #[error("invalid {field}: {message}")]
     Refused {
@@ -114,6 +116,7 @@ impl ValidationError {
             | Self::PoseLength { field, .. }
             | Self::NotFinite { field }
             | Self::Replan { field, .. }
+            | Self::Clock { field, .. }
             | Self::Refused { field, .. } => field,
         }
     }

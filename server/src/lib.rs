@@ -9,6 +9,7 @@ pub mod engine;
 pub mod error;
 pub mod metrics;
 pub mod safety;
+pub mod schedule;
 pub mod service;
 pub mod validation;
 

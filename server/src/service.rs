@@ -17,6 +17,7 @@ use crate::engine::{EngineEvent, EngineHandle, Job, PreviewSlot, WarmUp};
 use crate::error::ServiceError;
 use crate::metrics::{self as m, Outcome};
 use crate::safety::{self, SafetyRequest};
+use crate::schedule::{self, Schedule};
 use crate::validation::Limits;
 
 /// What the server knows once the engine is ready: the bundle's limits and description, and the
@@ -93,17 +94,25 @@ struct Accepted {
     accepted: pb::Accepted,
     events: mpsc::UnboundedReceiver<EngineEvent>,
     preview: Arc<PreviewSlot>,
-    gate: SafetyRequest,
+    finish: Finish,
     guard: RequestGuard,
 }
 
-/// What `submit` hands back: the first event, where the engine's events come, and the gate.
+/// What `submit` hands back: the first event, where the engine's events come, and what the
+/// finished plan needs.
 type Submitted = (
     pb::Accepted,
     mpsc::UnboundedReceiver<EngineEvent>,
     Arc<PreviewSlot>,
-    SafetyRequest,
+    Finish,
 );
+
+/// What a finished plan goes through in the service: its safety gate and its schedule.
+#[derive(Clone)]
+struct Finish {
+    gate: SafetyRequest,
+    schedule: Schedule,
+}
 
 impl PlannerService {
     /// Admission (a draining server says UNAVAILABLE; a permit at once, or RESOURCE_EXHAUSTED),
@@ -142,11 +151,11 @@ impl PlannerService {
             _permit: permit,
         };
         match self.submit(request, stream, &mut guard).await {
-            Ok((accepted, events, preview, gate)) => Ok(Accepted {
+            Ok((accepted, events, preview, finish)) => Ok(Accepted {
                 accepted,
                 events,
                 preview,
-                gate,
+                finish,
                 guard,
             }),
             Err(e) => {
@@ -200,7 +209,10 @@ impl PlannerService {
         span.in_scope(|| tracing::info!(seed = spec.seed, "accepted"));
         let (tx, events) = mpsc::unbounded_channel();
         let preview = Arc::new(PreviewSlot::default());
-        let gate = valid.safety.clone();
+        let finish = Finish {
+            gate: valid.safety.clone(),
+            schedule: valid.schedule.clone(),
+        };
         s.engine.submit(Job {
             request: valid,
             timing: guard.timing,
@@ -209,7 +221,7 @@ impl PlannerService {
             span,
         })?;
         guard.submitted = true;
-        Ok((accepted, events, preview, gate))
+        Ok((accepted, events, preview, finish))
     }
 
     async fn accept_or_log(
@@ -226,13 +238,13 @@ impl PlannerService {
 }
 
 /// Engine event -> API event; `None` for a preview already sent (a later one took its place).
-/// A finished plan passes the safety gate here (previews carry no actions).
+/// A finished plan passes the safety gate here (previews carry no actions) and is scheduled.
 fn to_event(
     event: EngineEvent,
     guard: &mut RequestGuard,
     loaded: &Loaded,
     preview: &PreviewSlot,
-    gate: &SafetyRequest,
+    finish: &Finish,
 ) -> Option<Result<pb::PlanEvent, Status>> {
     use pb::plan_event::Event;
     let event = match event {
@@ -243,7 +255,7 @@ fn to_event(
             let verdict = loaded
                 .limits
                 .safety
-                .apply(gate, &mut out.plan.actions, frozen);
+                .apply(&finish.gate, &mut out.plan.actions, frozen);
             if !safety::passes(&verdict) {
                 tracing::warn!(request_id = %out.request_id, "{}", verdict.summary());
                 let e = ServiceError::Unsafe(Box::new(verdict));
@@ -251,7 +263,12 @@ fn to_event(
                 return Some(Err(e.into()));
             }
             guard.outcome = Some(Outcome::Ok);
-            Event::Result(convert::plan_result(*out, &loaded.info, &verdict))
+            Event::Result(convert::plan_result(
+                *out,
+                &loaded.info,
+                &verdict,
+                &finish.schedule,
+            ))
         }
         EngineEvent::Failed(e) => {
             guard.outcome = Some(e.outcome());
@@ -278,7 +295,7 @@ impl Planner for PlannerService {
             accepted,
             events,
             preview,
-            gate,
+            finish,
             guard,
         } = within_deadline(timing, self.accept_or_log(request, timing, true)).await?;
         let first = pb::PlanEvent {
@@ -288,7 +305,7 @@ impl Planner for PlannerService {
         let stream = futures::stream::unfold(
             (Some(first), events, guard, false),
             move |(first, mut events, mut guard, done)| {
-                let (shared, preview, gate) = (shared.clone(), preview.clone(), gate.clone());
+                let (shared, preview, finish) = (shared.clone(), preview.clone(), finish.clone());
                 async move {
                     if let Some(f) = first {
                         return Some((Ok(f), (None, events, guard, false)));
@@ -299,7 +316,7 @@ impl Planner for PlannerService {
                     let item = loop {
                         match (events.recv().await, shared.loaded.get()) {
                             (Some(e), Some(loaded)) => {
-                                match to_event(e, &mut guard, loaded, &preview, &gate) {
+                                match to_event(e, &mut guard, loaded, &preview, &finish) {
                                     Some(item) => break item,
                                     None => continue,
                                 }
@@ -328,13 +345,13 @@ impl Planner for PlannerService {
                 mut events,
                 mut guard,
                 preview,
-                gate,
+                finish,
                 ..
             } = self.accept_or_log(request, timing, false).await?;
             let loaded = self.shared.loaded.get().expect("accepted, so loaded");
             while let Some(e) = events.recv().await {
                 if let Some(pb::plan_event::Event::Result(r)) =
-                    to_event(e, &mut guard, loaded, &preview, &gate)
+                    to_event(e, &mut guard, loaded, &preview, &finish)
                         .transpose()?
                         .and_then(|e| e.event)
                 {
@@ -347,6 +364,18 @@ impl Planner for PlannerService {
         // Validation included: dropping `plan` at the deadline drops its guard (counted
         // `deadline_exceeded`) and its event receiver, and the engine drops the plan next step.
         within_deadline(timing, plan).await.map(Response::new)
+    }
+
+    async fn sync_clock(
+        &self,
+        request: Request<pb::SyncClockRequest>,
+    ) -> Result<Response<pb::SyncClockReply>, Status> {
+        let server_receive_ns = schedule::server_now_ns();
+        Ok(Response::new(pb::SyncClockReply {
+            client_send_ns: request.into_inner().client_send_ns,
+            server_receive_ns,
+            server_send_ns: schedule::server_now_ns(),
+        }))
     }
 
     async fn get_model_info(

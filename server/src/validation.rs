@@ -12,6 +12,7 @@ use crate::convert;
 pub use crate::engine::ValidPlanRequest;
 pub use crate::error::ValidationError;
 use crate::safety::{SafetyProfiles, SafetyRequest};
+use crate::schedule::{self, Schedule};
 
 /// Longest `request_id`, in characters (the proto's limit).
 pub const MAX_REQUEST_ID_CHARS: usize = 128;
@@ -30,6 +31,15 @@ pub struct Limits {
     pub clip_frames: u32,
     /// Replans name their previous plan by an id that includes it (`convert::plan_id`).
     pub bundle_hash: String,
+}
+
+/// A validated `ReplanContext`.
+struct Replan {
+    warm: WarmStart,
+    /// The new plan's first actions: the previous plan's, bit for bit.
+    frozen_actions: Vec<Vec<f32>>,
+    /// Session index of the new plan's first action.
+    first_action_index: u32,
 }
 
 /// A replan's warm start when `ReplanContext.warm_start_level` is unset (docs/sampler.md,
@@ -155,10 +165,19 @@ impl Limits {
         } else {
             req.request_id
         };
-        let (warm, frozen_actions) = match req.replan {
-            None => (None, vec![]),
-            Some(r) => self.replan(r, factors)?,
+        let (warm, frozen_actions, first_action_index) = match req.replan {
+            None => (None, vec![], 0),
+            Some(r) => {
+                let r = self.replan(r, factors)?;
+                (Some(r.warm), r.frozen_actions, r.first_action_index)
+            }
         };
+        let schedule = Schedule::new(
+            req.clock,
+            first_action_index,
+            warm.is_some(),
+            schedule::server_now_ns(),
+        )?;
         let safety = SafetyRequest {
             profile: self.safety.select(&o.safety_profile)?,
             current_pose: self.current_pose(req.current_pose)?,
@@ -184,15 +203,13 @@ impl Limits {
             return_frames: o.return_frames,
             safety,
             frozen_actions,
+            schedule,
         })
     }
 
-    /// A replan's warm start and frozen actions, checked against the previous plan it carries.
-    fn replan(
-        &self,
-        r: pb::ReplanContext,
-        factors: u32,
-    ) -> Result<(Option<WarmStart>, Vec<Vec<f32>>), ValidationError> {
+    /// A replan's warm start, frozen actions and first action index, checked against the
+    /// previous plan it carries.
+    fn replan(&self, r: pb::ReplanContext, factors: u32) -> Result<Replan, ValidationError> {
         let invalid = |field, reason: String| ValidationError::Replan { field, reason };
         let previous = r.previous.ok_or_else(|| {
             invalid(
@@ -271,7 +288,17 @@ impl Limits {
             level: level as f64,
             frozen_frames: f,
         };
-        Ok((Some(warm), frozen))
+        let first_action_index = previous
+            .actions
+            .first()
+            .map_or(0, |a| a.index)
+            .checked_add(k as u32)
+            .ok_or_else(|| invalid("replan.previous.actions", "index overflows".into()))?;
+        Ok(Replan {
+            warm,
+            frozen_actions: frozen,
+            first_action_index,
+        })
     }
 
     /// `current_pose`: absent (empty), or one finite value per action component.
@@ -409,6 +436,7 @@ control_rate_hz = 10.0"#,
             request_id: String::new(),
             current_pose: vec![],
             replan: None,
+            clock: None,
             start: latent(&[4, 4, 4], -0.5),
             goal: latent(&[4, 4, 4], 0.5),
             options: Some(options),

@@ -346,6 +346,7 @@ fn main() -> anyhow::Result<()> {
             request_id: String::new(),
             current_pose: vec![],
             replan: None,
+            clock: None,
         };
         let mut quiet = request.clone();
         quiet.options.as_mut().unwrap().progress_every = Some(0);

@@ -63,6 +63,8 @@ pub struct ValidPlanRequest {
     pub safety: crate::safety::SafetyRequest,
     /// A replan's frozen prefix: the new plan's first actions, as the previous plan had them.
     pub frozen_actions: Vec<Vec<f32>>,
+    /// When its actions run (in the service; the engine only carries it).
+    pub schedule: crate::schedule::Schedule,
 }
 
 /// A preview of a running plan: its merged Tweedie estimate after `step`.

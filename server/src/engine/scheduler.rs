@@ -118,6 +118,7 @@ pub(super) mod tests {
             progress_every: 1,
             return_frames: false,
             frozen_actions: vec![],
+            schedule: Default::default(),
             safety: crate::safety::test_request(),
         };
         let timing = Timing {

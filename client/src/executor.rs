@@ -1,0 +1,457 @@
+//! The controller-side closed loop (no libtorch). The controller calls `Executor::tick` at its
+//! control rate; the executor hands out one action per tick, replans in the background (every
+//! `replan_every` actions, or when the observed pose is off the plan by `deviation_m`), freezes
+//! the actions that will run while a replan is out (from the measured replan latency; the first,
+//! cold, plan does not count), merges an arriving plan at the index the robot has reached, and
+//! never hands out an action of a plan past its `valid_until`: it holds the last pose instead.
+//!
+//! Replans are warm-started from the previous plan and carry it whole, so any replica serves
+//! them (README, "Closed-loop control"; docs/sampler.md, "Warm starts").
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::oneshot;
+use tonic::Status;
+
+use crate::{proto as pb, Client};
+
+/// The controller's clock, in ns (any epoch; monotonic).
+pub type ControllerClock = Arc<dyn Fn() -> i64 + Send + Sync>;
+
+#[derive(Debug, Clone)]
+pub struct ExecutorOptions {
+    /// The plan request: goal and options (each plan's start is the latest observation).
+    pub request: pb::PlanRequest,
+    /// Replan after this many actions of the current plan ran (k).
+    pub replan_every: usize,
+    /// Also replan when the observed position is farther than this from the last commanded one
+    /// (metres; infinite: never).
+    pub deviation_m: f64,
+    /// `ReplanContext.warm_start_level`; `None`: the server's default (0.3).
+    pub warm_start_level: Option<f32>,
+    /// Frozen actions while no replan latency is measured yet.
+    pub initial_frozen: u32,
+    /// The frozen prefix covers `latency_margin ×` the longest of the last replan latencies.
+    pub latency_margin: f64,
+    /// SyncClock exchanges at start (the shortest round trip is kept).
+    pub clock_samples: usize,
+}
+
+impl Default for ExecutorOptions {
+    fn default() -> Self {
+        Self {
+            request: pb::PlanRequest::default(),
+            replan_every: 4,
+            deviation_m: 0.05,
+            warm_start_level: None,
+            initial_frozen: 3,
+            latency_margin: 1.25,
+            clock_samples: 5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HoldReason {
+    /// No plan yet (or the last one was dropped).
+    NoPlan,
+    /// Every action of the plan ran and its successor has not arrived.
+    PlanRanOut,
+    /// The plan is past its `valid_until`: none of its actions may run any more.
+    Stale,
+}
+
+/// What the controller does this tick.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    /// Run this action (absolute target, in the bundle's action layout).
+    Move {
+        index: u32,
+        values: Vec<f32>,
+        /// When it was scheduled to run, controller clock (ns).
+        time_ns: i64,
+    },
+    /// Hold the last commanded pose (`values`; empty before the first action).
+    Hold {
+        values: Vec<f32>,
+        reason: HoldReason,
+    },
+}
+
+/// What the executor did, for metrics and logs.
+#[derive(Debug, Clone, Default)]
+pub struct ExecutorStats {
+    pub ticks: u64,
+    pub moves: u64,
+    pub holds: u64,
+    /// Plans requested after the first: warm replans and cold ones (a plan that ran out).
+    pub replans: u64,
+    pub warm_replans: u64,
+    pub cold_plans: u64,
+    pub failed_replans: u64,
+    /// Replans triggered by the pose deviation (the others: every `replan_every` actions).
+    pub deviation_replans: u64,
+    /// Plans that arrived after the robot had passed their last action or their valid_until.
+    pub stale_plans: u64,
+    /// Plans that arrived after their frozen prefix ran out (merged further in).
+    pub overruns: u64,
+    /// Wall-clock latency of each replan (s), and its denoising steps.
+    pub replan_latencies_s: Vec<f64>,
+    pub denoising_steps: Vec<u32>,
+    /// The position step (m) from the last action of the old plan to the first new one at
+    /// each hand-over.
+    pub handover_jumps_m: Vec<f64>,
+    pub last_error: Option<String>,
+}
+
+impl ExecutorStats {
+    pub fn max_handover_jump_m(&self) -> f64 {
+        self.handover_jumps_m.iter().copied().fold(0.0, f64::max)
+    }
+}
+
+/// How many latencies the frozen prefix is sized from.
+const LATENCY_WINDOW: usize = 5;
+
+struct Active {
+    plan: pb::PlanResult,
+    first_index: u32,
+    /// 0: the server gave no times (no clock).
+    valid_until_ns: i64,
+}
+
+type Reply = (Result<pb::PlanResult, Status>, f64);
+
+struct Pending {
+    reply: oneshot::Receiver<Reply>,
+    /// Session index of the new plan's first action (a warm replan's), at the observation.
+    first: u32,
+    frozen: u32,
+    warm: bool,
+}
+
+pub struct Executor {
+    client: Client,
+    options: ExecutorOptions,
+    now_ns: ControllerClock,
+    clock: pb::ControllerClock,
+    rate_hz: f64,
+    clip_frames: u32,
+    position: Option<[usize; 3]>,
+    active: Option<Active>,
+    /// Session index of the next action to run.
+    next_index: u32,
+    since_replan: usize,
+    pending: Option<Pending>,
+    arrived: Option<(Reply, Pending)>,
+    /// The index whose move is the hand-over (the first new, not frozen, action).
+    handover_at: Option<u32>,
+    last: Vec<f32>,
+    latencies: Vec<f64>,
+    stats: ExecutorStats,
+    runtime: tokio::runtime::Handle,
+}
+
+impl Executor {
+    /// Measures the clock, then makes the session's first (cold) plan from `observation` and
+    /// `pose` (the current end-effector pose, in the bundle's layout; may be empty). Must run
+    /// inside a tokio runtime; replans then run on it in the background.
+    pub async fn start(
+        client: Client,
+        options: ExecutorOptions,
+        now_ns: ControllerClock,
+        observation: pb::Observation,
+        pose: Vec<f32>,
+    ) -> Result<Self, Status> {
+        let info = client.model_info().await?;
+        let clock = client
+            .sync_clock(|| now_ns(), options.clock_samples)
+            .await?;
+        let mut executor = Self {
+            position: cvp_safety::ActionLayout::from_names(&info.action_layout).position(),
+            rate_hz: info.control_rate_hz,
+            clip_frames: info.clip_frames,
+            client,
+            options,
+            now_ns,
+            clock,
+            active: None,
+            next_index: 0,
+            since_replan: 0,
+            pending: None,
+            arrived: None,
+            handover_at: None,
+            last: pose.clone(),
+            latencies: vec![],
+            stats: ExecutorStats::default(),
+            runtime: tokio::runtime::Handle::current(),
+        };
+        let request = executor.request(observation, pose, None);
+        let plan = executor.client.plan(request, |_| {}).await?;
+        executor.stats.cold_plans += 1;
+        executor.adopt(plan, 0, 0);
+        Ok(executor)
+    }
+
+    pub fn stats(&self) -> &ExecutorStats {
+        &self.stats
+    }
+
+    /// The clock offset and round trip the plans use.
+    pub fn clock(&self) -> pb::ControllerClock {
+        self.clock
+    }
+
+    /// The plan actions are taken from now.
+    pub fn plan(&self) -> Option<&pb::PlanResult> {
+        self.active.as_ref().map(|a| &a.plan)
+    }
+
+    /// One control tick: merge a plan that arrived, start a replan when one is due (calling
+    /// `observe` for the current observation), and say what to run now. `pose` is the observed
+    /// end-effector pose (may be empty: then no deviation trigger).
+    pub fn tick(&mut self, pose: &[f32], observe: impl FnOnce() -> pb::Observation) -> Command {
+        let now = (self.now_ns)();
+        self.stats.ticks += 1;
+        self.merge_arrived(now);
+        if self.pending.is_none() {
+            let deviated = self.deviation(pose) > self.options.deviation_m;
+            let due = self.since_replan >= self.options.replan_every.max(1);
+            if self.active.is_none() || due || deviated {
+                if deviated && !due {
+                    self.stats.deviation_replans += 1;
+                }
+                self.replan(observe(), pose.to_vec(), now);
+            }
+        }
+        self.next_command(now)
+    }
+
+    /// Waits for the replan in flight, if any (it is merged at the next tick). For simulations
+    /// that advance their own clock over a replan's latency.
+    pub async fn wait_for_replan(&mut self) {
+        if let Some(mut p) = self.pending.take() {
+            let reply = (&mut p.reply)
+                .await
+                .unwrap_or_else(|_| (Err(Status::cancelled("the replan task was dropped")), 0.0));
+            self.arrived = Some((reply, p));
+        }
+    }
+
+    /// Whether a replan is in flight.
+    pub fn replanning(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    fn deviation(&self, pose: &[f32]) -> f64 {
+        match (self.position, pose.is_empty() || self.last.is_empty()) {
+            (Some(p), false) if pose.len() == self.last.len() => distance(p, pose, &self.last),
+            _ => 0.0,
+        }
+    }
+
+    fn request(
+        &self,
+        observation: pb::Observation,
+        pose: Vec<f32>,
+        replan: Option<pb::ReplanContext>,
+    ) -> pb::PlanRequest {
+        pb::PlanRequest {
+            start: Some(observation),
+            current_pose: pose,
+            replan,
+            clock: Some(pb::ControllerClock {
+                observation_time_ns: (self.now_ns)(),
+                ..self.clock
+            }),
+            ..self.options.request.clone()
+        }
+    }
+
+    /// Frozen actions for a replan: the ticks the measured latency covers, with margin.
+    fn frozen_for(&self, remaining: usize, new_actions: usize) -> u32 {
+        let wanted = match self.latencies.iter().copied().reduce(f64::max) {
+            Some(l) => (l * self.options.latency_margin * self.rate_hz).ceil() as u32,
+            None => self.options.initial_frozen,
+        };
+        wanted
+            .max(1)
+            .min(self.clip_frames.saturating_sub(1))
+            .min(remaining as u32)
+            .min(new_actions.saturating_sub(1) as u32)
+    }
+
+    fn replan(&mut self, observation: pb::Observation, pose: Vec<f32>, now: i64) {
+        let context = self.active.as_ref().and_then(|a| {
+            let executed = self.next_index.saturating_sub(a.first_index) as usize;
+            let remaining = a.plan.actions.len().saturating_sub(executed);
+            let stale = a.valid_until_ns != 0 && now >= a.valid_until_ns;
+            if remaining == 0 || stale {
+                return None; // nothing left to warm-start from: a cold plan
+            }
+            let factors = a.plan.stats.as_ref().map_or(1, |s| s.factors as usize);
+            let new_actions = factors * (self.clip_frames as usize).saturating_sub(1);
+            Some(pb::ReplanContext {
+                previous: Some(pb::PreviousPlan {
+                    plan_id: a.plan.plan_id.clone(),
+                    latent_plan: a.plan.latent_plan.clone(),
+                    actions: a.plan.actions.clone(),
+                }),
+                executed_actions: executed as u32,
+                frozen_actions: self.frozen_for(remaining, new_actions),
+                warm_start_level: self.options.warm_start_level,
+            })
+        });
+        let frozen = context.as_ref().map_or(0, |c| c.frozen_actions);
+        let warm = context.is_some();
+        let first = match (&self.active, &context) {
+            (Some(a), Some(c)) => a.first_index + c.executed_actions,
+            _ => self.next_index,
+        };
+        let request = self.request(observation, pose, context);
+        let client = self.client.clone();
+        let (tx, rx) = oneshot::channel();
+        self.runtime.spawn(async move {
+            let started = Instant::now();
+            let result = client.plan(request, |_| {}).await;
+            let _ = tx.send((result, started.elapsed().as_secs_f64()));
+        });
+        self.stats.replans += 1;
+        self.since_replan = 0;
+        self.pending = Some(Pending {
+            reply: rx,
+            first,
+            frozen,
+            warm,
+        });
+    }
+
+    fn merge_arrived(&mut self, now: i64) {
+        if self.arrived.is_none() {
+            if let Some(p) = &mut self.pending {
+                let reply = match p.reply.try_recv() {
+                    Ok(reply) => reply,
+                    Err(oneshot::error::TryRecvError::Empty) => return,
+                    Err(oneshot::error::TryRecvError::Closed) => {
+                        (Err(Status::cancelled("the replan task was dropped")), 0.0)
+                    }
+                };
+                let p = self.pending.take().expect("just seen");
+                self.arrived = Some((reply, p));
+            }
+        }
+        let Some(((result, latency), pending)) = self.arrived.take() else {
+            return;
+        };
+        let Pending {
+            first,
+            frozen,
+            warm,
+            ..
+        } = pending;
+        let plan = match result {
+            Ok(plan) => plan,
+            Err(status) => {
+                tracing::warn!(code = ?status.code(), "replan failed: {}", status.message());
+                self.stats.failed_replans += 1;
+                self.stats.last_error = Some(status.message().to_string());
+                return;
+            }
+        };
+        self.latencies.push(latency);
+        if self.latencies.len() > LATENCY_WINDOW {
+            self.latencies.remove(0);
+        }
+        self.stats.replan_latencies_s.push(latency);
+        self.stats.denoising_steps.push(plan.denoising_steps);
+        if warm {
+            self.stats.warm_replans += 1;
+        } else {
+            self.stats.cold_plans += 1;
+        }
+        let valid_until = plan.schedule.as_ref().map_or(0, |s| s.valid_until_ns);
+        // A cold plan starts wherever the robot is: its first action is the next to run.
+        let first = if warm { first } else { self.next_index };
+        let j = self.next_index.saturating_sub(first) as usize;
+        if self.next_index < first
+            || j >= plan.actions.len()
+            || (warm && valid_until != 0 && now >= valid_until)
+        {
+            self.stats.stale_plans += 1;
+            return;
+        }
+        if warm && j > frozen as usize {
+            self.stats.overruns += 1;
+        }
+        self.since_replan = j;
+        self.adopt(plan, first, frozen.max(j as u32));
+    }
+
+    /// Takes `plan` as the plan actions come from, its action 0 at session index `first`; its
+    /// action `handover` on is new. (The plan keeps its own indices: replans send it back as is.)
+    fn adopt(&mut self, plan: pb::PlanResult, first: u32, handover: u32) {
+        let valid_until_ns = plan.schedule.as_ref().map_or(0, |s| s.valid_until_ns);
+        self.handover_at = (self.moves_made() && (handover as usize) < plan.actions.len())
+            .then_some(first + handover);
+        self.active = Some(Active {
+            plan,
+            first_index: first,
+            valid_until_ns,
+        });
+    }
+
+    fn moves_made(&self) -> bool {
+        self.stats.moves > 0
+    }
+
+    fn next_command(&mut self, now: i64) -> Command {
+        let hold = |s: &mut Self, reason| {
+            s.stats.holds += 1;
+            Command::Hold {
+                values: s.last.clone(),
+                reason,
+            }
+        };
+        let Some(a) = &self.active else {
+            return hold(self, HoldReason::NoPlan);
+        };
+        if a.valid_until_ns != 0 && now >= a.valid_until_ns {
+            tracing::warn!(plan_id = %a.plan.plan_id, "plan past its valid_until: holding");
+            self.active = None;
+            return hold(self, HoldReason::Stale);
+        }
+        let j = self.next_index.saturating_sub(a.first_index) as usize;
+        let Some(action) = a.plan.actions.get(j) else {
+            return hold(self, HoldReason::PlanRanOut);
+        };
+        let (index, values, time_ns) = (self.next_index, action.values.clone(), action.time_ns);
+        if self.handover_at == Some(index) {
+            if let Some(p) = self.position {
+                if values.len() == self.last.len() {
+                    self.stats
+                        .handover_jumps_m
+                        .push(distance(p, &values, &self.last));
+                }
+            }
+            self.handover_at = None;
+        }
+        self.next_index += 1;
+        self.since_replan += 1;
+        self.stats.moves += 1;
+        self.last = values.clone();
+        Command::Move {
+            index,
+            values,
+            time_ns,
+        }
+    }
+}
+
+fn distance(position: [usize; 3], a: &[f32], b: &[f32]) -> f64 {
+    position
+        .iter()
+        .map(|&i| (a[i] as f64 - b[i] as f64).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}

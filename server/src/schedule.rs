@@ -1,0 +1,203 @@
+//! When a plan's actions run, on the controller's clock: the request's `ControllerClock`
+//! (validated here) and the index the plan's actions carry on from, then the times and
+//! `valid_until` stamped on the finished plan (docs/operations.md, "Closed-loop control").
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use cvp_proto::v1 as pb;
+
+use crate::error::ValidationError;
+
+/// The longest clock-exchange round trip a request may claim.
+pub const MAX_ROUND_TRIP_NS: i64 = 60_000_000_000;
+/// How old (on the server's clock) an observation may be when its plan request arrives.
+pub const MAX_OBSERVATION_AGE_NS: i64 = 60_000_000_000;
+/// How far in the future an observation may look after the offset, beyond the round trip
+/// (the offset is only known to ± round_trip / 2).
+const FUTURE_SLACK_NS: i64 = 1_000_000_000;
+
+/// The server's clock: ns since the Unix epoch.
+pub fn server_now_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// A plan request's schedule, validated.
+#[derive(Debug, Clone, Default)]
+pub struct Schedule {
+    pub clock: Option<pb::ControllerClock>,
+    pub first_action_index: u32,
+    /// Replans: action 0 (the first frozen one) runs at the observation.
+    pub replan: bool,
+    /// Server clock, when validation took the request.
+    pub received_server_ns: i64,
+}
+
+impl Schedule {
+    /// `clock` checked against the server's clock `now_ns`: a round trip within 0..60 s, and an
+    /// observation neither older than 60 s nor in the future once the offset is applied.
+    pub fn new(
+        clock: Option<pb::ControllerClock>,
+        first_action_index: u32,
+        replan: bool,
+        now_ns: i64,
+    ) -> Result<Self, ValidationError> {
+        let invalid = |field, reason: String| ValidationError::Clock { field, reason };
+        if let Some(c) = &clock {
+            if !(0..=MAX_ROUND_TRIP_NS).contains(&c.round_trip_ns) {
+                return Err(invalid(
+                    "clock.round_trip_ns",
+                    format!(
+                        "{} ns, expected 0 ..= {MAX_ROUND_TRIP_NS} (60 s)",
+                        c.round_trip_ns
+                    ),
+                ));
+            }
+            let Some(observed) = c.observation_time_ns.checked_add(c.offset_ns) else {
+                return Err(invalid(
+                    "clock.offset_ns",
+                    format!(
+                        "{} ns overflows with clock.observation_time_ns {}",
+                        c.offset_ns, c.observation_time_ns
+                    ),
+                ));
+            };
+            let age = now_ns.saturating_sub(observed);
+            if age > MAX_OBSERVATION_AGE_NS {
+                return Err(invalid(
+                    "clock.observation_time_ns",
+                    format!(
+                        "the observation is {:.3} s old on the server's clock (clock.offset_ns \
+                         {}), limit {} s: a stale observation, or a wrong offset",
+                        age as f64 * 1e-9,
+                        c.offset_ns,
+                        MAX_OBSERVATION_AGE_NS / 1_000_000_000
+                    ),
+                ));
+            }
+            if age < -(c.round_trip_ns + FUTURE_SLACK_NS) {
+                return Err(invalid(
+                    "clock.observation_time_ns",
+                    format!(
+                        "the observation is {:.3} s in the future on the server's clock \
+                         (clock.offset_ns {}, round trip {} ns): measure the offset again \
+                         (SyncClock)",
+                        -age as f64 * 1e-9,
+                        c.offset_ns,
+                        c.round_trip_ns
+                    ),
+                ));
+            }
+        }
+        Ok(Self {
+            clock,
+            first_action_index,
+            replan,
+            received_server_ns: now_ns,
+        })
+    }
+
+    /// Index and controller-clock time on each action, and the plan's schedule; the plan was
+    /// completed at `completed_server_ns`; `rate` is the bundle's control rate (Hz).
+    pub fn stamp(
+        &self,
+        actions: &mut [pb::Action],
+        rate: f64,
+        completed_server_ns: i64,
+    ) -> pb::PlanSchedule {
+        let period_ns = (1e9 / rate).round() as i64;
+        for (k, a) in actions.iter_mut().enumerate() {
+            a.index = self.first_action_index + k as u32;
+        }
+        let mut schedule = pb::PlanSchedule {
+            clock: self.clock,
+            first_action_index: self.first_action_index,
+            action_period_s: 1.0 / rate,
+            ..Default::default()
+        };
+        if let Some(c) = &self.clock {
+            let to_controller = |server_ns: i64| server_ns - c.offset_ns;
+            schedule.received_ns = to_controller(self.received_server_ns);
+            schedule.completed_ns = to_controller(completed_server_ns);
+            schedule.first_action_ns = if self.replan {
+                c.observation_time_ns
+            } else {
+                schedule.completed_ns + c.round_trip_ns / 2
+            };
+            for (k, a) in actions.iter_mut().enumerate() {
+                a.time_ns = schedule.first_action_ns + k as i64 * period_ns;
+            }
+            schedule.valid_until_ns = schedule.first_action_ns + actions.len() as i64 * period_ns;
+        }
+        schedule
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const NOW: i64 = 1_800_000_000_000_000_000;
+
+    fn clock(offset_ns: i64, round_trip_ns: i64, observation_time_ns: i64) -> pb::ControllerClock {
+        pb::ControllerClock {
+            offset_ns,
+            round_trip_ns,
+            observation_time_ns,
+        }
+    }
+
+    #[test]
+    fn clock_nonsense_names_its_field() {
+        let offset = NOW - 5_000_000_000; // the controller clock started 5 s ago
+        let field = |c| match Schedule::new(Some(c), 0, false, NOW) {
+            Err(e) => e.field(),
+            Ok(_) => "accepted",
+        };
+        assert_eq!(field(clock(offset, 1_000_000, 4_900_000_000)), "accepted");
+        assert_eq!(
+            field(clock(offset, -1, 4_900_000_000)),
+            "clock.round_trip_ns"
+        );
+        assert_eq!(
+            field(clock(offset, 61_000_000_000, 0)),
+            "clock.round_trip_ns"
+        );
+        assert_eq!(field(clock(i64::MAX, 0, 1)), "clock.offset_ns");
+        // 90 s old, and 10 s ahead of the server.
+        let old = 5_000_000_000 - 90_000_000_000;
+        assert_eq!(field(clock(offset, 0, old)), "clock.observation_time_ns");
+        assert_eq!(
+            field(clock(offset, 0, 15_000_000_000)),
+            "clock.observation_time_ns"
+        );
+        // No clock: nothing to check.
+        assert!(Schedule::new(None, 0, false, NOW).is_ok());
+    }
+
+    #[test]
+    fn actions_are_stamped_on_the_controller_clock() {
+        let offset = 1_000; // server = controller + 1 µs
+        let c = clock(offset, 4_000_000, NOW - 50_000_000);
+        let mut actions = vec![pb::Action::default(); 3];
+        let replan = Schedule::new(Some(c), 7, true, NOW).unwrap();
+        let s = replan.stamp(&mut actions, 10.0, NOW + 200_000_000);
+        let idx: Vec<u32> = actions.iter().map(|a| a.index).collect();
+        assert_eq!(idx, [7, 8, 9]);
+        // A replan's first action runs at the observation, one period per action after.
+        assert_eq!(actions[0].time_ns, c.observation_time_ns);
+        assert_eq!(actions[2].time_ns, c.observation_time_ns + 200_000_000);
+        assert_eq!(s.valid_until_ns, c.observation_time_ns + 300_000_000);
+        assert_eq!(s.completed_ns, NOW + 200_000_000 - offset);
+        // A cold plan's first action: at its expected arrival.
+        let cold = Schedule::new(Some(c), 0, false, NOW).unwrap();
+        let s = cold.stamp(&mut actions, 10.0, NOW + 200_000_000);
+        assert_eq!(s.first_action_ns, s.completed_ns + 2_000_000);
+        assert_eq!(actions[0].index, 0);
+        // Without a clock: indices, no times.
+        let mut actions = vec![pb::Action::default(); 3];
+        let s = Schedule::default().stamp(&mut actions, 10.0, NOW);
+        assert_eq!((actions[1].time_ns, s.valid_until_ns), (0, 0));
+    }
+}

@@ -2,6 +2,7 @@
 # Evaluations on the demo cell that write a section of docs/results.md:
 #   scripts/demo-eval.sh safety_eval [ARGS]   the safety gate ("Safety gate")
 #   scripts/demo-eval.sh replan_eval [ARGS]   warm vs cold replans ("Replanning")
+#   scripts/demo-eval.sh closed_loop_eval [ARGS]   open loop vs closed loop under disturbances ("Closed loop")
 # A release cvp-server on the demo bundle, offering an annotate copy of the bundle's safety profile
 # too, and python -m cvp_train.MODULE against it; ARGS go to the module.
 set -euo pipefail

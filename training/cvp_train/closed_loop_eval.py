@@ -1,0 +1,469 @@
+"""Closed-loop control of the demo cell: open loop vs replanning with cold and warm replans.
+
+Per episode (9 tasks x ``--episodes``; IND/OOD as ``world.in_distribution``) and per disturbance
+setting (none, and the disturbances below), three controllers run in the simulator:
+
+* ``open loop``: one cold plan from the start observation, executed blind;
+* ``closed loop, cold replans``: replans with ``warm_start_level = 1`` (every denoising step);
+* ``closed loop, warm replans``: replans with the server's default warm start (``--level`` if given).
+
+The controller side is a loop at the control rate (10 Hz, virtual ticks; ``Controller``): it keeps
+the active plan's action queue, triggers a replan every ``--every`` executed actions, when the
+observed end-effector is more than ``--deviation`` m from the planned pose or when the plan has run
+out, and sends the current observation (a render of the current state), ``current_pose``, the
+previous plan, ``executed_actions`` (actions of the active plan executed so far) and
+``frozen_actions`` F = the ticks the replan will take by the latency measured on earlier replans
+(not the first, cold, plan; ``--default-latency`` before any), at least 1, at most clip_frames - 1
+and the actions left. The inference delay is simulated with the measured latency: while a replan
+is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
+arriving plan is merged at j = the ticks since the observation (an overrun if j > F). When the
+active plan runs out before a successor arrives, the controller holds the last pose.
+
+Disturbances that the open-loop plan cannot see (the same random draws for every controller):
+Gaussian actuation noise on every executed target (``--noise`` m per axis, xy), and after
+``--push-tick`` executed actions a push of ``--push-min``..``--push-max`` m in a random direction
+of the cube (when it is not held) or of the gripper (with the cube it holds), kept off the walls
+and the table rim. Needs a running cvp-server on the demo bundle (``scripts/demo-eval.sh
+closed_loop_eval``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from . import world
+
+CLIP_FRAMES = 8  # bundles/demo: clip_frames (a replan freezes at most clip_frames - 1 actions)
+STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
+
+
+# ----------------------------------------------------------------------------------------------
+# Controller (pure: a planner callable drives it; tests use a fake one)
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Plan:
+    actions: np.ndarray  # [K, 8] absolute targets
+    latency: float  # seconds the planner took (wall clock of the call)
+    steps: int = 0  # denoising steps it ran
+    ref: Any = None  # what the planner needs to replan from it (the PlanResult)
+
+
+@dataclasses.dataclass
+class Disturbance:
+    noise: np.ndarray | None = None  # [ticks, 2] added to every executed target's xy
+    push_tick: int | None = None  # after this many executed actions ...
+    push: np.ndarray | None = None  # [tries, 2] candidate displacements, the first that stays clear
+
+
+def delay_ticks(latency: float, rate_hz: float = world.CONTROL_RATE_HZ) -> int:
+    """Control ticks that pass while a plan of this latency is computed (at least 1)."""
+    return max(1, int(math.ceil(latency * rate_hz - 1e-9)))
+
+
+def frozen_count(latencies: list[float], default_latency: float, remaining: int,
+                 rate_hz: float = world.CONTROL_RATE_HZ, cap: int = CLIP_FRAMES - 1, window: int = 5) -> int:
+    """F: the ticks the next replan is expected to take (the largest of the last `window` measured
+    replan latencies, `default_latency` before any), at least 1, at most `cap` and `remaining`."""
+    est = max(latencies[-window:]) if latencies else default_latency
+    return max(0, min(delay_ticks(est, rate_hz), cap, remaining))
+
+
+def _clear_cube(p: np.ndarray) -> bool:
+    b = world.BORDER - world.CUBE_HALF
+    if abs(p[0]) > b or abs(p[1]) > b:
+        return False
+    return all(world._dist_point_rect(p, w) >= world.CUBE_HALF for w in world.WALLS)
+
+
+def apply_push(s: world.State, candidates: np.ndarray) -> tuple[world.State, float]:
+    """Displaces the cube (not held) or the gripper with what it holds by the first candidate that
+    keeps it off the walls and the rim; returns the new state and the distance pushed (0: none fit)."""
+    for d in candidates:
+        s2 = s.copy()
+        if s.held:
+            s2.ee = s.ee + d
+            s2.cube = s.cube + d
+            ok = not world.collides(s2.ee)
+        else:
+            s2.cube = s.cube + d
+            ok = _clear_cube(s2.cube)
+        if ok:
+            return s2, float(np.hypot(*d))
+    return s, 0.0
+
+
+@dataclasses.dataclass
+class EpisodeLog:
+    success: bool = False
+    collided: bool = False
+    ticks: int = 0
+    first_latency: float = 0.0
+    first_steps: int = 0
+    replans: int = 0
+    steps: list = dataclasses.field(default_factory=list)
+    latencies: list = dataclasses.field(default_factory=list)
+    frozen: list = dataclasses.field(default_factory=list)
+    merge_index: list = dataclasses.field(default_factory=list)
+    overruns: int = 0
+    hold_ticks: int = 0
+    jumps: list = dataclasses.field(default_factory=list)
+    frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
+    pushed: float = 0.0
+    cube_to_goal: float = 0.0  # at the end (m)
+    held: bool = False  # at the end
+    wall_s: float = 0.0
+
+
+# planner(state, current_pose, previous: Plan | None, executed, frozen) -> Plan
+PlannerFn = Callable[[world.State, np.ndarray, "Plan | None", int, int], Plan]
+
+
+class Controller:
+    """The controller-side loop of one episode at the control rate (virtual ticks).
+
+    `closed=False` is the open-loop controller: one plan, executed to its end."""
+
+    def __init__(self, planner: PlannerFn, state: world.State, goal_pose: np.ndarray, *, closed: bool,
+                 every: int = 4, deviation: float = 0.03, default_latency: float = 0.5,
+                 tick_limit: int | None = None, disturbance: Disturbance | None = None,
+                 rate_hz: float = world.CONTROL_RATE_HZ):
+        self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
+        self.closed, self.every, self.deviation = closed, every, deviation
+        self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
+        self.dist = disturbance or Disturbance()
+        self.log = EpisodeLog()
+        self.tick = 0
+        self.plan: Plan | None = None
+        self.index = 0  # actions of the active plan executed (or skipped at a merge)
+        self.last_target: np.ndarray | None = None  # the last commanded target (noise-free)
+        self.since_obs = 0  # executed ticks since the last observation a plan was made from
+        self.replan_latencies: list[float] = []
+        self.done = False
+        self.trace: list[np.ndarray] = []  # the executed targets (noise-free), one per tick
+        self.frozen_active = 0  # F of the active plan (its actions 0..F-1 are the previous plan's)
+        self.handover_pending = False  # its first non-frozen action has not run yet
+
+    # one executed tick: the active plan's next action, or a hold of the last pose
+    def _execute_tick(self) -> None:
+        if self.plan is not None and self.index < len(self.plan.actions):
+            target = self.plan.actions[self.index]
+            if self.handover_pending and self.index >= self.frozen_active and self.last_target is not None:
+                # the merged plan's first own (non-frozen) action after the actions before it
+                self.log.jumps.append(float(np.hypot(*(target[:2] - self.last_target[:2]))))
+                self.handover_pending = False
+            self.index += 1
+        else:
+            target = self.last_target if self.last_target is not None else world.pose_action(self.state.ee, self.state.grip)
+            self.log.hold_ticks += 1
+        self.last_target = np.asarray(target, np.float64)
+        self.trace.append(self.last_target)
+        a = self.last_target.copy()
+        if self.dist.noise is not None:
+            a[:2] += self.dist.noise[self.tick % len(self.dist.noise)]
+        self.state = world.step(self.state, a)
+        self.tick += 1
+        self.since_obs += 1
+        if self.dist.push_tick is not None and self.tick == self.dist.push_tick and self.dist.push is not None:
+            self.state, self.log.pushed = apply_push(self.state, self.dist.push)
+        if world.success(self.state, self.goal) or self.state.collided:
+            self.done = True
+        if self.tick_limit is not None and self.tick >= self.tick_limit:
+            self.done = True
+
+    def _deviates(self) -> bool:
+        return self.last_target is not None and float(np.hypot(*(self.state.ee - self.last_target[:2]))) > self.deviation
+
+    def _replan(self) -> None:
+        old = self.plan
+        k = self.index
+        remaining = len(old.actions) - k
+        f = frozen_count(self.replan_latencies, self.default_latency, remaining, self.rate)
+        pose = world.pose_action(self.state.ee, self.state.grip)
+        new = self.planner(self.state.copy(), pose, old, k, f)
+        self.replan_latencies.append(new.latency)
+        self.since_obs = 0
+        lg = self.log
+        lg.replans += 1
+        lg.steps.append(new.steps)
+        lg.latencies.append(new.latency)
+        lg.frozen.append(f)
+        if f and not np.array_equal(np.asarray(new.actions[:f], np.float32), np.asarray(old.actions[k:k + f], np.float32)):
+            lg.frozen_mismatch += 1
+        # the inference delay: the active plan's next actions (the frozen ones) run meanwhile
+        d = delay_ticks(new.latency, self.rate)
+        for _ in range(d):
+            if self.done:
+                return
+            self._execute_tick()
+        if self.done:
+            return
+        j = d
+        if j > f:
+            lg.overruns += 1
+        lg.merge_index.append(j)
+        self.plan, self.index = new, j
+        self.frozen_active, self.handover_pending = f, True
+
+    def run(self) -> EpisodeLog:
+        pose = world.pose_action(self.state.ee, self.state.grip)
+        self.plan = self.planner(self.state.copy(), pose, None, 0, 0)
+        self.log.first_latency, self.log.first_steps = self.plan.latency, self.plan.steps
+        self.since_obs = 0
+        while not self.done:
+            if not self.closed:
+                if self.index >= len(self.plan.actions):
+                    break
+                self._execute_tick()
+                continue
+            exhausted = self.index >= len(self.plan.actions)
+            if exhausted or self.since_obs >= self.every or (self.since_obs > 0 and self._deviates()):
+                self._replan()
+            else:
+                self._execute_tick()
+        self.log.success = bool(world.success(self.state, self.goal))
+        self.log.collided = bool(self.state.collided)
+        self.log.ticks = self.tick
+        self.log.cube_to_goal = float(np.hypot(*(self.state.cube - self.goal)))
+        self.log.held = bool(self.state.held)
+        return self.log
+
+
+def make_disturbance(seed: int, i: int, j: int, e: int, ticks: int, noise: float, push_tick: int,
+                     push_min: float, push_max: float) -> Disturbance:
+    """The same draws for every controller of an episode (common random numbers)."""
+    rng = np.random.default_rng([seed, i, j, e, 18])
+    n = rng.normal(0.0, noise, size=(ticks, 2)) if noise > 0 else None
+    ang = rng.uniform(0, 2 * math.pi, 32)
+    mag = rng.uniform(push_min, push_max, 32)
+    push = np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1) if push_max > 0 else None
+    return Disturbance(n, push_tick if push is not None else None, push)
+
+
+# ----------------------------------------------------------------------------------------------
+# The cvp-server planner (grpcio)
+# ----------------------------------------------------------------------------------------------
+
+
+class GrpcPlanner:
+    """Plans with PlanOnce: a cold plan for `previous=None`, else a replan of the previous plan
+    (warm_start_level `level`; None: the server's default)."""
+
+    def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None):
+        self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
+        self.first = first  # the episode's cold plan, planned once and shared by its controllers
+        self.replans = 0
+
+    def __call__(self, state, pose, previous, executed, frozen) -> Plan:
+        from . import benchmark
+
+        if previous is None and self.first is not None:
+            return self.first
+        pb = self.b.pb
+        seed = self.seed if previous is None else self.seed + 1 + self.replans
+        opts = pb.PlanOptions(factors=self.args.factors, sampling_steps=self.args.steps, seed=seed)
+        req = pb.PlanRequest(start=pb.Observation(encoded_image=benchmark.png_bytes(world.render(state))),
+                             goal=pb.Observation(encoded_image=self.goal_png), options=opts,
+                             current_pose=[float(v) for v in pose])
+        if previous is not None:
+            self.replans += 1
+            r = previous.ref
+            req.replan.previous.plan_id = r.plan_id
+            req.replan.previous.latent_plan.CopyFrom(r.latent_plan)
+            req.replan.previous.actions.extend(r.actions)
+            req.replan.executed_actions = executed
+            req.replan.frozen_actions = frozen
+            if self.level is not None:
+                req.replan.warm_start_level = self.level
+        t0 = time.perf_counter()
+        r = self.b.stub.PlanOnce(req, timeout=600)
+        latency = time.perf_counter() - t0
+        acts = np.asarray([list(a.values) for a in r.actions], np.float64)
+        return Plan(acts, latency, int(r.denoising_steps), r)
+
+
+CONTROLLERS = (("open", "open loop"), ("cold", "closed loop, cold replans"), ("warm", "closed loop, warm replans"))
+
+
+def settings(args) -> list[tuple[str, str, int | None]]:
+    """(key, title, push tick): no disturbance, then noise + a push after each of `--push-tick`."""
+    return [("none", "none", None)] + [(f"push{t}", f"noise + push after {t} actions", t) for t in args.push_tick]
+
+
+def episode(backend, args, i, j, e) -> list[dict]:
+    from . import benchmark
+
+    sp, gp, seed = benchmark.episode_setup(args.seed, i, j, e)
+    g_png = benchmark.png_bytes(world.render(world.goal_state(gp)))
+    first = GrpcPlanner(backend, g_png, args, seed, None)(world.initial_state(sp), world.pose_action(sp, 1.0), None, 0, 0)
+    limit = args.tick_factor * len(first.actions)
+    out = []
+    for dname, _, tick in settings(args):
+        dist = None
+        if tick is not None:
+            dist = make_disturbance(args.seed, i, j, e, limit + 1, args.noise, tick, args.push_min, args.push_max)
+        for cname, _ in CONTROLLERS:
+            level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
+            planner = GrpcPlanner(backend, g_png, args, seed, level, first)
+            c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
+                           deviation=args.deviation, default_latency=args.default_latency, tick_limit=limit,
+                           disturbance=dist)
+            t0 = time.perf_counter()
+            lg = c.run()
+            lg.wall_s = time.perf_counter() - t0
+            out.append({"ind": world.in_distribution(i, j), "task": [i, j, e], "dist": dname, "ctrl": cname,
+                        **dataclasses.asdict(lg)})
+    return out
+
+
+def _pct(xs, q):
+    return float(np.percentile(xs, q)) if len(xs) else float("nan")
+
+
+def summary_rows(recs: list[dict], sets) -> list[dict]:
+    rows = []
+    for dname, dtitle, _ in sets:
+        for cname, ctitle in CONTROLLERS:
+            rs = [r for r in recs if r["dist"] == dname and r["ctrl"] == cname]
+            if not rs:
+                continue
+            ind = [r["success"] for r in rs if r["ind"]]
+            ood = [r["success"] for r in rs if not r["ind"]]
+            lat = [x for r in rs for x in r["latencies"]]
+            steps = [x for r in rs for x in r["steps"]]
+            frozen = [x for r in rs for x in r["frozen"]]
+            jumps = [x for r in rs for x in r["jumps"]]
+            rows.append(dict(
+                dist=dname, dist_title=dtitle, ctrl=cname, ctrl_title=ctitle, episodes=len(rs),
+                ind=100 * float(np.mean(ind)) if ind else float("nan"), ood=100 * float(np.mean(ood)) if ood else float("nan"),
+                collided=sum(r["collided"] for r in rs), replans=float(np.mean([r["replans"] for r in rs])),
+                steps=float(np.mean(steps)) if steps else float("nan"), lat50=_pct(lat, 50), lat95=_pct(lat, 95),
+                frozen_mean=float(np.mean(frozen)) / world.CONTROL_RATE_HZ if frozen else float("nan"),
+                frozen_min=min(frozen) / world.CONTROL_RATE_HZ if frozen else float("nan"),
+                overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
+                hold=float(np.mean([r["hold_ticks"] for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
+                jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
+                over_limit=sum(x > STEP_LIMIT_M for x in jumps),
+                mismatch=sum(r["frozen_mismatch"] for r in rs),
+                first_lat50=_pct([r["first_latency"] for r in rs], 50), first_lat95=_pct([r["first_latency"] for r in rs], 95),
+                first_steps=float(np.mean([r["first_steps"] for r in rs])),
+                ticks=float(np.mean([r["ticks"] for r in rs]))))
+    return rows
+
+
+def fmt(v, spec="{:.2f}"):
+    return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else spec.format(v)
+
+
+def section(rows, args, elapsed, cmd) -> str:
+    from .safety_eval import benchmark_cpu
+
+    n = rows[0]["episodes"] if rows else 0
+    lv = "the server's default (0.3)" if args.level is None else f"{args.level}"
+    lines = ["<!-- closed-loop:begin -->", "## Closed loop: open loop vs replanning (cold and warm replans) under disturbances", "",
+             "Produced by `scripts/demo-eval.sh closed_loop_eval` (`training/cvp_train/closed_loop_eval.py`); command:", "",
+             "```", cmd, "```", "",
+             f"- {time.strftime('%Y-%m-%d')}, {benchmark_cpu()}, {os.cpu_count()} CPUs, one request at a time; wall time {elapsed / 60:.1f} min",
+             f"- {n} episodes per row (9 tasks × {args.episodes}); plans of {args.factors} factors × {args.steps} sampling steps "
+             f"({args.factors * (CLIP_FRAMES - 1)} actions); the demo cell's safety profile (clip) gates every plan; "
+             f"warm replans: warm_start_level {lv}; cold replans: warm_start_level 1",
+             f"- controller at 10 Hz (virtual ticks): a replan every {args.every} executed actions, when the end-effector is more than "
+             f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks the "
+             f"largest of the last 5 measured replan latencies covers (not the cold first plan; {args.default_latency} s before any), "
+             "1..7 and at most the actions left; the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
+             "the active plan meanwhile), and its plan is merged at j = those ticks (an overrun when j > F); episodes end at success, "
+             f"collision or {args.tick_factor}× the plan's length",
+             f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
+             f"of every executed target, and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of {100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm "
+             "in a random direction of the cube (not held) or of the gripper with the cube it holds, kept off the walls and the rim",
+             "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); jump: xy distance between consecutive executed "
+             "targets at a hand-over (the old plan's last executed action to the new plan's first non-frozen one); the demo profile's "
+             f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
+             "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
+             "replan latency p50 / p95 (s) | frozen cover mean / min (s) | overruns / merged replans | hold ticks / episode | "
+             "hand-over jump mean / max (cm) (jumps > 10 cm) | "
+             "frozen prefix bit-identical |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        closed = r["ctrl"] != "open"
+        lines.append(
+            f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
+            + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
+               f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {r['overruns']}/{r['merges']} | {r['hold']:.1f} | "
+               f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
+               if closed else "0 | — | — | — | — | — | — | — |"))
+    if rows:
+        r0 = rows[0]
+        lines += ["", f"The cold first plan (every controller starts from it; open loop executes only it): {r0['first_steps']:.0f} "
+                  f"denoising steps, latency p50 / p95 {r0['first_lat50']:.2f} / {r0['first_lat95']:.2f} s."]
+    lines.append("<!-- closed-loop:end -->")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--server", required=True)
+    ap.add_argument("--episodes", type=int, default=2, help="per task (9 tasks)")
+    ap.add_argument("--tasks", type=int, nargs="*", help="only these task indices 0..8 (i*3+j), for a quick look")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--factors", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=50, help="sampling steps of every plan (cold and the replans' range)")
+    ap.add_argument("--level", type=float, default=None, help="warm_start_level of warm replans (unset: the server's default, 0.3)")
+    ap.add_argument("--every", type=int, default=4, help="replan every K executed actions")
+    ap.add_argument("--deviation", type=float, default=0.03, help="replan when the end-effector is this far (m) from the planned pose")
+    ap.add_argument("--default-latency", type=float, default=0.5, help="replan latency (s) assumed before one is measured")
+    ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
+    ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
+    ap.add_argument("--push-tick", type=int, nargs="+", default=[8],
+                    help="the push comes after this many executed actions (several: one disturbed setting each)")
+    ap.add_argument("--push-min", type=float, default=0.05)
+    ap.add_argument("--push-max", type=float, default=0.08)
+    ap.add_argument("--json", help="write the per-episode records here")
+    ap.add_argument("--out", help="docs/results.md: its closed-loop section is replaced")
+    a = ap.parse_args(argv)
+    from . import benchmark
+    from .safety_eval import write_results_section
+
+    backend = benchmark.GrpcBackend(a.server)
+    t0 = time.perf_counter()
+    recs = []
+    tasks = [(i, j) for i in range(3) for j in range(3) if not a.tasks or i * 3 + j in a.tasks]
+    done = 0
+    try:  # rounds of every task, so that an interrupted run (Ctrl-C) reports the complete rounds
+        for e in range(a.episodes):
+            rnd = []
+            for i, j in tasks:
+                eps = episode(backend, a, i, j, e)
+                rnd += eps
+                print(f"ep {e} task {i}->{j}: " + ", ".join(f"{r['dist']}/{r['ctrl']}={'ok' if r['success'] else 'FAIL'}"
+                                                          f"({r['replans']}r,{r['overruns']}o)" for r in eps)
+                      + f" [{(time.perf_counter() - t0) / 60:.1f} min]", flush=True)
+            recs += rnd
+            done += 1
+    except KeyboardInterrupt:
+        print(f"interrupted: reporting the {done} complete rounds", flush=True)
+    a.episodes = done
+    elapsed = time.perf_counter() - t0
+    cmd = "python -m cvp_train.closed_loop_eval " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = section(summary_rows(recs, settings(a)), a, elapsed, cmd)
+    print(text)
+    if a.json:
+        import json
+
+        json.dump(recs, open(a.json, "w"), indent=1, default=float)
+    if a.out:
+        write_results_section("closed-loop", text, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

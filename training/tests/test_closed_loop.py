@@ -1,0 +1,116 @@
+"""The controller-side loop of the closed-loop evaluation, driven by a fake planner (no server)."""
+
+import numpy as np
+
+from cvp_train import closed_loop_eval as cl
+from cvp_train import world
+
+START = world.START_NOMINAL[1].copy()
+GOAL = world.GOAL_NOMINAL[1].copy()
+
+
+def targets(base, n, tag):
+    """n actions hovering near the start pad (gripper open: no grasp, no success), tagged in z."""
+    out = []
+    for k in range(n):
+        a = world.pose_action(base + np.array([0.002 * k, 0.0]), 1.0)
+        a[2] = tag + 0.001 * k
+        out.append(a)
+    return np.array(out)
+
+
+class FakePlanner:
+    """Plans of `length` actions; a replan copies the previous plan's frozen actions bit for bit."""
+
+    def __init__(self, latencies, length=21):
+        self.latencies = list(latencies)
+        self.length = length
+        self.calls = []
+
+    def __call__(self, state, pose, previous, executed, frozen):
+        n = len(self.calls)
+        self.calls.append((previous is not None, executed, frozen))
+        lat = self.latencies[min(n, len(self.latencies) - 1)]
+        if previous is None:
+            return cl.Plan(targets(START, self.length, 0.1), lat, 50)
+        new = targets(START, self.length, 0.1 + 0.01 * n)
+        new[:frozen] = previous.actions[executed:executed + frozen]
+        return cl.Plan(new, lat, 15)
+
+
+def test_delay_and_frozen_count():
+    assert cl.delay_ticks(0.3) == 3 and cl.delay_ticks(0.31) == 4 and cl.delay_ticks(0.0) == 1
+    assert cl.frozen_count([], 0.5, 20) == 5  # the default before a replan was measured
+    assert cl.frozen_count([0.25], 0.5, 20) == 3
+    assert cl.frozen_count([0.9, 0.2], 0.5, 20) == 7  # the largest recent one, capped at clip_frames - 1
+    assert cl.frozen_count([0.01], 0.5, 20) == 1
+    assert cl.frozen_count([0.4], 0.5, 2) == 2 and cl.frozen_count([0.4], 0.5, 0) == 0  # the actions left
+
+
+def test_merge_index_and_frozen_prefix():
+    # first (cold) plan 2.0 s: not used for F; replans 0.25 s -> 3 ticks
+    p = FakePlanner([2.0, 0.25, 0.25, 0.25])
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=12)
+    lg = c.run()
+    # replan 1 after 4 actions: F from the default 0.5 s = 5, merged at j = 3; later F = 3 (measured)
+    assert p.calls[0] == (False, 0, 0)
+    assert p.calls[1] == (True, 4, 5)
+    assert lg.merge_index[0] == 3 and lg.overruns == 0 and lg.frozen[:2] == [5, 3]
+    # after the 3 delay ticks, the replan's executed count is j + 1 (3 merged + 1 more after it)
+    assert p.calls[2] == (True, 4, 3)
+    tr = np.array(c.trace)
+    first = targets(START, 21, 0.1)
+    # 4 before the replan, 3 frozen during its delay, 2 frozen after the merge at j = 3 (F = 5)
+    np.testing.assert_array_equal(tr[:9], first[:9])
+    assert abs(tr[9][2] - (0.1 + 0.01 * 1 + 0.001 * 5)) < 1e-12  # then the first new action, new[5]
+    assert lg.frozen_mismatch == 0 and lg.hold_ticks == 0
+    # hand-over jumps: each new plan's first own action after the (frozen) one before it; the fake's
+    # plans restart at the pad, so new[5] (x + 0.010) follows old[8] (x + 0.016): 6 mm
+    assert len(lg.jumps) == 2 and all(abs(x - 0.006) < 1e-9 for x in lg.jumps)
+
+
+def test_overrun_counted_and_merged_at_ticks_elapsed():
+    p = FakePlanner([1.0, 0.65])  # 7 ticks, but F from the default 0.2 s = 2
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.2, tick_limit=12)
+    lg = c.run()
+    assert p.calls[1] == (True, 4, 2)
+    assert lg.merge_index[0] == 7 and lg.overruns >= 1
+    tr = np.array(c.trace)
+    np.testing.assert_array_equal(tr[:11], targets(START, 21, 0.1)[:11])  # the old plan ran on during the overrun
+    assert c.tick == 12
+    # the hand-over: the new plan's action 7 follows the old plan's action 10 (4 + 7 executed)
+    assert abs(lg.jumps[0] - 0.002 * (10 - 7)) < 1e-9
+
+
+def test_hold_when_the_plan_runs_out():
+    p = FakePlanner([1.0, 0.3], length=3)
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=100, default_latency=0.5, tick_limit=7)
+    lg = c.run()
+    # 3 actions, then a replan with no action left to freeze; its 3 delay ticks hold the last pose
+    # (an overrun: nothing covered them); merged at 3 = its length, so the next replan holds too
+    assert p.calls[1] == (True, 3, 0) and p.calls[2] == (True, 3, 0)
+    assert lg.hold_ticks == 4 and lg.merge_index[0] == 3 and lg.overruns == 1
+    tr = np.array(c.trace)
+    np.testing.assert_array_equal(tr[3], tr[2])
+    np.testing.assert_array_equal(tr[5], tr[2])
+    assert lg.jumps == []  # merged at 3 = the new plan's length: nothing of it left to hand over
+
+
+def test_open_loop_executes_one_plan_blind():
+    p = FakePlanner([1.0])
+    dist = cl.Disturbance(noise=np.full((100, 2), 0.01))
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=False, disturbance=dist)
+    lg = c.run()
+    assert len(p.calls) == 1 and lg.replans == 0 and lg.ticks == 21
+    assert np.allclose(c.state.ee, targets(START, 21, 0.1)[-1, :2] + 0.01)
+
+
+def test_push_moves_the_cube_or_the_held_gripper_off_the_walls():
+    s = world.initial_state(START)
+    s2, d = cl.apply_push(s, np.array([[0.06, 0.0]]))
+    assert d == 0.06 and np.allclose(s2.cube, START + [0.06, 0]) and np.allclose(s2.ee, START)
+    held = world.step(s, world.pose_action(START, 0.0))
+    assert held.held
+    # a push into the left wall is refused; the next candidate is taken
+    h2, d = cl.apply_push(held, np.array([[0.25, 0.2], [0.0, -0.05]]))
+    assert d == 0.05 and np.allclose(h2.ee, held.ee + [0, -0.05]) and np.allclose(h2.cube, held.cube + [0, -0.05])

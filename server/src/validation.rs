@@ -846,4 +846,150 @@ control_rate_hz = 10.0"#,
             .unwrap();
         assert_eq!(v.request_id, id);
     }
+
+    /// Hostile requests at the edge (property-based fuzzing: random bytes, mutated valid
+    /// requests, and structured requests with extreme values): validation never panics, and
+    /// every refusal names its field.
+    mod hostile {
+        use super::*;
+        use proptest::prelude::*;
+        use prost::Message;
+
+        fn check(request: pb::PlanRequest) {
+            for tokenizer in [true, false] {
+                if let Err(e) = limits(tokenizer).validate(request.clone()) {
+                    let (field, message) = (e.field(), e.to_string());
+                    assert!(!field.is_empty() && message.contains(field), "{message}");
+                }
+            }
+        }
+
+        /// A valid replan (of a cold plan of 2 factors) with the controller clock set.
+        fn valid_replan() -> pb::PlanRequest {
+            let l = limits(false);
+            let plan = pb::Tensor {
+                shape: vec![15, 4, 4, 4],
+                data: vec![0.25; 15 * 64],
+            };
+            let actions: Vec<pb::Action> = (0..14)
+                .map(|k| pb::Action {
+                    index: k,
+                    values: vec![0.1; 8],
+                    ..Default::default()
+                })
+                .collect();
+            let plan_id = convert::plan_id(&l.bundle_hash, &plan, &actions);
+            let now = crate::schedule::server_now_ns();
+            pb::PlanRequest {
+                start: latent(&[4, 4, 4], 0.0),
+                goal: latent(&[4, 4, 4], 1.0),
+                options: Some(pb::PlanOptions {
+                    factors: Some(2),
+                    sampling_steps: Some(20),
+                    ..Default::default()
+                }),
+                current_pose: vec![0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, 1.0],
+                replan: Some(pb::ReplanContext {
+                    previous: Some(pb::PreviousPlan {
+                        plan_id,
+                        latent_plan: Some(plan),
+                        actions,
+                    }),
+                    executed_actions: 4,
+                    frozen_actions: 3,
+                    warm_start_level: Some(0.3),
+                }),
+                clock: Some(pb::ControllerClock {
+                    offset_ns: now - 5_000_000_000,
+                    round_trip_ns: 1_000_000,
+                    observation_time_ns: 5_000_000_000,
+                }),
+                ..Default::default()
+            }
+        }
+
+        #[test]
+        fn the_seed_request_is_valid() {
+            let v = limits(false).validate(valid_replan()).unwrap();
+            assert_eq!(v.schedule.first_action_index, 4);
+            assert_eq!(v.frozen_actions.len(), 3);
+        }
+
+        fn extreme_f32() -> impl Strategy<Value = f32> {
+            prop_oneof![
+                Just(f32::NAN),
+                Just(f32::INFINITY),
+                Just(-0.0),
+                Just(f32::MAX),
+                any::<f32>(),
+                -2.0f32..2.0,
+            ]
+        }
+
+        proptest! {
+            // 512 cases per property in CI; PROPTEST_CASES=N for a longer hunt.
+            #![proptest_config(ProptestConfig {
+                cases: std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(512),
+                ..ProptestConfig::default()
+            })]
+
+            #[test]
+            fn random_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+                if let Ok(request) = pb::PlanRequest::decode(bytes.as_slice()) {
+                    check(request);
+                }
+            }
+
+            #[test]
+            fn mutated_valid_requests(
+                flips in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..12),
+                cut in any::<usize>(),
+            ) {
+                let mut bytes = valid_replan().encode_to_vec();
+                for (at, value) in flips {
+                    let n = bytes.len();
+                    bytes[at % n] = value;
+                }
+                bytes.truncate(bytes.len() - cut % 8);
+                if let Ok(request) = pb::PlanRequest::decode(bytes.as_slice()) {
+                    check(request);
+                }
+            }
+
+            #[test]
+            fn extreme_values(
+                factors in proptest::option::of(any::<u32>()),
+                steps in proptest::option::of(any::<u32>()),
+                guidance in proptest::option::of(extreme_f32()),
+                every in any::<u32>(),
+                executed in prop_oneof![0u32..20, any::<u32>()],
+                frozen in prop_oneof![0u32..10, any::<u32>()],
+                level in proptest::option::of(extreme_f32()),
+                first_index in prop_oneof![Just(0u32), Just(u32::MAX), any::<u32>()],
+                clock in proptest::option::of((any::<i64>(), any::<i64>(), any::<i64>())),
+                pose in proptest::collection::vec(extreme_f32(), 0..10),
+                shape in proptest::collection::vec(-2i64..20, 0..6),
+            ) {
+                let mut request = valid_replan();
+                let o = request.options.as_mut().unwrap();
+                (o.factors, o.sampling_steps, o.guidance_weight) = (factors, steps, guidance);
+                o.progress_every = Some(every);
+                request.current_pose = pose;
+                let r = request.replan.as_mut().unwrap();
+                (r.executed_actions, r.frozen_actions, r.warm_start_level) = (executed, frozen, level);
+                let previous = r.previous.as_mut().unwrap();
+                for a in &mut previous.actions {
+                    a.index = a.index.wrapping_add(first_index);
+                }
+                let l = limits(false);
+                let plan = previous.latent_plan.clone().unwrap();
+                previous.plan_id = convert::plan_id(&l.bundle_hash, &plan, &previous.actions);
+                request.clock = clock.map(|(offset_ns, round_trip_ns, observation_time_ns)| {
+                    pb::ControllerClock { offset_ns, round_trip_ns, observation_time_ns }
+                });
+                request.start = latent(&shape, 0.5);
+                check(request);
+            }
+        }
+    }
 }

@@ -236,17 +236,11 @@ async fn sigterm_finishes_the_in_flight_plan_then_exits_zero() {
 
 #[tokio::test]
 async fn multi_replica_client_survives_a_replica_going_away() {
-    let bundle = random_bundle("cosmos");
-    let a = TestServer::start(&bundle, &[]).await;
-    let b = TestServer::start(&bundle, &[]).await;
-    let client = cvp_client::Client::new(
-        &[a.url.clone(), b.url.clone()],
-        cvp_client::ClientOptions {
-            deadline: Duration::from_secs(60),
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let (a, b, client) = two_replicas(cvp_client::ClientOptions {
+        deadline: Duration::from_secs(60),
+        ..Default::default()
+    })
+    .await;
     let mut tasks = Vec::new();
     for i in 0..12u64 {
         let c = client.clone();

@@ -173,6 +173,17 @@ impl TestServer {
     }
 }
 
+/// Two replicas of the random "cosmos" bundle and one client library balanced over both.
+pub async fn two_replicas(
+    options: cvp_client::ClientOptions,
+) -> (TestServer, TestServer, cvp_client::Client) {
+    let bundle = random_bundle("cosmos");
+    let a = TestServer::start(&bundle, &[]).await;
+    let b = TestServer::start(&bundle, &[]).await;
+    let client = cvp_client::Client::new(&[a.url.clone(), b.url.clone()], options).unwrap();
+    (a, b, client)
+}
+
 pub async fn model_info(client: &mut PlannerClient<Channel>) -> pb::ModelInfo {
     client
         .get_model_info(pb::GetModelInfoRequest {})

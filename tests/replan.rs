@@ -177,18 +177,12 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
     use std::sync::Arc;
     use std::time::{Duration, Instant};
 
-    let bundle = random_bundle("cosmos");
-    let a = TestServer::start(&bundle, &[]).await;
-    let b = TestServer::start(&bundle, &[]).await;
-    let client = cvp_client::Client::new(
-        &[a.url.clone(), b.url.clone()],
-        cvp_client::ClientOptions {
-            expand_dns: false,
-            initial_backoff: Duration::from_millis(20),
-            ..Default::default()
-        },
-    )
-    .unwrap();
+    let (a, b, client) = two_replicas(cvp_client::ClientOptions {
+        expand_dns: false,
+        initial_backoff: Duration::from_millis(20),
+        ..Default::default()
+    })
+    .await;
     let epoch = Instant::now();
     let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
         Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);

@@ -1,4 +1,5 @@
-"""Warm vs cold replans on the demo cell (docs/results.md, "Replanning"; no executor yet).
+"""Warm vs cold replans on the demo cell (docs/results.md, "Replanning"; one replan per episode: the
+closed loop with disturbances is cvp_train.closed_loop_eval).
 
 Per episode: a cold plan P0 from the start; `--executed` of its actions run in the simulator; the
 scene is then observed and replanned from that observation with P0 as the previous plan and its
@@ -81,8 +82,8 @@ def main(argv=None) -> int:
              "Produced by `scripts/demo-eval.sh replan_eval` (`training/cvp_train/replan_eval.py`); command:", "", "```", cmd, "```", "",
              f"- {time.strftime('%Y-%m-%d')}, {benchmark_cpu()}, {os.cpu_count()} CPUs, replans one at a time; wall time {(time.perf_counter() - t0) / 60:.1f} min",
              f"- {len(recs)} episodes (9 tasks × {a.episodes}); a cold plan of {a.factors} factors × {a.steps} steps, {a.executed} of its actions "
-             f"executed, then a replan from the observation with the next {a.frozen} actions frozen; no disturbance (the closed-loop "
-             "evaluation with disturbances and the controller-side executor are not built yet)",
+             f"executed, then a replan from the observation with the next {a.frozen} actions frozen; no disturbance (the closed loop "
+             "with disturbances: the section below)",
              "- success: the spliced trajectory (executed actions, then the replan's) reaches the goal; jump: xy distance from the last "
              "frozen action to the first new one", "",
              "| replan | denoising steps | latency p50 / p95 (s) | hand-over jump mean / max (cm) | frozen prefix bit-identical | success IND / OOD % |",

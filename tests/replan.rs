@@ -183,9 +183,13 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
         ..Default::default()
     })
     .await;
+    // The controller's clock: real time, which the test can move on (`jump`).
     let epoch = Instant::now();
-    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
-        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let jump = Arc::new(std::sync::atomic::AtomicI64::new(1_000_000_000));
+    let j = jump.clone();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> = Arc::new(move || {
+        epoch.elapsed().as_nanos() as i64 + j.load(std::sync::atomic::Ordering::SeqCst)
+    });
     let options = ExecutorOptions {
         request: image_request(options(3, 20, 7)),
         replan_every: 3,
@@ -267,29 +271,46 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
     );
     // Every action the executor handed out for an index is the one the current plan held then;
     // no index ran twice.
-    assert_eq!(commanded.len() as u64, s.moves);
+    let mut ran: Vec<u32> = commanded.keys().copied().collect();
+    ran.sort();
+    assert_eq!(
+        ran,
+        (0..s.moves as u32).collect::<Vec<_>>(),
+        "no index skipped"
+    );
 
     // No successor comes any more (the last replica goes): the plan runs out, the executor holds
     // and never hands out an action past valid_until.
+    // The replan in flight arrives; then the last replica goes, and no successor can come.
+    ex.wait_for_replan().await;
     b.stop().await.unwrap();
-    let mut reasons = vec![];
-    for _ in 0..100 {
-        let before = now_ns();
-        match ex.tick(&pose, || observe(0)) {
-            Command::Move { time_ns, .. } => {
-                let until = ex.plan().unwrap().schedule.as_ref().unwrap().valid_until_ns;
-                assert!(before < until && time_ns < until, "a stale action");
-            }
-            Command::Hold { reason, .. } => reasons.push(reason),
-        }
-        if reasons.contains(&HoldReason::Stale) {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    assert!(matches!(
+        ex.tick(&pose, || observe(0)),
+        Command::Move { .. }
+    ));
+    let plan = ex.plan().unwrap().clone();
+    let until = plan.schedule.as_ref().unwrap().valid_until_ns;
+    let at = |t: i64| {
+        let now = now_ns();
+        jump.fetch_add(t - now, std::sync::atomic::Ordering::SeqCst);
+    };
+    // 50 ms before valid_until an action of the plan still runs; at valid_until none does.
+    at(until - 50_000_000);
     assert!(
-        reasons.contains(&HoldReason::Stale),
-        "the plan's valid_until passed: {reasons:?}"
+        matches!(ex.tick(&pose, || observe(0)), Command::Move { .. }),
+        "actions are left before valid_until"
+    );
+    at(until);
+    let command = ex.tick(&pose, || observe(0));
+    assert!(
+        matches!(
+            command,
+            Command::Hold {
+                reason: HoldReason::Stale,
+                ..
+            }
+        ),
+        "at valid_until the plan is stale: {command:?}"
     );
     for _ in 0..3 {
         assert!(matches!(

@@ -8,7 +8,7 @@
 //! Replans are warm-started from the previous plan and carry it whole, so any replica serves
 //! them (README, "Closed-loop control"; docs/sampler.md, "Warm starts").
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use tokio::sync::oneshot;
@@ -94,6 +94,10 @@ pub struct ExecutorStats {
     pub deviation_replans: u64,
     /// Plans that arrived after the robot had passed their last action or their valid_until.
     pub stale_plans: u64,
+    /// Replans given up while still out: past the time their plan could have lasted.
+    pub abandoned_replans: u64,
+    /// SyncClock exchanges after the first (every 30 s, and after a clock error).
+    pub clock_resyncs: u64,
     /// Plans that arrived after their frozen prefix ran out (merged further in).
     pub overruns: u64,
     /// Wall-clock latency of each replan (s), and its denoising steps.
@@ -113,6 +117,8 @@ impl ExecutorStats {
 
 /// How many latencies the frozen prefix is sized from.
 const LATENCY_WINDOW: usize = 5;
+/// The clock offset is measured again this often (controller clock), and after a clock error.
+const RESYNC_EVERY_NS: i64 = 30_000_000_000;
 
 struct Active {
     plan: pb::PlanResult,
@@ -125,6 +131,9 @@ type Reply = (Result<pb::PlanResult, Status>, f64);
 
 struct Pending {
     reply: oneshot::Receiver<Reply>,
+    task: tokio::task::JoinHandle<()>,
+    /// Controller clock: past this the plan could no longer be used (its best valid_until).
+    give_up_ns: i64,
     /// Session index of the new plan's first action (a warm replan's), at the observation.
     first: u32,
     frozen: u32,
@@ -135,8 +144,13 @@ pub struct Executor {
     client: Client,
     options: ExecutorOptions,
     now_ns: ControllerClock,
-    clock: pb::ControllerClock,
+    /// The offset and round trip plans use; replans measure it again (`resync`).
+    clock: Arc<Mutex<pb::ControllerClock>>,
+    synced_at_ns: i64,
+    clock_suspect: bool,
     rate_hz: f64,
+    /// Actions per plan (the options' factors; the first plan's length).
+    plan_len: usize,
     clip_frames: u32,
     position: Option<[usize; 3]>,
     active: Option<Active>,
@@ -174,8 +188,11 @@ impl Executor {
             clip_frames: info.clip_frames,
             client,
             options,
+            synced_at_ns: now_ns(),
             now_ns,
-            clock,
+            clock: Arc::new(Mutex::new(clock)),
+            clock_suspect: false,
+            plan_len: 0,
             active: None,
             next_index: 0,
             since_replan: 0,
@@ -190,6 +207,7 @@ impl Executor {
         let request = executor.request(observation, pose, None);
         let plan = executor.client.plan(request, |_| {}).await?;
         executor.stats.cold_plans += 1;
+        executor.plan_len = plan.actions.len();
         executor.adopt(plan, 0, 0);
         Ok(executor)
     }
@@ -200,7 +218,7 @@ impl Executor {
 
     /// The clock offset and round trip the plans use.
     pub fn clock(&self) -> pb::ControllerClock {
-        self.clock
+        *self.clock.lock().unwrap()
     }
 
     /// The plan actions are taken from now.
@@ -218,7 +236,10 @@ impl Executor {
         if self.pending.is_none() {
             let deviated = self.deviation(pose) > self.options.deviation_m;
             let due = self.since_replan >= self.options.replan_every.max(1);
-            if self.active.is_none() || due || deviated {
+            let ran_out = self.active.as_ref().is_some_and(|a| {
+                self.next_index.saturating_sub(a.first_index) as usize >= a.plan.actions.len()
+            });
+            if self.active.is_none() || due || deviated || ran_out {
                 if deviated && !due {
                     self.stats.deviation_replans += 1;
                 }
@@ -263,7 +284,7 @@ impl Executor {
             replan,
             clock: Some(pb::ControllerClock {
                 observation_time_ns: (self.now_ns)(),
-                ..self.clock
+                ..self.clock()
             }),
             ..self.options.request.clone()
         }
@@ -309,18 +330,38 @@ impl Executor {
             (Some(a), Some(c)) => a.first_index + c.executed_actions,
             _ => self.next_index,
         };
-        let request = self.request(observation, pose, context);
-        let client = self.client.clone();
+        let mut request = self.request(observation, pose, context);
+        let resync = self.clock_suspect || now.saturating_sub(self.synced_at_ns) >= RESYNC_EVERY_NS;
+        if resync {
+            (self.synced_at_ns, self.clock_suspect) = (now, false);
+            self.stats.clock_resyncs += 1;
+        }
+        let (client, clock, now_ns) =
+            (self.client.clone(), self.clock.clone(), self.now_ns.clone());
+        let samples = self.options.clock_samples;
         let (tx, rx) = oneshot::channel();
-        self.runtime.spawn(async move {
+        let task = self.runtime.spawn(async move {
             let started = Instant::now();
+            if resync {
+                match client.sync_clock(|| now_ns(), samples).await {
+                    Ok(c) => *clock.lock().unwrap() = c,
+                    Err(s) => tracing::warn!("clock exchange failed, keeping the offset: {s}"),
+                }
+                let c = *clock.lock().unwrap();
+                if let Some(rc) = &mut request.clock {
+                    (rc.offset_ns, rc.round_trip_ns) = (c.offset_ns, c.round_trip_ns);
+                }
+            }
             let result = client.plan(request, |_| {}).await;
             let _ = tx.send((result, started.elapsed().as_secs_f64()));
         });
         self.stats.replans += 1;
         self.since_replan = 0;
+        let period_ns = (1e9 / self.rate_hz) as i64;
         self.pending = Some(Pending {
             reply: rx,
+            task,
+            give_up_ns: now.saturating_add(period_ns.saturating_mul(self.plan_len.max(1) as i64)),
             first,
             frozen,
             warm,
@@ -332,6 +373,13 @@ impl Executor {
             if let Some(p) = &mut self.pending {
                 let reply = match p.reply.try_recv() {
                     Ok(reply) => reply,
+                    Err(oneshot::error::TryRecvError::Empty) if now >= p.give_up_ns => {
+                        // Its plan would be stale on arrival: give up, a new plan can start.
+                        p.task.abort();
+                        self.pending = None;
+                        self.stats.abandoned_replans += 1;
+                        return;
+                    }
                     Err(oneshot::error::TryRecvError::Empty) => return,
                     Err(oneshot::error::TryRecvError::Closed) => {
                         (Err(Status::cancelled("the replan task was dropped")), 0.0)
@@ -354,14 +402,24 @@ impl Executor {
             Ok(plan) => plan,
             Err(status) => {
                 tracing::warn!(code = ?status.code(), "replan failed: {}", status.message());
+                // A server that finds the clock wrong (another replica's clock, drift): measure
+                // it again before the next plan.
+                if status.code() == tonic::Code::InvalidArgument
+                    && status.message().contains("clock.")
+                {
+                    self.clock_suspect = true;
+                }
                 self.stats.failed_replans += 1;
                 self.stats.last_error = Some(status.message().to_string());
                 return;
             }
         };
-        self.latencies.push(latency);
-        if self.latencies.len() > LATENCY_WINDOW {
-            self.latencies.remove(0);
+        // Warm replans size the frozen prefix (a cold plan's latency is not a replan's).
+        if warm {
+            self.latencies.push(latency);
+            if self.latencies.len() > LATENCY_WINDOW {
+                self.latencies.remove(0);
+            }
         }
         self.stats.replan_latencies_s.push(latency);
         self.stats.denoising_steps.push(plan.denoising_steps);

@@ -515,9 +515,12 @@ impl Client {
             };
             let t3 = now_ns();
             let (t1, t2) = (r.server_receive_ns, r.server_send_ns);
+            // Saturating: a server's nonsense times must not overflow.
             let sample = pb::ControllerClock {
-                offset_ns: ((t1 - t0) + (t2 - t3)) / 2,
-                round_trip_ns: ((t3 - t0) - (t2 - t1)).max(0),
+                offset_ns: (t1.saturating_sub(t0) / 2).saturating_add(t2.saturating_sub(t3) / 2),
+                round_trip_ns: (t3.saturating_sub(t0))
+                    .saturating_sub(t2.saturating_sub(t1))
+                    .max(0),
                 observation_time_ns: 0,
             };
             if best.is_none_or(|b| sample.round_trip_ns < b.round_trip_ns) {

@@ -108,7 +108,8 @@ pub fn preview(p: PlanPreview) -> pb::Preview {
 }
 
 /// A plan's id: the first 128 bits of SHA-256 over the bundle hash, the latent plan (shape and
-/// data) and the actions' indices and values, in hex (replans check their previous plan by it).
+/// data) and the actions' values, in hex (not their indices or times: a client that keeps only
+/// the values, or a replica of the version before them, names the same plan) (replans check their previous plan by it).
 pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -> String {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
@@ -120,7 +121,6 @@ pub fn plan_id(bundle_hash: &str, latent: &pb::Tensor, actions: &[pb::Action]) -
         h.update(v.to_le_bytes());
     }
     for a in actions {
-        h.update(a.index.to_le_bytes());
         h.update((a.values.len() as u64).to_le_bytes());
         for v in &a.values {
             h.update(v.to_le_bytes());

@@ -106,9 +106,10 @@ impl Schedule {
         rate: f64,
         completed_server_ns: i64,
     ) -> pb::PlanSchedule {
+        // Saturating: a hostile clock that passed the checks near i64's ends cannot overflow.
         let period_ns = (1e9 / rate).round() as i64;
         for (k, a) in actions.iter_mut().enumerate() {
-            a.index = self.first_action_index + k as u32;
+            a.index = self.first_action_index.saturating_add(k as u32);
         }
         let mut schedule = pb::PlanSchedule {
             clock: self.clock,
@@ -117,20 +118,30 @@ impl Schedule {
             ..Default::default()
         };
         if let Some(c) = &self.clock {
-            let to_controller = |server_ns: i64| server_ns - c.offset_ns;
+            let to_controller = |server_ns: i64| server_ns.saturating_sub(c.offset_ns);
+            let after = |k: usize| {
+                schedule_start(self.replan, c, to_controller(completed_server_ns))
+                    .saturating_add((k as i64).saturating_mul(period_ns))
+            };
             schedule.received_ns = to_controller(self.received_server_ns);
             schedule.completed_ns = to_controller(completed_server_ns);
-            schedule.first_action_ns = if self.replan {
-                c.observation_time_ns
-            } else {
-                schedule.completed_ns + c.round_trip_ns / 2
-            };
+            schedule.first_action_ns = after(0);
             for (k, a) in actions.iter_mut().enumerate() {
-                a.time_ns = schedule.first_action_ns + k as i64 * period_ns;
+                a.time_ns = after(k);
             }
-            schedule.valid_until_ns = schedule.first_action_ns + actions.len() as i64 * period_ns;
+            schedule.valid_until_ns = after(actions.len());
         }
         schedule
+    }
+}
+
+/// When a plan's first action runs, controller clock: a replan's at its observation (its frozen
+/// prefix runs from there), a cold plan's at its expected arrival.
+fn schedule_start(replan: bool, c: &pb::ControllerClock, completed_ns: i64) -> i64 {
+    if replan {
+        c.observation_time_ns
+    } else {
+        completed_ns.saturating_add(c.round_trip_ns / 2)
     }
 }
 
@@ -174,6 +185,17 @@ mod tests {
         );
         // No clock: nothing to check.
         assert!(Schedule::new(None, 0, false, NOW).is_ok());
+        // Accepted clocks near i64's ends, and the last indices, stamp without overflowing.
+        let mut actions = vec![pb::Action::default(); 20];
+        for (obs, offset) in [(i64::MAX - 10, NOW - (i64::MAX - 10)), (i64::MIN + 10, 0)] {
+            if let Ok(s) = Schedule::new(Some(clock(offset, 0, obs)), u32::MAX - 3, true, NOW) {
+                s.stamp(&mut actions, 10.0, i64::MAX);
+            }
+            let cold = Schedule::new(Some(clock(offset, 0, obs)), 0, false, NOW);
+            if let Ok(s) = cold {
+                s.stamp(&mut actions, 10.0, i64::MIN);
+            }
+        }
     }
 
     #[test]

@@ -293,6 +293,7 @@ impl Limits {
             .first()
             .map_or(0, |a| a.index)
             .checked_add(k as u32)
+            .filter(|first| first.checked_add(new_actions as u32).is_some())
             .ok_or_else(|| invalid("replan.previous.actions", "index overflows".into()))?;
         Ok(Replan {
             warm,
@@ -857,9 +858,17 @@ control_rate_hz = 10.0"#,
 
         fn check(request: pb::PlanRequest) {
             for tokenizer in [true, false] {
-                if let Err(e) = limits(tokenizer).validate(request.clone()) {
-                    let (field, message) = (e.field(), e.to_string());
-                    assert!(!field.is_empty() && message.contains(field), "{message}");
+                match limits(tokenizer).validate(request.clone()) {
+                    Err(e) => {
+                        let (field, message) = (e.field(), e.to_string());
+                        assert!(!field.is_empty() && message.contains(field), "{message}");
+                    }
+                    // What is accepted is also stamped without overflowing (the longest plan).
+                    Ok(v) => {
+                        let mut actions = vec![pb::Action::default(); 16 * 7];
+                        let now = crate::schedule::server_now_ns();
+                        v.schedule.stamp(&mut actions, 10.0, now);
+                    }
                 }
             }
         }

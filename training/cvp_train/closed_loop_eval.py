@@ -73,7 +73,8 @@ def delay_ticks(latency: float, rate_hz: float = world.CONTROL_RATE_HZ) -> int:
 def frozen_count(latencies: list[float], default_latency: float, remaining: int,
                  rate_hz: float = world.CONTROL_RATE_HZ, cap: int = CLIP_FRAMES - 1, window: int = 5) -> int:
     """F: the ticks the next replan is expected to take (the largest of the last `window` measured
-    replan latencies, `default_latency` before any), at least 1, at most `cap` and `remaining`."""
+    replan latencies, `default_latency` before any), at least 1 while actions remain, at most `cap` and
+    `remaining`."""
     est = max(latencies[-window:]) if latencies else default_latency
     return max(0, min(delay_ticks(est, rate_hz), cap, remaining))
 
@@ -187,7 +188,8 @@ class Controller:
         old = self.plan
         k = self.index
         remaining = len(old.actions) - k
-        f = frozen_count(self.replan_latencies, self.default_latency, remaining, self.rate)
+        # The server's cap: at most the actions left and fewer than the new plan's (same length).
+        f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate)
         pose = world.pose_action(self.state.ee, self.state.grip)
         new = self.planner(self.state.copy(), pose, old, k, f)
         self.replan_latencies.append(new.latency)

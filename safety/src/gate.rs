@@ -453,6 +453,22 @@ fn tighten(limit: f64) -> f64 {
     limit * (1.0 - 1e-5) - 1e-6
 }
 
+/// A step's limits as convex sets (tightened): |d| <= `radius` (step and velocity), and, after a
+/// previous step, |d - previous| <= `accel_radius` (acceleration).
+fn step_sets(radius: f64, accel_radius: f64, previous: Option<[f64; 3]>) -> Vec<ConvexSet> {
+    let mut sets = vec![ConvexSet::Ball {
+        centre: [0.0; 3],
+        radius: tighten(radius),
+    }];
+    if let Some(centre) = previous {
+        sets.push(ConvexSet::Ball {
+            centre,
+            radius: tighten(accel_radius),
+        });
+    }
+    sets
+}
+
 /// `v` as the nearest f32 within `[lo, hi]` (both as f64).
 fn f32_within(v: f64, lo: f64, hi: f64) -> f32 {
     let mut x = v.clamp(lo, hi) as f32;
@@ -537,17 +553,8 @@ fn clip_from(
                     if first {
                         radius = radius.min(p.max_start_distance_m);
                     }
-                    let mut sets = vec![ConvexSet::Ball {
-                        centre: [0.0; 3],
-                        radius: tighten(radius),
-                    }];
-                    if let Some(step) = prev.step {
-                        let r = tighten(p.max_linear_acceleration_m_s2 * dt * dt);
-                        sets.push(ConvexSet::Ball {
-                            centre: step,
-                            radius: r,
-                        });
-                    }
+                    let accel = p.max_linear_acceleration_m_s2 * dt * dt;
+                    let mut sets = step_sets(radius, accel, prev.step);
                     sets.push(ConvexSet::Box {
                         min: g::sub(lo, before),
                         max: g::sub(hi, before),
@@ -580,17 +587,8 @@ fn clip_from(
                         let radius = p
                             .max_rotation_step_rad
                             .min(p.max_angular_velocity_rad_s * dt);
-                        let mut sets = vec![ConvexSet::Ball {
-                            centre: [0.0; 3],
-                            radius: tighten(radius),
-                        }];
-                        if let Some(omega) = prev.omega {
-                            let r = tighten(p.max_angular_acceleration_rad_s2 * dt * dt);
-                            sets.push(ConvexSet::Ball {
-                                centre: omega,
-                                radius: r,
-                            });
-                        }
+                        let accel = p.max_angular_acceleration_rad_s2 * dt * dt;
+                        let sets = step_sets(radius, accel, prev.omega);
                         let w = g::project_onto_intersection(
                             g::rotation_between(before, qn),
                             &sets,

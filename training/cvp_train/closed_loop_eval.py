@@ -267,25 +267,14 @@ class GrpcPlanner:
 
     def __call__(self, state, pose, previous, executed, frozen) -> Plan:
         from . import benchmark
+        from .replan_eval import request
 
         if previous is None and self.first is not None:
             return self.first
-        pb = self.b.pb
         seed = self.seed if previous is None else self.seed + 1 + self.replans
-        opts = pb.PlanOptions(factors=self.args.factors, sampling_steps=self.args.steps, seed=seed)
-        req = pb.PlanRequest(start=pb.Observation(encoded_image=benchmark.png_bytes(world.render(state))),
-                             goal=pb.Observation(encoded_image=self.goal_png), options=opts,
-                             current_pose=[float(v) for v in pose])
-        if previous is not None:
-            self.replans += 1
-            r = previous.ref
-            req.replan.previous.plan_id = r.plan_id
-            req.replan.previous.latent_plan.CopyFrom(r.latent_plan)
-            req.replan.previous.actions.extend(r.actions)
-            req.replan.executed_actions = executed
-            req.replan.frozen_actions = frozen
-            if self.level is not None:
-                req.replan.warm_start_level = self.level
+        self.replans += previous is not None
+        req = request(self.b.pb, benchmark.png_bytes(world.render(state)), self.goal_png, self.args, seed, pose,
+                      None if previous is None else previous.ref, executed, frozen, self.level)
         t0 = time.perf_counter()
         r = self.b.stub.PlanOnce(req, timeout=600)
         latency = time.perf_counter() - t0

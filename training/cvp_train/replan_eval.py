@@ -23,7 +23,9 @@ from . import benchmark, world
 from .safety_eval import benchmark_cpu, write_results_section
 
 
-def request(pb, s_png, g_png, args, seed, current, previous=None, level=None):
+def request(pb, s_png, g_png, args, seed, current, previous=None, executed=0, frozen=0, level=None):
+    """A plan request from a start and a goal PNG; with `previous` (a PlanResult) a replan of it
+    (`level` None: the server's default warm start). Also used by cvp_train.closed_loop_eval."""
     opts = pb.PlanOptions(factors=args.factors, sampling_steps=args.steps, seed=seed)
     req = pb.PlanRequest(start=pb.Observation(encoded_image=s_png), goal=pb.Observation(encoded_image=g_png),
                          options=opts, current_pose=[float(v) for v in current])
@@ -31,9 +33,10 @@ def request(pb, s_png, g_png, args, seed, current, previous=None, level=None):
         req.replan.previous.plan_id = previous.plan_id
         req.replan.previous.latent_plan.CopyFrom(previous.latent_plan)
         req.replan.previous.actions.extend(previous.actions)
-        req.replan.executed_actions = args.executed
-        req.replan.frozen_actions = args.frozen
-        req.replan.warm_start_level = level
+        req.replan.executed_actions = executed
+        req.replan.frozen_actions = frozen
+        if level is not None:
+            req.replan.warm_start_level = level
     return req
 
 
@@ -51,7 +54,7 @@ def episode(backend, args, i, j, e):
     out = {"ind": world.in_distribution(i, j)}
     for name, level in (("warm", args.level), ("cold", 1.0)):
         t0 = time.perf_counter()
-        r = stub.PlanOnce(request(pb, obs, g_png, args, seed + 1, current, p0, level), timeout=600)
+        r = stub.PlanOnce(request(pb, obs, g_png, args, seed + 1, current, p0, args.executed, args.frozen, level), timeout=600)
         latency = time.perf_counter() - t0
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
         f = args.frozen

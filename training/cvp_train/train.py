@@ -160,6 +160,24 @@ class Run:
         torch.save(state, tmp)
         os.replace(tmp, p)
 
+    def resume(self, stage: str, total: int, modules: dict, opt, rng, log) -> dict | None:
+        """Loads `stage`'s checkpoint into `modules` (checkpoint key -> module), the optimizer and
+        the RNGs, and returns it (None: no checkpoint, start at step 0)."""
+        st = self.load(stage)
+        if st is None:
+            return None
+        for key, m in modules.items():
+            m.load_state_dict(st[key])
+        opt.load_state_dict(st["opt"])
+        _set_rng_state(rng, st["rng"], self.device)
+        log(f"{stage}: resumed at step {int(st['step'])}/{total}")
+        return st
+
+    def checkpoint(self, step: int, modules: dict, opt, rng, **extra) -> dict:
+        """The state `resume` loads: step, modules, optimizer, RNGs and `extra`."""
+        return {"step": step, **{k: _cpu_state(m) for k, m in modules.items()}, "opt": _opt_state_cpu(opt),
+                "rng": _rng_state(rng, self.device), **extra}
+
     def bar(self, stage: str, start: int, total: int):
         if not self.progress:
             return range(start, total)
@@ -262,19 +280,12 @@ def train_tokenizer(
     bg = torch.from_numpy(to_model_input(np.asarray(background)[None].astype(np.uint8))).to(dev)
     states = torch.from_numpy(np.asarray(probe_targets, np.float32)).to(dev)
     n = len(ds.frames)
-    start = 0
-    st = run.load("tokenizer")
-    if st is not None:
-        enc.load_state_dict(st["enc"])
-        dec.load_state_dict(st["dec"])
-        probe.load_state_dict(st["probe"])
-        opt.load_state_dict(st["opt"])
-        _set_rng_state(rng, st["rng"], run.device)
-        start = int(st["step"])
-        log(f"tokenizer: resumed at step {start}/{cfg.tok_steps}")
+    modules = {"enc": enc, "dec": dec, "probe": probe}
+    st = run.resume("tokenizer", cfg.tok_steps, modules, opt, rng, log)
+    start = int(st["step"]) if st else 0
 
     def snapshot(step):
-        return {"step": step, "enc": _cpu_state(enc), "dec": _cpu_state(dec), "probe": _cpu_state(probe), "opt": _opt_state_cpu(opt), "rng": _rng_state(rng, run.device)}
+        return run.checkpoint(step, modules, opt, rng)
 
     t0 = time.time()
     for it in run.bar("tokenizer", start, cfg.tok_steps):
@@ -352,19 +363,14 @@ def train_dit(lat: torch.Tensor, ds: Dataset, cfg: TrainConfig, log: Logger, run
     ar = np.arange(cfg.clip_frames)
     sab, s1m = model.sqrt_ab, model.sqrt_1mab
     running = 0.0
-    start = 0
-    st = run.load("dit")
-    if st is not None:
-        model.load_state_dict(st["online"])
-        ema.load_state_dict(st["ema"])
-        opt.load_state_dict(st["opt"])
-        _set_rng_state(rng, st["rng"], run.device)
+    modules = {"online": model, "ema": ema}
+    st = run.resume("dit", cfg.dit_steps, modules, opt, rng, log)
+    start = int(st["step"]) if st else 0
+    if st:
         running = float(st["running"])
-        start = int(st["step"])
-        log(f"dit: resumed at step {start}/{cfg.dit_steps}")
 
     def snapshot(step):
-        return {"step": step, "online": _cpu_state(model), "ema": _cpu_state(ema), "opt": _opt_state_cpu(opt), "rng": _rng_state(rng, run.device), "running": running}
+        return run.checkpoint(step, modules, opt, rng, running=running)
 
     t0 = time.time()
     for it in run.bar("dit", start, cfg.dit_steps):
@@ -428,17 +434,12 @@ def train_idm(
     opt = torch.optim.Adam(idm.parameters(), lr=cfg.idm_lr)
     tr = ds.transitions()
     acts = torch.from_numpy(normalise_actions(ds.actions, action_min, action_max)).to(dev)
-    start = 0
-    st = run.load("idm")
-    if st is not None:
-        idm.load_state_dict(st["idm"])
-        opt.load_state_dict(st["opt"])
-        _set_rng_state(rng, st["rng"], run.device)
-        start = int(st["step"])
-        log(f"idm: resumed at step {start}/{cfg.idm_steps}")
+    modules = {"idm": idm}
+    st = run.resume("idm", cfg.idm_steps, modules, opt, rng, log)
+    start = int(st["step"]) if st else 0
 
     def snapshot(step):
-        return {"step": step, "idm": _cpu_state(idm), "opt": _opt_state_cpu(opt), "rng": _rng_state(rng, run.device)}
+        return run.checkpoint(step, modules, opt, rng)
 
     t0 = time.time()
     for it in run.bar("idm", start, cfg.idm_steps):

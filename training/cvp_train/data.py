@@ -43,7 +43,13 @@ def generate(demos_per_pair: int, seed: int, cfg: world.DemoConfig = world.DemoC
         for i in range(world.N_CONFIGS):
             j = i  # IND only
             s, g = world.sample_task(rng, i, j)
-            fr, ac, st = world.expert_demo(rng, s, g, cfg)
+            approach = None
+            if cfg.approach_fraction > 0 and rng.uniform() < cfg.approach_fraction:
+                # where a push leaves the cube: up to approach_radius beyond the usual start poses
+                while world.collides(s := world.sample_pose(rng, world.START_NOMINAL[i], world.POSE_RADIUS + cfg.approach_radius)):
+                    pass
+                approach = world.approach_start(rng, s, cfg.approach_radius)
+            fr, ac, st = world.expert_demo(rng, s, g, cfg, approach)
             frames.append(fr)
             states.append(np.stack([world.state_vector(x) for x in st]))
             actions.append(np.concatenate([ac, ac[-1:]], 0).astype(np.float32))

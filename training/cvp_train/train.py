@@ -32,6 +32,10 @@ class TrainConfig:
     demos_per_pair: int = 200
     speed_min: float = 0.045
     speed_max: float = 0.085
+    # demos whose gripper starts up to approach_radius from the cube and moves to it first (the
+    # state after a push of the cube before the grasp; issue 18), as a fraction of all demos
+    approach_fraction: float = 0.0
+    approach_radius: float = 0.10
     latent_channels: int = 4
     latent_hw: int = 4
     latent_scale: float = 0.5

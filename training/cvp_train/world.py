@@ -220,8 +220,10 @@ def step(state: State, action) -> State:
     return s
 
 
-def initial_state(start_pose: np.ndarray) -> State:
-    return State(np.array(start_pose, np.float64), 1.0, np.array(start_pose, np.float64), False)
+def initial_state(start_pose: np.ndarray, ee=None) -> State:
+    """The cube at `start_pose`, the open gripper on it (or at `ee`)."""
+    ee = start_pose if ee is None else ee
+    return State(np.array(ee, np.float64), 1.0, np.array(start_pose, np.float64), False)
 
 
 def goal_state(goal_pose: np.ndarray) -> State:
@@ -263,15 +265,31 @@ class DemoConfig:
     speed_max: float = 0.085
     gate_jitter: float = 0.02
     max_dwell: int = 2
+    approach_fraction: float = 0.0  # see TrainConfig.approach_fraction
+    approach_radius: float = 0.10
 
 
-def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig = DemoConfig()):
-    """Scripted demonstration start -> left gate -> hub -> right gate -> goal with grasp / release.
+def approach_start(rng: np.random.Generator, cube: np.ndarray, radius: float) -> np.ndarray:
+    """A gripper position 3 cm .. `radius` from the cube, clear of walls and the rim, from which a
+    straight move to the cube is collision-free."""
+    for _ in range(100):
+        ang = rng.uniform(0.0, 2 * math.pi)
+        rad = rng.uniform(0.03, max(radius, 0.03))
+        p = cube + rad * np.array([math.cos(ang), math.sin(ang)])
+        if not any(collides(p + (cube - p) * (k / 10)) for k in range(11)):
+            return p
+    return np.array(cube, np.float64)
+
+
+def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig = DemoConfig(), approach_from=None):
+    """Scripted demonstration start -> left gate -> hub -> right gate -> goal with grasp / release;
+    with `approach_from`, the open gripper starts there and first moves to the cube.
 
     Returns (frames uint8 [F, H, W, 3], actions [F-1, 8], states).
     """
     start_pose = np.asarray(start_pose, np.float64)
     goal_pose = np.asarray(goal_pose, np.float64)
+    ee0 = start_pose if approach_from is None else np.asarray(approach_from, np.float64)
     w1 = np.array([-GATE_X, rng.uniform(-cfg.gate_jitter, cfg.gate_jitter)])
     w2 = np.array([GATE_X, rng.uniform(-cfg.gate_jitter, cfg.gate_jitter)])
     pts = [start_pose, w1, w2, goal_pose]
@@ -290,6 +308,10 @@ def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig
         return pts[-1]
 
     targets: list[tuple[np.ndarray, float]] = []
+    reach = float(np.hypot(*(start_pose - ee0)))
+    if reach > 0:
+        n = max(1, int(math.ceil(reach / v)))
+        targets += [(ee0 + (k / n) * (start_pose - ee0), 1.0) for k in range(1, n + 1)]
     for _ in range(int(rng.integers(0, cfg.max_dwell + 1))):
         targets.append((start_pose, 1.0))
     targets += [(start_pose, 0.5), (start_pose, 0.0)]
@@ -299,7 +321,7 @@ def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig
     for _ in range(int(rng.integers(0, cfg.max_dwell + 1))):
         targets.append((goal_pose, 1.0))
 
-    s = initial_state(start_pose)
+    s = initial_state(start_pose, ee0)
     states = [s]
     actions = []
     for p, g in targets:

@@ -39,3 +39,29 @@ def test_simulator_semantics():
     img = world.render(s1)
     assert img.shape == (64, 64, 3)
     assert not np.array_equal(world.render(s), img)  # gripper state is visible
+
+
+def test_approach_demos_start_away_from_the_cube_and_grasp_it():
+    """TrainConfig.approach_fraction: the open gripper starts 3 cm .. radius from a cube that may
+    lie beyond the usual start poses, moves to it without a collision, then carries it as usual."""
+    from cvp_train import data
+
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        s = world.sample_pose(rng, world.START_NOMINAL[i], world.POSE_RADIUS + 0.10)
+        if world.collides(s):
+            continue
+        g = world.sample_pose(rng, world.GOAL_NOMINAL[i])
+        a = world.approach_start(rng, s, 0.10)
+        assert 0.03 - 1e-9 <= np.hypot(*(a - s)) <= 0.10 + 1e-9
+        fr, ac, st = world.expert_demo(rng, s, g, approach_from=a)
+        assert np.allclose(st[0].ee, a) and not st[0].held and st[0].grip == 1.0
+        assert all(x.grip == 1.0 for x in st[: int(np.ceil(np.hypot(*(a - s)) / 0.085))])
+        assert world.success(st[-1], g) and not any(x.collided for x in st)
+    # some demos approach, the rest are the plain ones; without approach demos the data is as before
+    mixed = data.generate(10, 5, world.DemoConfig(approach_fraction=0.5))
+    starts = mixed.states[mixed.offsets[:-1]]
+    away = np.hypot(starts[:, 0] - starts[:, 3], starts[:, 1] - starts[:, 4]) > 0.02
+    assert 0 < away.sum() < len(away)
+    plain, default = data.generate(2, 5, world.DemoConfig(approach_fraction=0.0)), data.generate(2, 5)
+    assert np.array_equal(plain.frames, default.frames) and np.array_equal(plain.actions, default.actions)

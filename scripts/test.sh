@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Every test: Rust unit + integration tests, Python tests, deploy checks, Prometheus scrape test.
+# Every test: Rust unit + integration tests, Python tests, deploy checks, Prometheus scrape test,
+# a short fuzz run.
 # This is the README's test command; .ci/run calls it.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -42,5 +43,7 @@ if [ -x scripts/prometheus-it.sh ]; then
   echo "== Prometheus scrape of a running cvp-server"
   bash scripts/metrics-scrape-test.sh
 fi
+echo "== fuzz (libFuzzer, coverage-guided, 30 s per target from the committed corpus)"
+bash scripts/fuzz.sh 30
 echo "== all tests passed"
 echo "rust: $rust_passed passed, $rust_failed failed"

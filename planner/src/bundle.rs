@@ -108,6 +108,40 @@ fn default_layout() -> Vec<String> {
         .to_vec()
 }
 
+impl Manifest {
+    /// Parses `bundle.toml` and checks what the loader relies on; the error says what is wrong.
+    pub fn parse(text: &str) -> std::result::Result<Manifest, String> {
+        let m: Manifest = toml::from_str(text).map_err(|e| format!("invalid manifest: {e}"))?;
+        let d = &m.denoiser;
+        if d.schedule.kind != "cosine" {
+            return Err(format!(
+                "schedule kind '{}' unsupported (expected 'cosine')",
+                d.schedule.kind
+            ));
+        }
+        if d.clip_frames < 2 || d.schedule.train_steps < 2 || d.latent_shape.iter().any(|&s| s < 1)
+        {
+            return Err(
+                "need clip_frames >= 2, train_steps >= 2 and a positive latent_shape".into(),
+            );
+        }
+        if !(1..=d.schedule.train_steps).contains(&d.default_sampling_steps) {
+            return Err("default_sampling_steps must be in 1..=train_steps".into());
+        }
+        let idm = &m.inverse_dynamics;
+        let a = idm.action_layout.len();
+        if a == 0 || idm.action_min.len() != a || idm.action_max.len() != a {
+            return Err(format!(
+                "action_min ({}), action_max ({}) and action_layout ({a}) must have the same non-zero length",
+                idm.action_min.len(), idm.action_max.len()));
+        }
+        if !(idm.control_rate_hz.is_finite() && idm.control_rate_hz > 0.0) {
+            return Err("control_rate_hz must be positive and finite".into());
+        }
+        Ok(m)
+    }
+}
+
 /// A TorchScript module on a device, run in its precision with float32 in and out.
 pub struct TorchModule {
     pub name: &'static str,
@@ -278,52 +312,16 @@ impl Bundle {
         let path = dir.join("bundle.toml");
         let text = std::fs::read_to_string(&path)
             .map_err(|e| PlannerError::bundle(&path, format!("cannot read manifest: {e}")))?;
-        toml::from_str(&text)
-            .map_err(|e| PlannerError::bundle(&path, format!("invalid manifest: {e}")))
+        Manifest::parse(&text).map_err(|e| PlannerError::bundle(&path, e))
     }
 
     /// Loads every module on `device` and validates the interfaces with a warm-up forward.
     pub fn load(dir: impl AsRef<Path>, device: Device) -> Result<Self> {
         let dir = dir.as_ref().to_path_buf();
         let manifest = Self::read_manifest(&dir)?;
-        let manifest_path = dir.join("bundle.toml");
         let d = &manifest.denoiser;
-        if d.schedule.kind != "cosine" {
-            return Err(PlannerError::bundle(
-                &manifest_path,
-                format!(
-                    "schedule kind '{}' unsupported (expected 'cosine')",
-                    d.schedule.kind
-                ),
-            ));
-        }
-        if d.clip_frames < 2 || d.schedule.train_steps < 2 || d.latent_shape.iter().any(|&s| s < 1)
-        {
-            return Err(PlannerError::bundle(
-                &manifest_path,
-                "need clip_frames >= 2, train_steps >= 2 and a positive latent_shape",
-            ));
-        }
-        if !(1..=d.schedule.train_steps).contains(&d.default_sampling_steps) {
-            return Err(PlannerError::bundle(
-                &manifest_path,
-                "default_sampling_steps must be in 1..=train_steps",
-            ));
-        }
         let idm = &manifest.inverse_dynamics;
         let a = idm.action_layout.len();
-        if a == 0 || idm.action_min.len() != a || idm.action_max.len() != a {
-            return Err(PlannerError::bundle(&manifest_path, format!(
-                "action_min ({}), action_max ({}) and action_layout ({a}) must have the same non-zero length",
-                idm.action_min.len(), idm.action_max.len())));
-        }
-        if idm.control_rate_hz.is_nan() || idm.control_rate_hz <= 0.0 {
-            return Err(PlannerError::bundle(
-                &manifest_path,
-                "control_rate_hz must be positive",
-            ));
-        }
-
         let hash = bundle_hash(&dir, &manifest)?;
         let [c, h, w] = d.latent_shape;
         let t = d.clip_frames as i64;

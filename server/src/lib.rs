@@ -7,6 +7,7 @@ pub mod convert;
 pub mod deadline;
 pub mod engine;
 pub mod error;
+pub mod fuzzing;
 pub mod metrics;
 pub mod safety;
 pub mod schedule;

@@ -380,32 +380,13 @@ mod tests {
 
     /// The demo bundle's shape: 64x64 images, latent frames [4, 4, 4], 500 train steps.
     fn limits(tokenizer: bool) -> Limits {
-        Limits {
-            max_factors: 16,
-            train_steps: 500,
-            default_steps: 50,
-            latent_shape: [4, 4, 4],
-            image_size: tokenizer.then_some((64, 64)),
-            image: ImageLimits {
+        crate::fuzzing::demo_limits(
+            tokenizer,
+            ImageLimits {
                 max_pixels: 4096,
                 max_bytes: 1 << 16,
             },
-            safety: Arc::new(demo_profiles()),
-            clip_frames: 8,
-            bundle_hash: "test-bundle".into(),
-        }
-    }
-
-    fn demo_profiles() -> SafetyProfiles {
-        let idm: cvp_planner::bundle::InverseDynamicsManifest = toml::from_str(
-            r#"model = "idm.jit"
-action_min = [-0.5, -0.5, 0.0, -1.0, -1.0, -1.0, -1.0, 0.0]
-action_max = [0.5, 0.5, 0.3, 1.0, 1.0, 1.0, 1.0, 1.0]
-control_rate_hz = 10.0"#,
         )
-        .unwrap();
-        let cell: toml::Table = toml::from_str("name = \"cell\"\npolicy = \"clip\"").unwrap();
-        SafetyProfiles::load(&idm, Some(&cell), &[], None).unwrap()
     }
 
     fn latent(shape: &[i64], value: f32) -> Option<pb::Observation> {
@@ -858,18 +839,7 @@ control_rate_hz = 10.0"#,
 
         fn check(request: pb::PlanRequest) {
             for tokenizer in [true, false] {
-                match limits(tokenizer).validate(request.clone()) {
-                    Err(e) => {
-                        let (field, message) = (e.field(), e.to_string());
-                        assert!(!field.is_empty() && message.contains(field), "{message}");
-                    }
-                    // What is accepted is also stamped without overflowing (the longest plan).
-                    Ok(v) => {
-                        let mut actions = vec![pb::Action::default(); 16 * 7];
-                        let now = crate::schedule::server_now_ns();
-                        v.schedule.stamp(&mut actions, 10.0, now);
-                    }
-                }
+                crate::fuzzing::validate_and_stamp(&limits(tokenizer), request.clone());
             }
         }
 

@@ -5,35 +5,17 @@ random-weight bundle with the demo interfaces; skipped when no binary is built.
 """
 
 import os
-import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import running_server
 from cvp_train import reference as ref
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-
-
-def _server_bin():
-    env = os.environ.get("CVP_SERVER_BIN")
-    if env:
-        return env
-    for prof in ("release", "debug"):
-        p = os.path.join(REPO, "target", prof, "cvp-server")
-        if os.path.exists(p):
-            return p
-    return None
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module", params=["tiny-dit", "mlp-silu-traced"])
@@ -49,37 +31,8 @@ def parity_bundle(request, tiny_bundle, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(parity_bundle):
-    tiny_bundle = parity_bundle
-    binary = _server_bin()
-    if binary is None:
-        pytest.skip("cvp-server is not built")
-    port = _free_port()
-    log = open(os.path.join(tiny_bundle, "..", "server.log"), "w")
-    proc = subprocess.Popen([binary, "--bundle", tiny_bundle, "--listen", f"127.0.0.1:{port}", "--metrics-listen", "off", "--threads", "1"],
-                            stdout=log, stderr=subprocess.STDOUT)
-    try:
-        from cvp_train.benchmark import GrpcBackend
-
-        deadline = time.time() + 180
-        be = None
-        while time.time() < deadline:
-            if proc.poll() is not None:
-                pytest.fail(f"cvp-server exited ({proc.returncode}); see {log.name}")
-            try:
-                be = GrpcBackend(f"127.0.0.1:{port}")
-                break
-            except Exception:
-                time.sleep(0.5)
-        if be is None:
-            pytest.fail("cvp-server did not become ready")
+    with running_server(parity_bundle, "--metrics-listen", "off", "--threads", "1") as be:
         yield be
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
 
 
 @pytest.mark.parametrize("factors,steps,seed", [(3, 12, 7), (2, 5, 2**63 + 12345), (1, 3, 0)])

@@ -20,10 +20,17 @@ work=$(mktemp -d)
 burners=()
 stop_burners() { for p in "${burners[@]}"; do kill "$p" 2>/dev/null || true; done; burners=(); }
 trap 'stop_burners; rm -rf "$work"' EXIT
-for load in 0 1 2; do
+# Passes interleave the loads: every configuration runs idle, +1 and +2 busy back to back, and
+# again in the next pass, so that a drift of the host (a neighbour on the hypervisor) lands on all
+# three sides of a ratio alike. Each run does `rounds / passes` rounds; the table merges them.
+start_burners() {
   stop_burners
-  for _ in $(seq 1 "$load"); do python3 -c 'while True: pass' & burners+=($!); done
-  sleep 1
+  for _ in $(seq 1 "$1"); do python3 -c 'while True: pass' & burners+=($!); done
+  sleep 0.5
+}
+passes=$(( rounds < 2 ? 1 : 2 ))
+per_run=$(( (rounds + passes - 1) / passes ))
+for pass in $(seq 1 "$passes"); do
   for threads in 2 1; do
     for policy in default passive; do
       [ "$threads" = 1 ] && [ "$policy" = passive ] && continue  # one thread: no team to wait
@@ -32,11 +39,14 @@ for load in 0 1 2; do
       # factors:batch -- the batch side of 3:3 is the 3 x 3 workload; 9 and 12 run alone.
       for workload in 3:3 9:1 12:1; do
         f="${workload%%:*}" b="${workload##*:}"
-        echo "contention: $load busy, --threads $threads, OMP_WAIT_POLICY $policy, $f factors x $b" >&2
-        env "${env_policy[@]}" ./target/release/cvp-bench --bundle "$bundle" --factors "$f" \
-          --steps "$steps" --threads "$threads" --batch "$b" --repeats "$rounds" \
-          --start examples/start.png --goal examples/goal.png --compare-execution \
-          > "$work/load$load-t$threads-$policy-f$f.json"
+        for load in 0 1 2; do
+          start_burners "$load"
+          echo "contention: pass $pass, $load busy, --threads $threads, OMP_WAIT_POLICY $policy, $f factors x $b" >&2
+          env "${env_policy[@]}" ./target/release/cvp-bench --bundle "$bundle" --factors "$f" \
+            --steps "$steps" --threads "$threads" --batch "$b" --repeats "$per_run" \
+            --start examples/start.png --goal examples/goal.png --compare-execution \
+            > "$work/load$load-t$threads-$policy-f$f-pass$pass.json"
+        done
       done
     done
   done
@@ -50,7 +60,11 @@ from bench_stats import cpu_model, interval  # noqa: E402
 work, bundle, steps = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 cpu = cpu_model()
 def run(n, t, p, f):
-    return json.loads((work / f"load{n}-t{t}-{p}-f{f}.json").read_text())
+    """The runs of one configuration and load, their rounds merged over the passes."""
+    paths = sorted(work.glob(f"load{n}-t{t}-{p}-f{f}-pass*.json"))
+    if not paths:
+        raise FileNotFoundError(f"load{n}-t{t}-{p}-f{f}")
+    return {"rounds": [r for q in paths for r in json.loads(q.read_text())["rounds"]]}
 def median(v):
     v = sorted(v); n = len(v)
     return (v[n // 2] + v[(n - 1) // 2]) / 2
@@ -60,8 +74,9 @@ print("## Under contention (`scripts/bench-contention.sh`)\n")
 print(f"Produced on {datetime.date.today().isoformat()}, machine: {cpu}, CPU only, 2 cores. In process "
       f"(`cvp-bench --compare-execution`: the engine's step path), bundle `{bundle}`, compositional "
       f"sync+async, {steps} steps, images `examples/{{start,goal}}.png`. \"Busy\" = that many other "
-      f"processes each spinning on a core for the whole run. {rounds} interleaved rounds per run (each "
-      f"round both executions); seconds are medians of the rounds, the slow-down is the contended median "
+      f"processes each spinning on a core for the whole run. {rounds} rounds per configuration and load "
+      f"(each round both executions, interleaved), in two passes that each run idle, +1 and +2 busy back "
+      f"to back, so that a drift of the host lands on every side of a ratio alike; seconds are medians of the rounds, the slow-down is the contended median "
       f"over the idle one, in brackets a 95 % bootstrap interval of the contended rounds over the idle median. "
       f"With two cores, fair sharing alone costs 1.5x beside one busy process and 2x beside two.\n")
 print("| execution | threads | OMP_WAIT_POLICY | workload | idle (s) | 1 busy (s) | slow-down | 2 busy (s) | slow-down |")

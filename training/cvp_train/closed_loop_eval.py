@@ -13,7 +13,8 @@ observed end-effector is more than ``--deviation`` m from the planned pose or wh
 out, and sends the current observation (a render of the current state), ``current_pose``, the
 previous plan, ``executed_actions`` (actions of the active plan executed so far) and
 ``frozen_actions`` F = the ticks the replan will take by the latency measured on earlier replans
-(not the first, cold, plan; ``--default-latency`` before any), at least 1, at most clip_frames - 1
+(not the first, cold, plan; ``--default-latency`` before any) times ``--latency-margin`` (1.25, as
+``cvp_client::Executor``'s ``latency_margin``), at least 1, at most clip_frames - 1
 and the actions left. The inference delay is simulated with the measured latency: while a replan
 is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
 arriving plan is merged at j = the ticks since the observation (an overrun if j > F). When the
@@ -70,12 +71,16 @@ def delay_ticks(latency: float, rate_hz: float = world.CONTROL_RATE_HZ) -> int:
     return max(1, int(math.ceil(latency * rate_hz - 1e-9)))
 
 
+LATENCY_MARGIN = 1.25  # cvp_client::ExecutorOptions::latency_margin's default
+
+
 def frozen_count(latencies: list[float], default_latency: float, remaining: int,
-                 rate_hz: float = world.CONTROL_RATE_HZ, cap: int = CLIP_FRAMES - 1, window: int = 5) -> int:
-    """F: the ticks the next replan is expected to take (the largest of the last `window` measured
-    replan latencies, `default_latency` before any), at least 1 while actions remain, at most `cap` and
-    `remaining`."""
-    est = max(latencies[-window:]) if latencies else default_latency
+                 rate_hz: float = world.CONTROL_RATE_HZ, cap: int = CLIP_FRAMES - 1, window: int = 5,
+                 margin: float = LATENCY_MARGIN) -> int:
+    """F: the ticks the next replan is expected to take (`margin` times the largest of the last
+    `window` measured replan latencies, `default_latency` before any), at least 1 while actions
+    remain, at most `cap` and `remaining`."""
+    est = margin * max(latencies[-window:]) if latencies else default_latency
     return max(0, min(delay_ticks(est, rate_hz), cap, remaining))
 
 
@@ -136,11 +141,12 @@ class Controller:
 
     def __init__(self, planner: PlannerFn, state: world.State, goal_pose: np.ndarray, *, closed: bool,
                  every: int = 4, deviation: float = 0.03, default_latency: float = 0.5,
-                 tick_limit: int | None = None, disturbance: Disturbance | None = None,
+                 latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
                  rate_hz: float = world.CONTROL_RATE_HZ):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
+        self.latency_margin = latency_margin
         self.dist = disturbance or Disturbance()
         self.log = EpisodeLog()
         self.tick = 0
@@ -189,7 +195,8 @@ class Controller:
         k = self.index
         remaining = len(old.actions) - k
         # The server's cap: at most the actions left and fewer than the new plan's (same length).
-        f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate)
+        f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate,
+                         margin=self.latency_margin)
         pose = world.pose_action(self.state.ee, self.state.grip)
         new = self.planner(self.state.copy(), pose, old, k, f)
         self.replan_latencies.append(new.latency)
@@ -213,7 +220,8 @@ class Controller:
         if j > f:
             lg.overruns += 1
         lg.merge_index.append(j)
-        self.plan, self.index = new, j
+        # a delay longer than the new plan: it is spent on arrival (the next tick replans)
+        self.plan, self.index = new, min(j, len(new.actions))
         self.frozen_active, self.handover_pending = f, True
 
     def run(self) -> EpisodeLog:
@@ -306,7 +314,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
             planner = GrpcPlanner(backend, g_png, args, seed, level, first)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
-                           deviation=args.deviation, default_latency=args.default_latency, tick_limit=limit,
+                           deviation=args.deviation, default_latency=args.default_latency,
+                           latency_margin=args.latency_margin, tick_limit=limit,
                            disturbance=dist)
             t0 = time.perf_counter()
             lg = c.run()
@@ -368,8 +377,9 @@ def section(rows, args, elapsed, cmd) -> str:
              f"({args.factors * (CLIP_FRAMES - 1)} actions); the demo cell's safety profile (clip) gates every plan; "
              f"warm replans: warm_start_level {lv}; cold replans: warm_start_level 1",
              f"- controller at 10 Hz (virtual ticks): a replan every {args.every} executed actions, when the end-effector is more than "
-             f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks the "
-             f"largest of the last 5 measured replan latencies covers (not the cold first plan; {args.default_latency} s before any), "
+             f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks that "
+             f"{args.latency_margin} × the largest of the last 5 measured replan latencies covers (as the client's executor; not the "
+             f"cold first plan; {args.default_latency} s before any), "
              "1..7 and at most the actions left; the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
              "the active plan meanwhile), and its plan is merged at j = those ticks (an overrun when j > F); episodes end at success, "
              f"collision or {args.tick_factor}× the plan's length",
@@ -412,6 +422,8 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=4, help="replan every K executed actions")
     ap.add_argument("--deviation", type=float, default=0.03, help="replan when the end-effector is this far (m) from the planned pose")
     ap.add_argument("--default-latency", type=float, default=0.5, help="replan latency (s) assumed before one is measured")
+    ap.add_argument("--latency-margin", type=float, default=LATENCY_MARGIN,
+                    help="the frozen prefix covers this many times the largest recent replan latency")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="+", default=[8],

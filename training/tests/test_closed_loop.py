@@ -41,16 +41,18 @@ class FakePlanner:
 def test_delay_and_frozen_count():
     assert cl.delay_ticks(0.3) == 3 and cl.delay_ticks(0.31) == 4 and cl.delay_ticks(0.0) == 1
     assert cl.frozen_count([], 0.5, 20) == 5  # the default before a replan was measured
-    assert cl.frozen_count([0.25], 0.5, 20) == 3
+    assert cl.frozen_count([0.25], 0.5, 20, margin=1.0) == 3
+    assert cl.frozen_count([0.25], 0.5, 20) == 4  # 1.25 x 0.25 s, as the client's executor
     assert cl.frozen_count([0.9, 0.2], 0.5, 20) == 7  # the largest recent one, capped at clip_frames - 1
     assert cl.frozen_count([0.01], 0.5, 20) == 1
     assert cl.frozen_count([0.4], 0.5, 2) == 2 and cl.frozen_count([0.4], 0.5, 0) == 0  # the actions left
 
 
 def test_merge_index_and_frozen_prefix():
-    # first (cold) plan 2.0 s: not used for F; replans 0.25 s -> 3 ticks
+    # first (cold) plan 2.0 s: not used for F; replans 0.25 s -> 3 ticks (no margin here)
     p = FakePlanner([2.0, 0.25, 0.25, 0.25])
-    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=12)
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5,
+                      latency_margin=1.0, tick_limit=12)
     lg = c.run()
     # replan 1 after 4 actions: F from the default 0.5 s = 5, merged at j = 3; later F = 3 (measured)
     assert p.calls[0] == (False, 0, 0)
@@ -94,6 +96,15 @@ def test_hold_when_the_plan_runs_out():
     np.testing.assert_array_equal(tr[3], tr[2])
     np.testing.assert_array_equal(tr[5], tr[2])
     assert lg.jumps == []  # merged at 3 = the new plan's length: nothing of it left to hand over
+
+
+def test_a_replan_slower_than_its_plan_is_spent_on_arrival():
+    p = FakePlanner([1.0, 2.5, 0.1], length=21)  # the first replan takes 25 ticks, longer than its 21 actions
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=40)
+    lg = c.run()
+    assert lg.merge_index[0] == 25 and lg.overruns >= 1
+    # the next replan reports the new plan as executed to its end, never beyond it
+    assert p.calls[2][1] == 21
 
 
 def test_open_loop_executes_one_plan_blind():

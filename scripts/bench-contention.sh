@@ -52,12 +52,12 @@ for pass in $(seq 1 "$passes"); do
   done
 done
 stop_burners
-"$CVP_VENV/bin/python" - "$work" "$bundle" "$steps" > "$work/section.md" <<'PY'
+"$CVP_VENV/bin/python" - "$work" "$bundle" "$steps" "$passes" > "$work/section.md" <<'PY'
 import datetime, json, sys
 from pathlib import Path
 sys.path.insert(0, "scripts")
 from bench_stats import cpu_model, interval  # noqa: E402
-work, bundle, steps = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+work, bundle, steps, passes = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 cpu = cpu_model()
 def run(n, t, p, f):
     """The runs of one configuration and load, their rounds merged over the passes."""
@@ -75,7 +75,7 @@ print(f"Produced on {datetime.date.today().isoformat()}, machine: {cpu}, CPU onl
       f"(`cvp-bench --compare-execution`: the engine's step path), bundle `{bundle}`, compositional "
       f"sync+async, {steps} steps, images `examples/{{start,goal}}.png`. \"Busy\" = that many other "
       f"processes each spinning on a core for the whole run. {rounds} rounds per configuration and load "
-      f"(each round both executions, interleaved), in two passes that each run idle, +1 and +2 busy back "
+      f"(each round both executions, interleaved), in {passes} pass(es) that each run idle, +1 and +2 busy back "
       f"to back, so that a drift of the host lands on every side of a ratio alike; seconds are medians of the rounds, the slow-down is the contended median "
       f"over the idle one, in brackets a 95 % bootstrap interval of the contended rounds over the idle median. "
       f"With two cores, fair sharing alone costs 1.5x beside one busy process and 2x beside two.\n")

@@ -28,6 +28,23 @@ def cpu_model():
         return platform.processor()
 
 
+def cpu_times():
+    """The machine's aggregate CPU times (`/proc/stat`'s `cpu` line: user, nice, system, idle,
+    iowait, irq, softirq, steal, ...), as `head -1 /proc/stat` prints them, for `steal_percent`."""
+    with open("/proc/stat") as f:
+        return f.readline()
+
+
+def steal_percent(since):
+    """The share of CPU time the hypervisor took from this guest (`steal`) since `cpu_times()`
+    returned `since`, in per cent (None where /proc/stat has no steal field)."""
+    a, b = since.split()[1:], cpu_times().split()[1:]
+    if len(a) < 8 or len(b) < 8:
+        return None
+    d = [int(y) - int(x) for x, y in zip(a, b)]
+    return 100.0 * d[7] / max(sum(d[:8]), 1)
+
+
 def write_section(name, section, doc=Path("docs/benchmarks.md")):
     """Replaces the text between `<!-- NAME:begin -->` and `<!-- NAME:end -->` in `doc` with
     `section` (which carries the markers), or appends it; scripts/benchmarks.sh keeps them."""

@@ -146,6 +146,61 @@ fn copy_dir(from: &PathBuf, to: &PathBuf) {
     }
 }
 
+/// The processes whose command line is `.../cvp-bench --busy-loop`.
+fn busy_processes() -> usize {
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return 0;
+    };
+    dir.filter_map(|e| std::fs::read(e.ok()?.path().join("cmdline")).ok())
+        .filter(|c| {
+            let args: Vec<&[u8]> = c.split(|&b| b == 0).collect();
+            args.len() >= 2 && args[0].ends_with(b"cvp-bench") && args[1] == b"--busy-loop"
+        })
+        .count()
+}
+
+#[test]
+fn bench_compare_busy_times_each_load_in_every_round_and_leaves_no_busy_process() {
+    let bench = binary("cvp-bench");
+    let bundle = random_bundle("cosmos");
+    let out = Command::new(&bench)
+        .args([
+            "--bundle",
+            bundle.to_str().unwrap(),
+            "--factors",
+            "2",
+            "--steps",
+            "2",
+        ])
+        .args([
+            "--threads",
+            "2",
+            "--batch",
+            "1",
+            "--repeats",
+            "3",
+            "--compare-busy",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rounds = v["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 3);
+    for r in rounds {
+        for side in ["idle", "busy1", "busy2"] {
+            assert!(r[side].as_f64().unwrap() > 0.0, "{v}");
+        }
+    }
+    assert!(v["busy2_over_idle"].as_f64().unwrap() > 0.0);
+    assert_eq!(v["execution"], "replay-exact");
+    assert_eq!(busy_processes(), 0, "a busy process outlived cvp-bench");
+}
+
 /// Runs cvp-server with `bundle` and `extra` flags, expects a start-up failure, returns stderr.
 fn start_error(bundle: &std::path::Path, extra: &[&str]) -> String {
     let out = Command::new(binary("cvp-server"))

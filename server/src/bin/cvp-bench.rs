@@ -14,6 +14,11 @@
 //!   round r runs the sides in the r-th of all their orders, so that each side follows each other
 //!   one equally often.
 //!
+//! - with `--compare-busy`, the plan idle and beside 1 and 2 other processes that each spin on
+//!   a core (children of this binary, `--busy-loop`), in interleaved rounds of one process, so
+//!   that neither the host's drift nor a process's own speed (memory layout, placement) lands on
+//!   one side of a ratio only (scripts/bench-contention.sh).
+//!
 //! Prints one JSON object.
 
 use std::time::Instant;
@@ -81,6 +86,64 @@ struct Args {
     /// and in fast execution, and report both executions' alone-vs-batched relative difference.
     #[arg(long, conflicts_with_all = ["grpc", "compare_overlap"])]
     compare_execution: bool,
+    /// Time `repeats` interleaved rounds of `batch` requests (in `--execution`) idle and beside
+    /// 1 and 2 busy processes, and nothing else.
+    #[arg(long, conflicts_with_all = ["grpc", "compare_overlap", "compare_execution"])]
+    compare_busy: bool,
+    /// Spin on a core until killed (the busy processes of `--compare-busy`).
+    #[arg(long, hide = true)]
+    busy_loop: bool,
+}
+
+/// `n` child processes of this binary that each spin on a core until dropped.
+struct BusyProcesses(Vec<std::process::Child>);
+
+impl BusyProcesses {
+    fn start(n: usize) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe()?;
+        let children = (0..n)
+            .map(|_| std::process::Command::new(&exe).arg("--busy-loop").spawn())
+            .collect::<std::io::Result<Vec<_>>>()?;
+        // Until the scheduler has seen them run (as the script's 0.5 s for its loops).
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        Ok(Self(children))
+    }
+}
+
+impl Drop for BusyProcesses {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Rounds of `batch` requests idle and beside 1 and 2 busy processes, the three in the r-th of
+/// their orders: each round's contended over idle seconds, and their medians.
+fn compare_busy(
+    sampler: &mut Sampler,
+    spec: &PlanSpec,
+    start: &Observation,
+    goal: &Observation,
+    a: &Args,
+) -> anyhow::Result<serde_json::Value> {
+    let plan = (a.overlap_max_factors, a.execution, a.replay_block_factors);
+    let one = |busy: usize| -> anyhow::Result<f64> {
+        let _busy = BusyProcesses::start(busy)?;
+        timed_side(sampler, plan, spec, (start, goal), a.batch)
+    };
+    let rounds = interleave(3, a.repeats as usize, one)?;
+    let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
+    Ok(serde_json::json!({
+        "batch": a.batch, "execution": a.execution.label(),
+        "threads": sampler.thread_plan().map(|p| p.threads),
+        "rounds": rounds.iter().map(|t| serde_json::json!({
+            "idle": t[0], "busy1": t[1], "busy2": t[2],
+        })).collect::<Vec<_>>(),
+        "idle_seconds": col(0), "busy1_seconds": col(1), "busy2_seconds": col(2),
+        "busy1_over_idle": ratio(1, 0), "busy2_over_idle": ratio(2, 0),
+    }))
 }
 
 /// `n` requests (seeds 0..n) encoded, stepped together and finished: seconds and the plans.
@@ -255,8 +318,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    cvp_planner::configure_reproducibility();
     let a = Args::parse();
+    if a.busy_loop {
+        // Integer work (not a pause loop), as a busy neighbour process does.
+        let mut x = 1u64;
+        loop {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+    }
+    cvp_planner::configure_reproducibility();
     cvp_planner::configure_thread(a.threads.unwrap_or_else(tch::get_num_threads));
     let device = cvp_planner::parse_device(&a.device)?;
     let mut sampler = Sampler::new(Bundle::load(&a.bundle, device)?);
@@ -311,6 +381,12 @@ fn main() -> anyhow::Result<()> {
 
     if a.compare_execution {
         let rounds = compare_execution(&mut sampler, &spec, &start, &goal, &a)?;
+        println!("{}", serde_json::to_string(&rounds)?);
+        return Ok(());
+    }
+
+    if a.compare_busy {
+        let rounds = compare_busy(&mut sampler, &spec, &start, &goal, &a)?;
         println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }

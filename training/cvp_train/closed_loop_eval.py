@@ -329,6 +329,12 @@ def _pct(xs, q):
     return float(np.percentile(xs, q)) if len(xs) else float("nan")
 
 
+def cover_ratios(recs: list[dict]) -> list[float]:
+    """Each replan's latency over the time its own frozen prefix covers (F / 10 Hz; replans with
+    F = 0, when no action was left to freeze, have none): <= 1 when it arrived in time."""
+    return [lat * world.CONTROL_RATE_HZ / f for r in recs for lat, f in zip(r["latencies"], r["frozen"]) if f > 0]
+
+
 def summary_rows(recs: list[dict], sets) -> list[dict]:
     rows = []
     for dname, dtitle, _ in sets:
@@ -342,6 +348,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
             steps = [x for r in rs for x in r["steps"]]
             frozen = [x for r in rs for x in r["frozen"]]
             jumps = [x for r in rs for x in r["jumps"]]
+            covered = cover_ratios(rs)
             rows.append(dict(
                 dist=dname, dist_title=dtitle, ctrl=cname, ctrl_title=ctitle, episodes=len(rs),
                 ind=100 * float(np.mean(ind)) if ind else float("nan"), ood=100 * float(np.mean(ood)) if ood else float("nan"),
@@ -349,6 +356,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 steps=float(np.mean(steps)) if steps else float("nan"), lat50=_pct(lat, 50), lat95=_pct(lat, 95),
                 frozen_mean=float(np.mean(frozen)) / world.CONTROL_RATE_HZ if frozen else float("nan"),
                 frozen_min=min(frozen) / world.CONTROL_RATE_HZ if frozen else float("nan"),
+                cover95=_pct(covered, 95), within=sum(x <= 1.0 for x in covered), ncovered=len(covered),
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
                 hold=float(np.mean([r["hold_ticks"] for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
@@ -386,22 +394,25 @@ def section(rows, args, elapsed, cmd) -> str:
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              f"of every executed target, and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of {100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm "
              "in a random direction of the cube (not held) or of the gripper with the cube it holds, kept off the walls and the rim",
-             "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); jump: xy distance between consecutive executed "
+             "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); latency / own cover: each replan's latency over "
+             "its own F / 10 Hz, p95 over the replans (and how many arrived within it: ratio <= 1); jump: xy distance between consecutive executed "
              "targets at a hand-over (the old plan's last executed action to the new plan's first non-frozen one); the demo profile's "
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
-             "replan latency p50 / p95 (s) | frozen cover mean / min (s) | overruns / merged replans | hold ticks / episode | "
+             "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
+             "overruns / merged replans | hold ticks / episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         closed = r["ctrl"] != "open"
         lines.append(
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
-               f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {r['overruns']}/{r['merges']} | {r['hold']:.1f} | "
+               f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
+               f"{r['overruns']}/{r['merges']} | {r['hold']:.1f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
-               if closed else "0 | — | — | — | — | — | — | — |"))
+               if closed else "0 | — | — | — | — | — | — | — | — |"))
     if rows:
         r0 = rows[0]
         lines += ["", f"The cold first plan (every controller starts from it; open loop executes only it): {r0['first_steps']:.0f} "

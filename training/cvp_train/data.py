@@ -43,13 +43,19 @@ def generate(demos_per_pair: int, seed: int, cfg: world.DemoConfig = world.DemoC
         for i in range(world.N_CONFIGS):
             j = i  # IND only
             s, g = world.sample_task(rng, i, j)
-            approach = None
-            if cfg.approach_fraction > 0 and rng.uniform() < cfg.approach_fraction:
+            approach, closed, via = None, False, []
+            u = rng.uniform() if cfg.approach_fraction > 0 or cfg.recovery_fraction > 0 else 1.0
+            if u < cfg.approach_fraction + cfg.recovery_fraction:
+                closed_at = s
                 # where a push leaves the cube: up to approach_radius beyond the usual start poses
                 while world.collides(s := world.sample_pose(rng, world.START_NOMINAL[i], world.POSE_RADIUS + cfg.approach_radius)):
                     pass
-                approach = world.approach_start(rng, s, cfg.approach_radius)
-            fr, ac, st = world.expert_demo(rng, s, g, cfg, approach)
+                if u < cfg.approach_fraction:
+                    approach = world.approach_start(rng, s, cfg.approach_radius)
+                else:  # the gripper closed on nothing at the usual start pose and went on
+                    approach, via = world.recovery_start(rng, closed_at, cfg.gate_jitter)
+                    closed = True
+            fr, ac, st = world.expert_demo(rng, s, g, cfg, approach, closed, via)
             frames.append(fr)
             states.append(np.stack([world.state_vector(x) for x in st]))
             actions.append(np.concatenate([ac, ac[-1:]], 0).astype(np.float32))

@@ -36,6 +36,10 @@ class TrainConfig:
     # state after a push of the cube before the grasp; issue 18), as a fraction of all demos
     approach_fraction: float = 0.0
     approach_radius: float = 0.10
+    # demos whose gripper starts closed and empty on the expert's way between the usual start pose
+    # and the hub, with the cube where approach demos put it: it opens, goes back (through the left
+    # gap), grasps and goes on (the state a few actions after a push before the grasp; issue 18)
+    recovery_fraction: float = 0.0
     latent_channels: int = 4
     latent_hw: int = 4
     latent_scale: float = 0.5

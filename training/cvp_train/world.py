@@ -267,6 +267,7 @@ class DemoConfig:
     max_dwell: int = 2
     approach_fraction: float = 0.0  # see TrainConfig.approach_fraction
     approach_radius: float = 0.10
+    recovery_fraction: float = 0.0  # see TrainConfig.recovery_fraction
 
 
 def approach_start(rng: np.random.Generator, cube: np.ndarray, radius: float) -> np.ndarray:
@@ -281,9 +282,25 @@ def approach_start(rng: np.random.Generator, cube: np.ndarray, radius: float) ->
     return np.array(cube, np.float64)
 
 
-def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig = DemoConfig(), approach_from=None):
+def recovery_start(rng: np.random.Generator, closed_at: np.ndarray, gate_jitter: float = 0.02) -> tuple[np.ndarray, list]:
+    """Where a gripper is that closed on nothing at `closed_at` (the cube was pushed away before the
+    grasp) and went on with its plan: a point of the expert's way `closed_at` -> left gate -> hub
+    centre, and the waypoints back (through the left gap when it is past it)."""
+    gate = np.array([-GATE_X, rng.uniform(-gate_jitter, gate_jitter)])
+    hub = np.array([0.0, rng.uniform(-gate_jitter, gate_jitter)])
+    pts = [np.asarray(closed_at, np.float64), gate, hub]
+    seg = [float(np.hypot(*(pts[k + 1] - pts[k]))) for k in range(2)]
+    d = rng.uniform(0.0, sum(seg))
+    if d <= seg[0]:
+        return pts[0] + (d / seg[0]) * (gate - pts[0]), []
+    return gate + ((d - seg[0]) / seg[1]) * (hub - gate), [gate]
+
+
+def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig = DemoConfig(), approach_from=None,
+                closed: bool = False, via=()):
     """Scripted demonstration start -> left gate -> hub -> right gate -> goal with grasp / release;
-    with `approach_from`, the open gripper starts there and first moves to the cube.
+    with `approach_from`, the open gripper starts there and first moves to the cube (through the
+    waypoints `via`); `closed`: it starts closed (and empty) and first opens where it is.
 
     Returns (frames uint8 [F, H, W, 3], actions [F-1, 8], states).
     """
@@ -308,10 +325,15 @@ def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig
         return pts[-1]
 
     targets: list[tuple[np.ndarray, float]] = []
-    reach = float(np.hypot(*(start_pose - ee0)))
-    if reach > 0:
-        n = max(1, int(math.ceil(reach / v)))
-        targets += [(ee0 + (k / n) * (start_pose - ee0), 1.0) for k in range(1, n + 1)]
+    if closed:
+        targets.append((ee0, 1.0))
+    here = ee0
+    for p in [*(np.asarray(w, np.float64) for w in via), start_pose]:
+        reach = float(np.hypot(*(p - here)))
+        if reach > 0:
+            n = max(1, int(math.ceil(reach / v)))
+            targets += [(here + (k / n) * (p - here), 1.0) for k in range(1, n + 1)]
+        here = p
     for _ in range(int(rng.integers(0, cfg.max_dwell + 1))):
         targets.append((start_pose, 1.0))
     targets += [(start_pose, 0.5), (start_pose, 0.0)]
@@ -322,6 +344,8 @@ def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig
         targets.append((goal_pose, 1.0))
 
     s = initial_state(start_pose, ee0)
+    if closed:
+        s.grip = 0.0
     states = [s]
     actions = []
     for p, g in targets:

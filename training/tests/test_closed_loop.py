@@ -125,3 +125,14 @@ def test_push_moves_the_cube_or_the_held_gripper_off_the_walls():
     # a push into the left wall is refused; the next candidate is taken
     h2, d = cl.apply_push(held, np.array([[0.25, 0.2], [0.0, -0.05]]))
     assert d == 0.05 and np.allclose(h2.ee, held.ee + [0, -0.05]) and np.allclose(h2.cube, held.cube + [0, -0.05])
+
+
+def test_cover_ratios_compare_each_replan_with_its_own_frozen_prefix():
+    recs = [{"latencies": [0.29, 0.41, 0.2], "frozen": [3, 4, 0]}, {"latencies": [0.5], "frozen": [5]}]
+    # 0.29 s of 0.3 s, 0.41 s of 0.4 s (late), 0.5 s of 0.5 s; F = 0 has no cover
+    np.testing.assert_allclose(cl.cover_ratios(recs), [0.29 / 0.3, 0.41 / 0.4, 1.0])
+    rows = cl.summary_rows([dict(r, ind=True, dist="none", ctrl="warm", success=True, collided=False, replans=len(r["frozen"]),
+                                 steps=[15] * len(r["frozen"]), jumps=[], overruns=0, merge_index=[], hold_ticks=0,
+                                 frozen_mismatch=0, first_latency=1.0, first_steps=50, ticks=20) for r in recs],
+                           [("none", "none", None)])
+    assert rows[0]["within"] == 2 and rows[0]["ncovered"] == 3

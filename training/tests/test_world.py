@@ -65,3 +65,42 @@ def test_approach_demos_start_away_from_the_cube_and_grasp_it():
     assert 0 < away.sum() < len(away)
     plain, default = data.generate(2, 5, world.DemoConfig(approach_fraction=0.0)), data.generate(2, 5)
     assert np.array_equal(plain.frames, default.frames) and np.array_equal(plain.actions, default.actions)
+
+
+def test_recovery_demos_start_closed_on_the_way_and_go_back_for_the_cube():
+    """TrainConfig.recovery_fraction: the gripper starts closed and empty on the expert's way from a
+    start pose to the hub (past the left gap: back through it), opens, grasps the cube and carries it."""
+    from cvp_train import data
+
+    rng = np.random.default_rng(3)
+    past_gap = 0
+    for k in range(30):
+        i = k % 3
+        closed_at = world.sample_pose(rng, world.START_NOMINAL[i])
+        while world.collides(s := world.sample_pose(rng, world.START_NOMINAL[i], world.POSE_RADIUS + 0.10)):
+            pass
+        g = world.sample_pose(rng, world.GOAL_NOMINAL[i])
+        ee0, via = world.recovery_start(rng, closed_at)
+        assert ee0[0] <= 0.0 + 1e-9 and (ee0[0] > -world.GATE_X) == bool(via)
+        past_gap += bool(via)
+        fr, ac, st = world.expert_demo(rng, s, g, approach_from=ee0, closed=True, via=via)
+        assert np.allclose(st[0].ee, ee0) and st[0].grip == 0.0 and not st[0].held
+        assert ac[0][7] == 1.0 and np.allclose(ac[0][:2], ee0)  # opens where it is first
+        assert world.success(st[-1], g) and not any(x.collided for x in st)
+    assert 0 < past_gap < 30
+    mixed = data.generate(10, 5, world.DemoConfig(recovery_fraction=0.5))
+    closed = mixed.states[mixed.offsets[:-1]][:, 2] < 0.5
+    assert 0 < closed.sum() < len(closed)
+
+
+def test_the_demo_bundles_recipe_is_the_default_config():
+    """Options added since bundles/demo was built default to what it was built with: the manifest
+    table of the default TrainConfig is the bundle's [training.config], and its data is unchanged."""
+    import pathlib
+    import tomllib
+
+    from cvp_train import export, train
+
+    root = pathlib.Path(__file__).resolve().parents[2]
+    manifest = tomllib.loads((root / "bundles" / "demo" / "bundle.toml").read_text())
+    assert export.config_table(train.TrainConfig()) == manifest["training"]["config"]

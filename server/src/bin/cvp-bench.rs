@@ -121,17 +121,11 @@ impl Drop for BusyProcesses {
 
 /// Rounds of `batch` requests idle and beside 1 and 2 busy processes, the three in the r-th of
 /// their orders: each round's contended over idle seconds, and their medians.
-fn compare_busy(
-    sampler: &mut Sampler,
-    spec: &PlanSpec,
-    start: &Observation,
-    goal: &Observation,
-    a: &Args,
-) -> anyhow::Result<serde_json::Value> {
+fn compare_busy(sampler: &mut Sampler, w: Workload, a: &Args) -> anyhow::Result<serde_json::Value> {
     let plan = (a.overlap_max_factors, a.execution, a.replay_block_factors);
     let one = |busy: usize| -> anyhow::Result<f64> {
         let _busy = BusyProcesses::start(busy)?;
-        timed_side(sampler, plan, spec, (start, goal), a.batch)
+        timed_side(sampler, plan, w, a.batch)
     };
     let rounds = interleave(3, a.repeats as usize, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
@@ -146,21 +140,27 @@ fn compare_busy(
     }))
 }
 
+/// The request that the comparisons time: its options and observations.
+#[derive(Clone, Copy)]
+struct Workload<'a> {
+    spec: &'a PlanSpec,
+    start: &'a Observation,
+    goal: &'a Observation,
+}
+
 /// `n` requests (seeds 0..n) encoded, stepped together and finished: seconds and the plans.
 fn batched_plans(
     sampler: &Sampler,
-    spec: &PlanSpec,
-    start: &Observation,
-    goal: &Observation,
+    w: Workload,
     n: usize,
 ) -> anyhow::Result<(f64, Vec<cvp_planner::FinishedPlan>)> {
     let t0 = Instant::now();
     let mut states = Vec::with_capacity(n);
     for i in 0..n {
-        let mut latents = sampler.encode(&[start, goal])?.into_iter();
+        let mut latents = sampler.encode(&[w.start, w.goal])?.into_iter();
         let spec = PlanSpec {
             seed: i as u64,
-            ..spec.clone()
+            ..w.spec.clone()
         };
         states.push(sampler.start(spec, latents.next().unwrap(), latents.next().unwrap())?);
     }
@@ -180,35 +180,32 @@ fn batched_plans(
 fn timed_side(
     sampler: &mut Sampler,
     (overlap, execution, block): (Option<usize>, Execution, usize),
-    spec: &PlanSpec,
-    (start, goal): (&Observation, &Observation),
+    w: Workload,
     n: usize,
 ) -> anyhow::Result<f64> {
     let threads = sampler.thread_plan().map(|p| p.threads);
     configure_threads(sampler, threads, overlap, execution, block);
     let short = PlanSpec {
         sampling_steps: 2,
-        ..spec.clone()
+        ..w.spec.clone()
     };
-    batched_plans(sampler, &short, start, goal, n)?;
+    batched_plans(sampler, Workload { spec: &short, ..w }, n)?;
     std::thread::sleep(std::time::Duration::from_millis(50));
-    Ok(batched_plans(sampler, spec, start, goal, n)?.0)
+    Ok(batched_plans(sampler, w, n)?.0)
 }
 
 /// Rounds of {one request, `batch` requests} x {overlapped, sequential denoisers}, the four in
 /// the r-th of their orders; the medians of the rounds' overlapped / sequential ratios.
 fn compare_overlap(
     sampler: &mut Sampler,
-    spec: &PlanSpec,
-    start: &Observation,
-    goal: &Observation,
+    w: Workload,
     a: &Args,
 ) -> anyhow::Result<serde_json::Value> {
     let sides = [(usize::MAX, 1), (0, 1), (usize::MAX, a.batch), (0, a.batch)];
     let one = |side: usize| -> anyhow::Result<f64> {
         let (overlap, n) = sides[side];
         let plan = (Some(overlap), Execution::Fast, 0);
-        timed_side(sampler, plan, spec, (start, goal), n)
+        timed_side(sampler, plan, w, n)
     };
     let rounds = interleave(sides.len(), a.repeats as usize, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
@@ -234,9 +231,7 @@ fn relative_difference(x: &Tensor, y: &Tensor) -> anyhow::Result<f64> {
 /// difference of the seed-0 plan alone and beside `batch - 1` others.
 fn compare_execution(
     sampler: &mut Sampler,
-    spec: &PlanSpec,
-    start: &Observation,
-    goal: &Observation,
+    w: Workload,
     a: &Args,
 ) -> anyhow::Result<serde_json::Value> {
     let threads = sampler.thread_plan().map(|p| p.threads);
@@ -252,9 +247,9 @@ fn compare_execution(
             execution,
             a.replay_block_factors,
         );
-        checks[i] = sampler.denoiser_is_batch_invariant(a.batch * spec.factors)?;
-        let alone = batched_plans(sampler, spec, start, goal, 1)?.1;
-        let beside = batched_plans(sampler, spec, start, goal, a.batch)?.1;
+        checks[i] = sampler.denoiser_is_batch_invariant(a.batch * w.spec.factors)?;
+        let alone = batched_plans(sampler, w, 1)?.1;
+        let beside = batched_plans(sampler, w, a.batch)?.1;
         difference[i] = relative_difference(&alone[0].latent_plan, &beside[0].latent_plan)?;
     }
     let one = |side: usize| -> anyhow::Result<f64> {
@@ -264,7 +259,7 @@ fn compare_execution(
             executions[execution],
             a.replay_block_factors,
         );
-        timed_side(sampler, plan, spec, (start, goal), n)
+        timed_side(sampler, plan, w, n)
     };
     let rounds = interleave(sides.len(), a.repeats as usize, one)?;
     let (col, ratio) = (column_median(&rounds), ratio_median(&rounds));
@@ -378,21 +373,26 @@ fn main() -> anyhow::Result<()> {
         warm: None,
     };
     sampler.plan(spec.clone(), &start, &goal, false)?; // warm-up
+    let workload = Workload {
+        spec: &spec,
+        start: &start,
+        goal: &goal,
+    };
 
     if a.compare_execution {
-        let rounds = compare_execution(&mut sampler, &spec, &start, &goal, &a)?;
+        let rounds = compare_execution(&mut sampler, workload, &a)?;
         println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }
 
     if a.compare_busy {
-        let rounds = compare_busy(&mut sampler, &spec, &start, &goal, &a)?;
+        let rounds = compare_busy(&mut sampler, workload, &a)?;
         println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }
 
     if a.compare_overlap {
-        let rounds = compare_overlap(&mut sampler, &spec, &start, &goal, &a)?;
+        let rounds = compare_overlap(&mut sampler, workload, &a)?;
         println!("{}", serde_json::to_string(&rounds)?);
         return Ok(());
     }
@@ -503,7 +503,7 @@ fn main() -> anyhow::Result<()> {
     }
 
     // Batched: `batch` requests stepped together (different seeds), in-process.
-    let (batched, finished) = batched_plans(&sampler, &spec, &start, &goal, a.batch)?;
+    let (batched, finished) = batched_plans(&sampler, workload, a.batch)?;
     // Batch invariance: the request with the alone run's seed, planned beside the others.
     let invariance = match (alone, finished.get(spec.seed as usize)) {
         (Some(alone), Some(beside)) => {

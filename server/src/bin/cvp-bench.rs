@@ -104,7 +104,8 @@ impl BusyProcesses {
         let children = (0..n)
             .map(|_| std::process::Command::new(&exe).arg("--busy-loop").spawn())
             .collect::<std::io::Result<Vec<_>>>()?;
-        // Until the scheduler has seen them run (as the script's 0.5 s for its loops).
+        // Until the scheduler has seen them run; with none (idle) too, so that every side of a
+        // round starts its plan after the same wait.
         std::thread::sleep(std::time::Duration::from_millis(500));
         Ok(Self(children))
     }

@@ -167,6 +167,76 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
     }
 }
 
+#[tokio::test]
+async fn a_forged_previous_plan_is_checked_at_the_edge_and_its_frozen_prefix_gated() {
+    // A cell profile that clips (the random bundle's default only annotates).
+    let profile = std::env::temp_dir().join(format!("cvp-replan-clip-{}.toml", std::process::id()));
+    std::fs::write(
+        &profile,
+        "name = \"cell-clip\"\npolicy = \"clip\"\n\
+         workspace = { min = [-0.4, -0.4, 0.0], max = [0.4, 0.4, 0.3] }\n",
+    )
+    .unwrap();
+    let profile = profile.display().to_string();
+    let args = [
+        "--safety-profile",
+        &profile,
+        "--default-safety-profile",
+        "cell-clip",
+    ];
+    let server = TestServer::start(&random_bundle("cosmos"), &args).await;
+    let mut c = server.client().await;
+    let cold = c
+        .plan_once(image_request(options(2, 20, 4)))
+        .await
+        .unwrap()
+        .into_inner();
+    // Anyone can recompute a plan's id: it is a digest, not a secret.
+    let forge = |edit: &dyn Fn(&mut proto::PlanResult)| {
+        let mut p = cold.clone();
+        edit(&mut p);
+        let latent = p.latent_plan.clone().unwrap();
+        p.plan_id = cvp_server::convert::plan_id(&p.bundle_hash, &latent, &p.actions);
+        p
+    };
+    assert_eq!(forge(&|_| {}).plan_id, cold.plan_id);
+    // A frozen action (the previous plan's action 3, the new plan's 1) far outside the
+    // workspace: the plan is refused (it cannot be clipped), not returned with it.
+    let far = forge(&|p| p.actions[3].values[0] = 100.0);
+    for request in [replan(&far, 2, 2, None), replan(&far, 3, 1, None)] {
+        let s = c.plan_once(request).await.unwrap_err();
+        assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
+        assert!(s.message().contains("workspace"), "{}", s.message());
+        assert!(s.message().contains("frozen prefix"), "{}", s.message());
+    }
+    // Outside the frozen prefix it is only the warm start's prior: accepted.
+    c.plan_once(replan(&far, 4, 2, None)).await.unwrap();
+    // NaN, a malformed action or a prior longer than the new plan: INVALID_ARGUMENT before
+    // anything runs, on either RPC.
+    let nan = forge(&|p| p.actions[3].values[0] = f32::NAN);
+    let short = forge(&|p| p.actions[5].values.truncate(7));
+    let one_factor = proto::PlanRequest {
+        options: Some(options(1, 20, 5)),
+        ..replan(&cold, 1, 0, None)
+    };
+    let cases = [
+        ("replan.previous.actions", replan(&nan, 2, 2, None)),
+        ("replan.previous.actions", replan(&short, 2, 2, None)),
+        ("replan.executed_actions", one_factor),
+    ];
+    for (field, request) in cases {
+        for s in [
+            c.plan_once(request.clone()).await.unwrap_err(),
+            c.plan(request).await.unwrap_err(),
+        ] {
+            assert_eq!(s.code(), Code::InvalidArgument, "{field}: {}", s.message());
+            assert!(s.message().contains(field), "{field}: {}", s.message());
+        }
+    }
+    c.plan_once(replan(&cold, 2, 2, None)).await.unwrap();
+    server.stop().await.unwrap();
+}
+
 /// A closed-loop session through the client library's executor against two replicas: warm
 /// replans (fewer steps), frozen prefixes kept bit for bit, a replica stopped mid-session
 /// (replans go on warm on the other), and no action handed out of a plan past its valid_until.

@@ -635,9 +635,13 @@ pub fn gate(
     )
 }
 
-/// `gate` on a replan whose first `prefix` actions are the previous plan's, already gated and
-/// kept bit for bit: the rest is judged from the prefix's last action (a hand-over, no start
-/// distance); indices are the whole plan's. Without a prefix, `gate` from `current`.
+/// `gate` on a replan whose first `prefix` actions are the previous plan's, kept bit for bit.
+/// They come from the client (a previous plan's id is a digest, not a secret), so they are
+/// judged too, on their own: every limit and the steps between them, but not from `current`
+/// (they are already running on the controller) and never changed; a violation there rejects
+/// the plan, unless the policy is annotate. The rest is judged from the prefix's last action (a
+/// hand-over, no start distance). Indices are the whole plan's. Without a prefix, `gate` from
+/// `current`.
 pub fn gate_after_prefix(
     profile: &Profile,
     layout: &ActionLayout,
@@ -648,6 +652,13 @@ pub fn gate_after_prefix(
     if prefix == 0 || prefix >= actions.len() {
         return gate(profile, layout, current, actions);
     }
+    let frozen = check_from(
+        profile,
+        layout,
+        Previous::default(),
+        false,
+        &actions[..prefix],
+    );
     let hand_over = Previous::of_current(layout, Some(&actions[prefix - 1]));
     let mut rest = actions.split_off(prefix);
     let mut verdict = gate_from(profile, layout, hand_over, false, &mut rest);
@@ -657,6 +668,30 @@ pub fn gate_after_prefix(
         .iter_mut()
         .for_each(|v| v.action += prefix);
     verdict.clipped.iter_mut().for_each(|k| *k += prefix);
+    let Some(first) = frozen.first().map(|v| v.action) else {
+        return verdict;
+    };
+    let always = frozen.iter().any(|v| v.kind.always_rejected());
+    let mut violations = frozen;
+    if profile.policy == Policy::Annotate && !always {
+        if verdict.outcome == Outcome::Passed {
+            verdict.outcome = Outcome::Annotated;
+        }
+    } else {
+        if profile.policy == Policy::Clip && !always {
+            violations.push(Violation {
+                action: first,
+                kind: ViolationKind::Unclippable,
+                component: "frozen prefix".into(),
+                value: 0.0,
+                limit: 0.0,
+            });
+        }
+        verdict.outcome = Outcome::Rejected;
+        verdict.clipped.clear();
+    }
+    violations.append(&mut verdict.violations);
+    verdict.violations = violations;
     verdict
 }
 

@@ -259,9 +259,9 @@ fn the_current_pose_bounds_the_first_action() {
 #[test]
 fn a_replans_frozen_prefix_is_kept_and_the_rest_judged_from_its_end() {
     let mut plan = safe_plan(&[(0.2, 0.1, 0.0, 0.3); 8]);
-    plan[1][0] += 0.3; // inside the prefix: gated with the previous plan, left alone
-    plan[4][1] += 0.3; // after it: clipped
+    plan[4][1] += 0.3; // after the prefix: clipped
     let before = plan.clone();
+    // The robot was pushed: the prefix (already running) is not judged from the current pose.
     let far = action([0.4, 0.4, 0.1], [0.0, 0.0, 0.0, 1.0], 0.5);
     let v = gate_after_prefix(&profile(Policy::Clip), &layout(), Some(&far), &mut plan, 3);
     assert_eq!(v.outcome, Outcome::Clipped, "{}", v.summary());
@@ -275,6 +275,50 @@ fn a_replans_frozen_prefix_is_kept_and_the_rest_judged_from_its_end() {
     );
     assert!(v.clipped.contains(&4));
     assert!(check(&profile(Policy::Reject), &layout(), None, &plan[2..]).is_empty());
+}
+
+#[test]
+fn a_frozen_prefix_that_breaks_a_limit_is_never_changed_and_rejects_the_plan() {
+    // A client's "previous plan" whose frozen actions leave the box and jump (its id can be
+    // recomputed by anyone): judged like any action, but it cannot be clipped.
+    let mut plan = safe_plan(&[(0.2, 0.1, 0.0, 0.3); 8]);
+    plan[1][0] = 3.0;
+    let before = plan.clone();
+    for (policy, outcome) in [
+        (Policy::Clip, Outcome::Rejected),
+        (Policy::Reject, Outcome::Rejected),
+        (Policy::Annotate, Outcome::Annotated),
+    ] {
+        let mut p = plan.clone();
+        let v = gate_after_prefix(&profile(policy), &layout(), None, &mut p, 3);
+        assert_eq!(v.outcome, outcome, "{policy:?}: {}", v.summary());
+        assert_eq!(format!("{:?}", &p[..3]), format!("{:?}", &before[..3]));
+        let kinds: Vec<_> = v
+            .violations
+            .iter()
+            .filter(|x| x.action == 1)
+            .map(|x| x.kind)
+            .collect();
+        assert!(kinds.contains(&ViolationKind::Workspace), "{}", v.summary());
+        assert!(
+            kinds.contains(&ViolationKind::TranslationStep),
+            "{}",
+            v.summary()
+        );
+        assert_eq!(
+            kinds.contains(&ViolationKind::Unclippable),
+            policy == Policy::Clip,
+            "{}",
+            v.summary()
+        );
+    }
+    // NaN or a malformed frozen action rejects whatever the policy.
+    for bad in [vec![f32::NAN; 8], vec![0.0; 7]] {
+        let mut p = plan.clone();
+        p[1] = bad;
+        let v = gate_after_prefix(&profile(Policy::Annotate), &layout(), None, &mut p, 3);
+        assert_eq!(v.outcome, Outcome::Rejected, "{}", v.summary());
+    }
 }
 
 #[test]

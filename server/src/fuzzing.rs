@@ -39,6 +39,7 @@ pub fn demo_limits(tokenizer: bool, image: ImageLimits) -> Limits {
         image,
         safety: Arc::new(demo_profiles()),
         clip_frames: 8,
+        control_rate_hz: 10.0,
         bundle_hash: "test-bundle".into(),
     }
 }

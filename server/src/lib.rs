@@ -78,6 +78,7 @@ fn loaded(
         },
         safety: Arc::new(safety),
         clip_frames: d.clip_frames as u32,
+        control_rate_hz: manifest.inverse_dynamics.control_rate_hz,
         bundle_hash: bundle_hash.clone(),
     };
     let idm = &manifest.inverse_dynamics;

@@ -15,6 +15,9 @@ pub const MAX_OBSERVATION_AGE_NS: i64 = 60_000_000_000;
 /// How far in the future an observation may look after the offset, beyond the round trip
 /// (the offset is only known to ± round_trip / 2).
 const FUTURE_SLACK_NS: i64 = 1_000_000_000;
+/// Room a plan's times need after its observation on the controller's clock (a day: far more
+/// than any plan and its queue), so that none of them saturates at i64's end.
+const CLOCK_HEADROOM_NS: i64 = 86_400_000_000_000;
 
 /// The server's clock: ns since the Unix epoch.
 pub fn server_now_ns() -> i64 {
@@ -36,11 +39,14 @@ pub struct Schedule {
 
 impl Schedule {
     /// `clock` checked against the server's clock `now_ns`: a round trip within 0..60 s, and an
-    /// observation neither older than 60 s nor in the future once the offset is applied.
+    /// observation neither older than 60 s (nor, for a replan, than `span_ns`, the time the
+    /// plan's actions run from it: its plan would be stale before it is made) nor in the future
+    /// once the offset is applied, with a day of room before the clock's end.
     pub fn new(
         clock: Option<pb::ControllerClock>,
         first_action_index: u32,
         replan: bool,
+        span_ns: i64,
         now_ns: i64,
     ) -> Result<Self, ValidationError> {
         let invalid = |field, reason: String| ValidationError::Clock { field, reason };
@@ -63,7 +69,33 @@ impl Schedule {
                     ),
                 ));
             };
+            if c.observation_time_ns
+                .checked_add(CLOCK_HEADROOM_NS)
+                .is_none()
+            {
+                return Err(invalid(
+                    "clock.observation_time_ns",
+                    format!(
+                        "{} ns leaves the plan's action times no room before the clock's end \
+                         (at most {} ns)",
+                        c.observation_time_ns,
+                        i64::MAX - CLOCK_HEADROOM_NS
+                    ),
+                ));
+            }
             let age = now_ns.saturating_sub(observed);
+            if replan && age >= span_ns {
+                return Err(invalid(
+                    "clock.observation_time_ns",
+                    format!(
+                        "the observation is {:.3} s old on the server's clock, and a replan's \
+                         actions run for {:.3} s from it: its plan would be stale (past \
+                         valid_until) before it is made",
+                        age as f64 * 1e-9,
+                        span_ns as f64 * 1e-9
+                    ),
+                ));
+            }
             if age > MAX_OBSERVATION_AGE_NS {
                 return Err(invalid(
                     "clock.observation_time_ns",
@@ -150,6 +182,8 @@ mod tests {
     use super::*;
 
     const NOW: i64 = 1_800_000_000_000_000_000;
+    /// 21 actions at 10 Hz.
+    const SPAN: i64 = 2_100_000_000;
 
     fn clock(offset_ns: i64, round_trip_ns: i64, observation_time_ns: i64) -> pb::ControllerClock {
         pb::ControllerClock {
@@ -162,7 +196,7 @@ mod tests {
     #[test]
     fn clock_nonsense_names_its_field() {
         let offset = NOW - 5_000_000_000; // the controller clock started 5 s ago
-        let field = |c| match Schedule::new(Some(c), 0, false, NOW) {
+        let field = |c| match Schedule::new(Some(c), 0, false, SPAN, NOW) {
             Err(e) => e.field(),
             Ok(_) => "accepted",
         };
@@ -183,15 +217,27 @@ mod tests {
             field(clock(offset, 0, 15_000_000_000)),
             "clock.observation_time_ns"
         );
+        // A replan's observation older than its actions run: stale before it is made (a cold
+        // plan's actions run from its arrival).
+        let stale = clock(offset, 0, 5_000_000_000 - SPAN);
+        assert!(matches!(
+            Schedule::new(Some(stale), 0, true, SPAN, NOW),
+            Err(e) if e.field() == "clock.observation_time_ns" && e.to_string().contains("stale")
+        ));
+        assert_eq!(field(stale), "accepted");
+        // An observation at the top of i64: no room for the plan's times.
+        let top = i64::MAX - 1;
+        assert_eq!(field(clock(NOW - top, 0, top)), "clock.observation_time_ns");
         // No clock: nothing to check.
-        assert!(Schedule::new(None, 0, false, NOW).is_ok());
+        assert!(Schedule::new(None, 0, false, SPAN, NOW).is_ok());
         // Accepted clocks near i64's ends, and the last indices, stamp without overflowing.
         let mut actions = vec![pb::Action::default(); 20];
         for (obs, offset) in [(i64::MAX - 10, NOW - (i64::MAX - 10)), (i64::MIN + 10, 0)] {
-            if let Ok(s) = Schedule::new(Some(clock(offset, 0, obs)), u32::MAX - 3, true, NOW) {
+            if let Ok(s) = Schedule::new(Some(clock(offset, 0, obs)), u32::MAX - 3, true, SPAN, NOW)
+            {
                 s.stamp(&mut actions, 10.0, i64::MAX);
             }
-            let cold = Schedule::new(Some(clock(offset, 0, obs)), 0, false, NOW);
+            let cold = Schedule::new(Some(clock(offset, 0, obs)), 0, false, SPAN, NOW);
             if let Ok(s) = cold {
                 s.stamp(&mut actions, 10.0, i64::MIN);
             }
@@ -203,7 +249,7 @@ mod tests {
         let offset = 1_000; // server = controller + 1 µs
         let c = clock(offset, 4_000_000, NOW - 50_000_000);
         let mut actions = vec![pb::Action::default(); 3];
-        let replan = Schedule::new(Some(c), 7, true, NOW).unwrap();
+        let replan = Schedule::new(Some(c), 7, true, SPAN, NOW).unwrap();
         let s = replan.stamp(&mut actions, 10.0, NOW + 200_000_000);
         let idx: Vec<u32> = actions.iter().map(|a| a.index).collect();
         assert_eq!(idx, [7, 8, 9]);
@@ -213,7 +259,7 @@ mod tests {
         assert_eq!(s.valid_until_ns, c.observation_time_ns + 300_000_000);
         assert_eq!(s.completed_ns, NOW + 200_000_000 - offset);
         // A cold plan's first action: at its expected arrival.
-        let cold = Schedule::new(Some(c), 0, false, NOW).unwrap();
+        let cold = Schedule::new(Some(c), 0, false, SPAN, NOW).unwrap();
         let s = cold.stamp(&mut actions, 10.0, NOW + 200_000_000);
         assert_eq!(s.first_action_ns, s.completed_ns + 2_000_000);
         assert_eq!(actions[0].index, 0);

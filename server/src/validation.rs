@@ -29,6 +29,8 @@ pub struct Limits {
     pub image: ImageLimits,
     pub safety: Arc<SafetyProfiles>,
     pub clip_frames: u32,
+    /// The bundle's control rate (Hz): a plan's actions run one per period.
+    pub control_rate_hz: f64,
     /// Replans name their previous plan by an id that includes it (`convert::plan_id`).
     pub bundle_hash: String,
 }
@@ -40,6 +42,15 @@ struct Replan {
     frozen_actions: Vec<Vec<f32>>,
     /// Session index of the new plan's first action.
     first_action_index: u32,
+}
+
+/// Largest magnitude of a latent value a request may carry (a latent observation, a previous
+/// plan): the tokenizers' latents are of order 1-10; far beyond, the sampler's f32 arithmetic
+/// overflows.
+pub const MAX_LATENT_ABS: f32 = 1e4;
+
+fn latent_values_ok(data: &[f32]) -> bool {
+    data.iter().all(|v| v.abs() <= MAX_LATENT_ABS) // false for NaN too
 }
 
 /// A replan's warm start when `ReplanContext.warm_start_level` is unset (docs/sampler.md,
@@ -172,10 +183,12 @@ impl Limits {
                 (Some(r.warm), r.frozen_actions, r.first_action_index)
             }
         };
+        let actions = factors as f64 * (self.clip_frames as f64 - 1.0);
         let schedule = Schedule::new(
             req.clock,
             first_action_index,
             warm.is_some(),
+            (actions * 1e9 / self.control_rate_hz).round() as i64,
             schedule::server_now_ns(),
         )?;
         let safety = SafetyRequest {
@@ -226,6 +239,7 @@ impl Limits {
                     .into(),
             ));
         }
+        self.previous_actions(&previous.actions)?;
         let actions = previous.actions.len();
         let frame: i64 = self.latent_shape.iter().product();
         let frames = latent.shape.first().copied().unwrap_or(0);
@@ -253,6 +267,19 @@ impl Limits {
         }
         let f = r.frozen_actions as usize;
         let new_actions = factors as usize * (self.clip_frames as usize - 1);
+        // The warm start's prior: the previous plan's frames from the observation on, padded
+        // with the goal to the new plan's length (never cut).
+        let left = frames as usize - k;
+        if left > new_actions + 1 {
+            let need = (left - 1).div_ceil(self.clip_frames as usize - 1);
+            return Err(invalid(
+                "replan.executed_actions",
+                format!(
+                    "{k} leaves {left} frames of the previous plan, more than the {} of a plan                      of {factors} factors: ask for at least {need} factors, or replan later",
+                    new_actions + 1
+                ),
+            ));
+        }
         let most = (actions - k)
             .min(self.clip_frames as usize - 1)
             .min(new_actions - 1);
@@ -274,8 +301,8 @@ impl Limits {
             shape: [vec![frames - k as i64], self.latent_shape.to_vec()].concat(),
             data: latent.data[k * frame as usize..].to_vec(),
         };
-        if prior.data.iter().any(|v| !v.is_finite()) {
-            return Err(ValidationError::NotFinite {
+        if !latent_values_ok(&prior.data) {
+            return Err(ValidationError::LatentValue {
                 field: "replan.previous.latent_plan",
             });
         }
@@ -300,6 +327,38 @@ impl Limits {
             frozen_actions: frozen,
             first_action_index,
         })
+    }
+
+    /// A previous plan's actions: at least one, each with one finite value per action
+    /// component, indexed consecutively (its id covers the values, not the indices).
+    fn previous_actions(&self, actions: &[pb::Action]) -> Result<(), ValidationError> {
+        let invalid = |reason: String| ValidationError::Replan {
+            field: "replan.previous.actions",
+            reason,
+        };
+        let Some(first) = actions.first().map(|a| a.index) else {
+            return Err(invalid("empty: a plan has at least one action".into()));
+        };
+        let dim = self.safety.layout.dim();
+        for (i, a) in actions.iter().enumerate() {
+            if a.values.len() != dim {
+                return Err(invalid(format!(
+                    "action {i} has {} values, expected {dim} (the bundle's action_layout)",
+                    a.values.len()
+                )));
+            }
+            if let Some(v) = a.values.iter().find(|v| !v.is_finite()) {
+                return Err(invalid(format!("action {i} has a non-finite value ({v})")));
+            }
+            if first.checked_add(i as u32) != Some(a.index) {
+                return Err(invalid(format!(
+                    "action {i} has index {}, expected {} (consecutive from the first action's)",
+                    a.index,
+                    first as u64 + i as u64
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// `current_pose`: absent (empty), or one finite value per action component.
@@ -362,8 +421,8 @@ impl Limits {
                         expected,
                     });
                 }
-                if t.data.iter().any(|v| !v.is_finite()) {
-                    return Err(ValidationError::LatentNotFinite { field });
+                if !latent_values_ok(&t.data) {
+                    return Err(ValidationError::LatentValue { field });
                 }
                 Ok(Observation::Latent(t.data))
             }
@@ -744,7 +803,7 @@ mod tests {
                     goal: latent(&[4, 4, 4], f32::INFINITY),
                     ..options(|_| {})
                 },
-                E::LatentNotFinite { field: "goal" },
+                E::LatentValue { field: "goal" },
             ),
         ];
         let limits = limits(true);
@@ -892,6 +951,73 @@ mod tests {
             let v = limits(false).validate(valid_replan()).unwrap();
             assert_eq!(v.schedule.first_action_index, 4);
             assert_eq!(v.frozen_actions.len(), 3);
+        }
+
+        #[test]
+        fn a_previous_plans_actions_and_frames_are_checked() {
+            let l = limits(false);
+            // Changed the way a client could (the id recomputed): still refused.
+            let with = |edit: &dyn Fn(&mut pb::PreviousPlan), factors: u32| {
+                let mut request = valid_replan();
+                request.options.as_mut().unwrap().factors = Some(factors);
+                let previous = request.replan.as_mut().unwrap().previous.as_mut().unwrap();
+                edit(previous);
+                let plan = previous.latent_plan.clone().unwrap_or_default();
+                previous.plan_id = convert::plan_id(&l.bundle_hash, &plan, &previous.actions);
+                l.validate(request).map(|_| ()).unwrap_err()
+            };
+            let cases: Vec<(ValidationError, &str, &str)> = vec![
+                (
+                    with(&|p| p.actions[5].values[1] = f32::NAN, 2),
+                    "replan.previous.actions",
+                    "action 5 has a non-finite",
+                ),
+                (
+                    with(&|p| p.actions[6].values.truncate(7), 2),
+                    "replan.previous.actions",
+                    "7 values, expected 8",
+                ),
+                (
+                    with(&|p| p.actions[3].index = 9, 2),
+                    "replan.previous.actions",
+                    "index 9, expected 3",
+                ),
+                (
+                    with(
+                        &|p| {
+                            p.actions.clear();
+                            p.latent_plan = Some(pb::Tensor {
+                                shape: vec![1, 4, 4, 4],
+                                data: vec![0.0; 64],
+                            });
+                        },
+                        2,
+                    ),
+                    "replan.previous.actions",
+                    "empty",
+                ),
+                (
+                    with(&|p| p.latent_plan.as_mut().unwrap().data[900] = 1e5, 2),
+                    "replan.previous.latent_plan",
+                    "beyond",
+                ),
+                // 14 actions, 4 executed: 11 frames left, more than a plan of 1 factor holds (8).
+                (
+                    with(&|_| {}, 1),
+                    "replan.executed_actions",
+                    "at least 2 factors",
+                ),
+            ];
+            for (e, field, says) in cases {
+                assert_eq!(e.field(), field, "{e}");
+                assert!(e.to_string().contains(says), "{e}");
+            }
+            let mut big = valid_replan();
+            big.start = latent(&[4, 4, 4], -2e4);
+            assert_eq!(
+                l.validate(big).unwrap_err(),
+                ValidationError::LatentValue { field: "start" }
+            );
         }
 
         fn extreme_f32() -> impl Strategy<Value = f32> {

@@ -311,6 +311,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
         if tick is not None:
             dist = make_disturbance(args.seed, i, j, e, limit + 1, args.noise, tick, args.push_min, args.push_max)
         for cname, _ in CONTROLLERS:
+            if cname not in args.controllers:
+                continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
             planner = GrpcPlanner(backend, g_png, args, seed, level, first)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
@@ -426,6 +428,8 @@ def main(argv=None) -> int:
     ap.add_argument("--server", required=True)
     ap.add_argument("--episodes", type=int, default=2, help="per task (9 tasks)")
     ap.add_argument("--tasks", type=int, nargs="*", help="only these task indices 0..8 (i*3+j), for a quick look")
+    ap.add_argument("--controllers", nargs="+", choices=[c for c, _ in CONTROLLERS], default=[c for c, _ in CONTROLLERS],
+                    help="only these controllers, for a quick look or an A/B of one")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--factors", type=int, default=3)
     ap.add_argument("--steps", type=int, default=50, help="sampling steps of every plan (cold and the replans' range)")

@@ -62,8 +62,8 @@ pub enum ValidationError {
         values: usize,
         expected: i64,
     },
-    #[error("invalid {field}: latent contains NaN, Inf or a value beyond ±{limit}", limit = crate::validation::MAX_LATENT_ABS)]
-    LatentValue { field: &'static str },
+    #[error("invalid {field}: latent contains NaN, Inf or a value beyond ±{limit}")]
+    LatentValue { field: &'static str, limit: f32 },
     #[error("invalid {field}: {source}")]
     Image {
         field: &'static str,
@@ -110,7 +110,7 @@ impl ValidationError {
             | Self::MissingObservation { field }
             | Self::LatentShape { field, .. }
             | Self::LatentLength { field, .. }
-            | Self::LatentValue { field }
+            | Self::LatentValue { field, .. }
             | Self::Image { field, .. }
             | Self::UnknownName { field, .. }
             | Self::PoseLength { field, .. }

@@ -304,6 +304,7 @@ impl Limits {
         if !latent_values_ok(&prior.data) {
             return Err(ValidationError::LatentValue {
                 field: "replan.previous.latent_plan",
+                limit: MAX_LATENT_ABS,
             });
         }
         let frozen: Vec<Vec<f32>> = previous.actions[k..k + f]
@@ -422,7 +423,10 @@ impl Limits {
                     });
                 }
                 if !latent_values_ok(&t.data) {
-                    return Err(ValidationError::LatentValue { field });
+                    return Err(ValidationError::LatentValue {
+                        field,
+                        limit: MAX_LATENT_ABS,
+                    });
                 }
                 Ok(Observation::Latent(t.data))
             }
@@ -803,7 +807,10 @@ mod tests {
                     goal: latent(&[4, 4, 4], f32::INFINITY),
                     ..options(|_| {})
                 },
-                E::LatentValue { field: "goal" },
+                E::LatentValue {
+                    field: "goal",
+                    limit: MAX_LATENT_ABS,
+                },
             ),
         ];
         let limits = limits(true);
@@ -1016,7 +1023,10 @@ mod tests {
             big.start = latent(&[4, 4, 4], -2e4);
             assert_eq!(
                 l.validate(big).unwrap_err(),
-                ValidationError::LatentValue { field: "start" }
+                ValidationError::LatentValue {
+                    field: "start",
+                    limit: MAX_LATENT_ABS
+                }
             );
         }
 

@@ -281,7 +281,14 @@ class GrpcPlanner:
             return self.first
         seed = self.seed if previous is None else self.seed + 1 + self.replans
         self.replans += previous is not None
-        req = request(self.b.pb, benchmark.png_bytes(world.render(state)), self.goal_png, self.args, seed, pose,
+        args = self.args
+        if previous is not None and getattr(args, "shrink", False):
+            # Shrinking horizon: the fewest factors whose plan holds the previous plan's actions
+            # left (and one more, so that any frozen prefix is shorter than the plan).
+            left = len(previous.actions) - executed
+            factors = max(1, min(args.factors, math.ceil((left + 1) / (CLIP_FRAMES - 1))))
+            args = argparse.Namespace(**{**vars(args), "factors": factors})
+        req = request(self.b.pb, benchmark.png_bytes(world.render(state)), self.goal_png, args, seed, pose,
                       None if previous is None else previous.ref, executed, frozen, self.level)
         t0 = time.perf_counter()
         r = self.b.stub.PlanOnce(req, timeout=600)
@@ -435,6 +442,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=50, help="sampling steps of every plan (cold and the replans' range)")
     ap.add_argument("--level", type=float, default=None, help="warm_start_level of warm replans (unset: the server's default, 0.3)")
     ap.add_argument("--every", type=int, default=4, help="replan every K executed actions")
+    ap.add_argument("--shrink", action="store_true",
+                    help="replans with the fewest factors (at most --factors) that hold the previous plan's actions left")
     ap.add_argument("--deviation", type=float, default=0.03, help="replan when the end-effector is this far (m) from the planned pose")
     ap.add_argument("--default-latency", type=float, default=0.5, help="replan latency (s) assumed before one is measured")
     ap.add_argument("--latency-margin", type=float, default=LATENCY_MARGIN,

@@ -393,6 +393,67 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
     }
 }
 
+/// A robot found far from its last command (pushed, pulled) is held where it is, the replan in
+/// flight dropped, and a cold plan from there taken when it arrives.
+#[tokio::test]
+async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() {
+    use cvp_client::{Command, Executor, ExecutorOptions, HoldReason};
+    use std::sync::Arc;
+    use std::time::Instant;
+
+    let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
+    let client =
+        cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
+    let epoch = Instant::now();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let options = ExecutorOptions {
+        request: image_request(options(2, 20, 7)),
+        replan_every: 2,
+        deviation_m: f64::INFINITY,
+        reanchor_m: 0.10,
+        ..Default::default()
+    };
+    let observe = || image_obs(png_image(48, 20, 20));
+    let mut ex = Executor::start(client, options, now_ns, observe(), vec![])
+        .await
+        .unwrap();
+    // Three moves, the robot following its commands; the third tick starts a replan.
+    let mut pose = vec![];
+    for _ in 0..3 {
+        match ex.tick(&pose, observe) {
+            Command::Move { values, .. } => pose = values,
+            other => panic!("expected a move: {other:?}"),
+        }
+    }
+    assert!(ex.replanning());
+    // Displaced by half a metre: held where it is, nothing of the old plan runs.
+    let mut displaced = pose.clone();
+    displaced[0] += 0.5;
+    let command = ex.tick(&displaced, observe);
+    assert_eq!(
+        command,
+        Command::Hold {
+            values: displaced.clone(),
+            reason: HoldReason::Displaced
+        }
+    );
+    assert!(ex.plan().is_none() && ex.replanning());
+    let s = ex.stats().clone();
+    assert_eq!((s.reanchors, s.abandoned_replans), (1, 1), "{s:?}");
+    // The cold plan arrives and runs from the robot's pose on, continuing the session's indices.
+    ex.wait_for_replan().await;
+    let command = ex.tick(&displaced, observe);
+    let Command::Move { index, .. } = command else {
+        panic!("expected a move of the new plan: {command:?}");
+    };
+    assert_eq!(index, 3);
+    let plan = ex.plan().unwrap();
+    assert_eq!((plan.denoising_steps, plan.frozen_actions), (20, 0));
+    assert_eq!(ex.stats().cold_plans, 2);
+    server.stop().await.unwrap();
+}
+
 /// `cvp-client session` on a recorded observation stream: one command per tick, warm replans.
 #[tokio::test]
 async fn the_cli_session_runs_the_executor_on_a_recorded_stream() {

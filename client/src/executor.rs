@@ -4,6 +4,8 @@
 //! the actions that will run while a replan is out (from the measured replan latency; the first,
 //! cold, plan does not count), merges an arriving plan at the index the robot has reached, and
 //! never hands out an action of a plan past its `valid_until`: it holds the last pose instead.
+//! A robot found farther than `reanchor_m` from its last command (pushed, pulled, stopped) is
+//! held where it is and planned for afresh: the old plan's next targets would be a jump.
 //!
 //! Replans are warm-started from the previous plan and carry it whole, so any replica serves
 //! them (README, "Closed-loop control"; docs/sampler.md, "Warm starts").
@@ -28,6 +30,11 @@ pub struct ExecutorOptions {
     /// Also replan when the observed position is farther than this from the last commanded one
     /// (metres; infinite: never).
     pub deviation_m: f64,
+    /// When the observed position is farther than this from the last commanded one (metres;
+    /// infinite: never), drop the plan and any replan in flight, hold the observed pose and plan
+    /// cold from there. Set it to the cell's step limit (the safety profile's
+    /// `max_translation_step_m`).
+    pub reanchor_m: f64,
     /// `ReplanContext.warm_start_level`; `None`: the server's default (0.3).
     pub warm_start_level: Option<f32>,
     /// Frozen actions while no replan latency is measured yet.
@@ -44,6 +51,7 @@ impl Default for ExecutorOptions {
             request: pb::PlanRequest::default(),
             replan_every: 4,
             deviation_m: 0.05,
+            reanchor_m: 0.10,
             warm_start_level: None,
             initial_frozen: 3,
             latency_margin: 1.25,
@@ -60,6 +68,9 @@ pub enum HoldReason {
     PlanRanOut,
     /// The plan is past its `valid_until`: none of its actions may run any more.
     Stale,
+    /// The robot is farther than `reanchor_m` from its last command: held where it is until a
+    /// cold plan from there arrives.
+    Displaced,
 }
 
 /// What the controller does this tick.
@@ -92,6 +103,8 @@ pub struct ExecutorStats {
     pub failed_replans: u64,
     /// Replans triggered by the pose deviation (the others: every `replan_every` actions).
     pub deviation_replans: u64,
+    /// Times the robot was farther than `reanchor_m` from its command (held, planned cold).
+    pub reanchors: u64,
     /// Plans that arrived after the robot had passed their last action or their valid_until.
     pub stale_plans: u64,
     /// Replans given up while still out: past the time their plan could have lasted.
@@ -232,6 +245,9 @@ impl Executor {
     pub fn tick(&mut self, pose: &[f32], observe: impl FnOnce() -> pb::Observation) -> Command {
         let now = (self.now_ns)();
         self.stats.ticks += 1;
+        if self.deviation(pose) > self.options.reanchor_m {
+            return self.reanchor(pose, observe(), now);
+        }
         self.merge_arrived(now);
         if self.pending.is_none() {
             let deviated = self.deviation(pose) > self.options.deviation_m;
@@ -247,6 +263,30 @@ impl Executor {
             }
         }
         self.next_command(now)
+    }
+
+    /// The robot is far off its last command: drop the plan and any replan in flight, hold the
+    /// observed pose and plan cold from here.
+    fn reanchor(&mut self, pose: &[f32], observation: pb::Observation, now: i64) -> Command {
+        tracing::warn!(
+            off_m = self.deviation(pose),
+            "the robot is off its plan: holding and planning from here"
+        );
+        if let Some(p) = self.pending.take() {
+            p.task.abort();
+            self.stats.abandoned_replans += 1;
+        }
+        self.arrived = None;
+        self.active = None;
+        self.handover_at = None;
+        self.last = pose.to_vec();
+        self.stats.reanchors += 1;
+        self.replan(observation, pose.to_vec(), now);
+        self.stats.holds += 1;
+        Command::Hold {
+            values: self.last.clone(),
+            reason: HoldReason::Displaced,
+        }
     }
 
     /// Waits for the replan in flight, if any (it is merged at the next tick). For simulations

@@ -219,6 +219,9 @@ struct SessionCmd {
     /// Also replan when the observed position is this far (m) from the last command.
     #[arg(long, default_value_t = 0.05)]
     deviation_m: f64,
+    /// Hold and plan cold from where the robot is when it is this far (m) from the last command.
+    #[arg(long, default_value_t = 0.10)]
+    reanchor_m: f64,
     /// Warm start level t*/(N-1) of replans (server default 0.3; 1: cold replans).
     #[arg(long)]
     warm_start_level: Option<f32>,
@@ -591,6 +594,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         },
         replan_every: cmd.replan_every,
         deviation_m: cmd.deviation_m,
+        reanchor_m: cmd.reanchor_m,
         warm_start_level: cmd.warm_start_level,
         ..Default::default()
     };

@@ -64,6 +64,9 @@ class Disturbance:
     noise: np.ndarray | None = None  # [ticks, 2] added to every executed target's xy
     push_tick: int | None = None  # after this many executed actions ...
     push: np.ndarray | None = None  # [tries, 2] candidate displacements, the first that stays clear
+    # "push": `push` displaces the cube or the held gripper; "pull": the held gripper (with the
+    # cube) is pulled back behind the left wall, to the first clear point of `push` (absolute)
+    kind: str = "push"
 
 
 def delay_ticks(latency: float, rate_hz: float = world.CONTROL_RATE_HZ) -> int:
@@ -108,6 +111,20 @@ def apply_push(s: world.State, candidates: np.ndarray) -> tuple[world.State, flo
     return s, 0.0
 
 
+def apply_pull_back(s: world.State, points: np.ndarray) -> tuple[world.State, float]:
+    """Moves the gripper holding the cube (and the cube) back to the first of `points` that is
+    clear, when it has passed the left wall; returns the new state and the distance (0: none)."""
+    if not s.held or s.ee[0] <= -world.WALL_X:
+        return s, 0.0
+    for p in points:
+        if not world.collides(p):
+            s2 = s.copy()
+            s2.ee = np.asarray(p, np.float64)
+            s2.cube = s.cube + (s2.ee - s.ee)
+            return s2, float(np.hypot(*(s2.ee - s.ee)))
+    return s, 0.0
+
+
 @dataclasses.dataclass
 class EpisodeLog:
     success: bool = False
@@ -123,6 +140,8 @@ class EpisodeLog:
     overruns: int = 0
     hold_ticks: int = 0
     jumps: list = dataclasses.field(default_factory=list)
+    reanchors: int = 0  # the robot was farther than `reanchor` from its command: held, planned cold
+    reanchor_latencies: list = dataclasses.field(default_factory=list)
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
@@ -142,11 +161,11 @@ class Controller:
     def __init__(self, planner: PlannerFn, state: world.State, goal_pose: np.ndarray, *, closed: bool,
                  every: int = 4, deviation: float = 0.03, default_latency: float = 0.5,
                  latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
-                 rate_hz: float = world.CONTROL_RATE_HZ):
+                 rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
-        self.latency_margin = latency_margin
+        self.latency_margin, self.reanchor = latency_margin, reanchor
         self.dist = disturbance or Disturbance()
         self.log = EpisodeLog()
         self.tick = 0
@@ -181,14 +200,36 @@ class Controller:
         self.tick += 1
         self.since_obs += 1
         if self.dist.push_tick is not None and self.tick == self.dist.push_tick and self.dist.push is not None:
-            self.state, self.log.pushed = apply_push(self.state, self.dist.push)
+            displace = apply_pull_back if self.dist.kind == "pull" else apply_push
+            self.state, self.log.pushed = displace(self.state, self.dist.push)
         if world.success(self.state, self.goal) or self.state.collided:
             self.done = True
         if self.tick_limit is not None and self.tick >= self.tick_limit:
             self.done = True
 
+    def _off_command(self) -> float:
+        return 0.0 if self.last_target is None else float(np.hypot(*(self.state.ee - self.last_target[:2])))
+
     def _deviates(self) -> bool:
-        return self.last_target is not None and float(np.hypot(*(self.state.ee - self.last_target[:2]))) > self.deviation
+        return self._off_command() > self.deviation
+
+    def _reanchor(self) -> None:
+        """The robot is farther from its last command than one step: running the plan's next
+        targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
+        pose = world.pose_action(self.state.ee, self.state.grip)
+        self.last_target, self.plan, self.index = pose, None, 0
+        new = self.planner(self.state.copy(), pose, None, 0, 0)
+        self.log.reanchors += 1
+        self.log.reanchor_latencies.append(new.latency)
+        for _ in range(delay_ticks(new.latency, self.rate)):  # holding meanwhile
+            if self.done:
+                return
+            self._execute_tick()
+        if self.done:
+            return
+        # a cold plan starts where the robot is, when it arrives
+        self.plan, self.index, self.since_obs = new, 0, 0
+        self.frozen_active, self.handover_pending = 0, True
 
     def _replan(self) -> None:
         old = self.plan
@@ -213,6 +254,9 @@ class Controller:
         for _ in range(d):
             if self.done:
                 return
+            if self.reanchor is not None and self._off_command() > self.reanchor:
+                self._reanchor()  # the replan in flight is abandoned
+                return
             self._execute_tick()
         if self.done:
             return
@@ -235,6 +279,9 @@ class Controller:
                     break
                 self._execute_tick()
                 continue
+            if self.reanchor is not None and self._off_command() > self.reanchor:
+                self._reanchor()
+                continue
             exhausted = self.index >= len(self.plan.actions)
             if exhausted or self.since_obs >= self.every or (self.since_obs > 0 and self._deviates()):
                 self._replan()
@@ -249,10 +296,16 @@ class Controller:
 
 
 def make_disturbance(seed: int, i: int, j: int, e: int, ticks: int, noise: float, push_tick: int,
-                     push_min: float, push_max: float) -> Disturbance:
-    """The same draws for every controller of an episode (common random numbers)."""
+                     push_min: float, push_max: float, kind: str = "push") -> Disturbance:
+    """The same draws for every controller of an episode (common random numbers). A pull back
+    goes to a point behind the left wall, away from its gap: x in [-0.32, -0.22], |y| in
+    [0.14, 0.30]."""
     rng = np.random.default_rng([seed, i, j, e, 18])
     n = rng.normal(0.0, noise, size=(ticks, 2)) if noise > 0 else None
+    if kind == "pull":
+        side = rng.choice([-1.0, 1.0], 32)
+        pts = np.stack([rng.uniform(-0.32, -0.22, 32), side * rng.uniform(0.14, 0.30, 32)], 1)
+        return Disturbance(n, push_tick, pts, "pull")
     ang = rng.uniform(0, 2 * math.pi, 32)
     mag = rng.uniform(push_min, push_max, 32)
     push = np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1) if push_max > 0 else None
@@ -278,7 +331,8 @@ class GrpcPlanner:
         from .replan_eval import request
 
         if previous is None and self.first is not None:
-            return self.first
+            first, self.first = self.first, None  # later cold plans (a re-anchor) are planned
+            return first
         seed = self.seed if previous is None else self.seed + 1 + self.replans
         self.replans += previous is not None
         args = self.args
@@ -300,9 +354,11 @@ class GrpcPlanner:
 CONTROLLERS = (("open", "open loop"), ("cold", "closed loop, cold replans"), ("warm", "closed loop, warm replans"))
 
 
-def settings(args) -> list[tuple[str, str, int | None]]:
-    """(key, title, push tick): no disturbance, then noise + a push after each of `--push-tick`."""
-    return [("none", "none", None)] + [(f"push{t}", f"noise + push after {t} actions", t) for t in args.push_tick]
+def settings(args) -> list[tuple[str, str, int | None, str]]:
+    """(key, title, tick, kind): no disturbance, then noise + a push after each of `--push-tick`
+    and noise + a pull back after each of `--pull-tick`."""
+    return ([("none", "none", None, "push")] + [(f"push{t}", f"noise + push after {t} actions", t, "push") for t in args.push_tick]
+            + [(f"pull{t}", f"noise + pull back after {t} actions", t, "pull") for t in getattr(args, "pull_tick", [])])
 
 
 def episode(backend, args, i, j, e) -> list[dict]:
@@ -313,10 +369,10 @@ def episode(backend, args, i, j, e) -> list[dict]:
     first = GrpcPlanner(backend, g_png, args, seed, None)(world.initial_state(sp), world.pose_action(sp, 1.0), None, 0, 0)
     limit = args.tick_factor * len(first.actions)
     out = []
-    for dname, _, tick in settings(args):
+    for dname, _, tick, kind in settings(args):
         dist = None
         if tick is not None:
-            dist = make_disturbance(args.seed, i, j, e, limit + 1, args.noise, tick, args.push_min, args.push_max)
+            dist = make_disturbance(args.seed, i, j, e, limit + 1, args.noise, tick, args.push_min, args.push_max, kind)
         for cname, _ in CONTROLLERS:
             if cname not in args.controllers:
                 continue
@@ -325,7 +381,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
                            latency_margin=args.latency_margin, tick_limit=limit,
-                           disturbance=dist)
+                           disturbance=dist, reanchor=args.reanchor)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -346,7 +402,7 @@ def cover_ratios(recs: list[dict]) -> list[float]:
 
 def summary_rows(recs: list[dict], sets) -> list[dict]:
     rows = []
-    for dname, dtitle, _ in sets:
+    for dname, dtitle, *_ in sets:
         for cname, ctitle in CONTROLLERS:
             rs = [r for r in recs if r["dist"] == dname and r["ctrl"] == cname]
             if not rs:
@@ -367,7 +423,8 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 frozen_min=min(frozen) / world.CONTROL_RATE_HZ if frozen else float("nan"),
                 cover95=_pct(covered, 95), within=sum(x <= 1.0 for x in covered), ncovered=len(covered),
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
-                hold=float(np.mean([r["hold_ticks"] for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
+                hold=float(np.mean([r["hold_ticks"] for r in rs])),
+                reanchors=float(np.mean([r.get("reanchors", 0) for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
                 over_limit=sum(x > STEP_LIMIT_M for x in jumps),
                 mismatch=sum(r["frozen_mismatch"] for r in rs),
@@ -399,29 +456,38 @@ def section(rows, args, elapsed, cmd) -> str:
              f"cold first plan; {args.default_latency} s before any), "
              "1..7 and at most the actions left; the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
              "the active plan meanwhile), and its plan is merged at j = those ticks (an overrun when j > F); episodes end at success, "
-             f"collision or {args.tick_factor}× the plan's length",
+             f"collision or {args.tick_factor}× the plan's length"
+             + ("" if args.reanchor is None else
+                f"; re-anchor: when the end-effector is more than {100 * args.reanchor:.0f} cm (the demo profile's step limit) from "
+                "the last command, the controller drops its plan (and any replan in flight), holds where it is and plans cold from "
+                "there (cvp_client::Executor's `reanchor_m`); those cold plans are not counted as replans")
+             + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else ""),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              f"of every executed target, and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of {100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm "
-             "in a random direction of the cube (not held) or of the gripper with the cube it holds, kept off the walls and the rim",
+             "in a random direction of the cube (not held) or of the gripper with the cube it holds, kept off the walls and the rim"
+             + ("" if not getattr(args, "pull_tick", []) else
+                f"; pull back: after {' or '.join(map(str, args.pull_tick))} executed actions, the gripper holding the cube, when it "
+                "has passed the left wall, is moved with the cube to a random clear point behind that wall, away from its gap "
+                "(x in [-0.32, -0.22] m, |y| in [0.14, 0.30] m; 20–40 cm), so that its plan's next targets lie through the wall"),
              "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); latency / own cover: each replan's latency over "
              "its own F / 10 Hz, p95 over the replans (and how many arrived within it: ratio <= 1); jump: xy distance between consecutive executed "
              "targets at a hand-over (the old plan's last executed action to the new plan's first non-frozen one); the demo profile's "
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
              "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
-             "overruns / merged replans | hold ticks / episode | "
+             "overruns / merged replans | hold ticks / episode | re-anchors / episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         closed = r["ctrl"] != "open"
         lines.append(
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
                f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
-               f"{r['overruns']}/{r['merges']} | {r['hold']:.1f} | "
+               f"{r['overruns']}/{r['merges']} | {r['hold']:.1f} | {r['reanchors']:.2f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
-               if closed else "0 | — | — | — | — | — | — | — | — |"))
+               if closed else "0 | — | — | — | — | — | — | — | — | — |"))
     if rows:
         r0 = rows[0]
         lines += ["", f"The cold first plan (every controller starts from it; open loop executes only it): {r0['first_steps']:.0f} "
@@ -452,11 +518,18 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="+", default=[8],
                     help="the push comes after this many executed actions (several: one disturbed setting each)")
+    ap.add_argument("--pull-tick", type=int, nargs="*", default=[],
+                    help="also a setting per tick: the gripper holding the cube pulled back behind the left wall after it")
+    ap.add_argument("--reanchor", type=float, default=STEP_LIMIT_M,
+                    help="closed loop: when the robot is farther than this (m) from its last command, hold and plan cold "
+                         "(default: the demo profile's step limit; negative: never)")
     ap.add_argument("--push-min", type=float, default=0.05)
     ap.add_argument("--push-max", type=float, default=0.08)
     ap.add_argument("--json", help="write the per-episode records here")
     ap.add_argument("--out", help="docs/results.md: its closed-loop section is replaced")
     a = ap.parse_args(argv)
+    if a.reanchor < 0:
+        a.reanchor = None
     from . import benchmark
     from .safety_eval import write_results_section
 

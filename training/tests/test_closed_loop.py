@@ -151,44 +151,41 @@ def test_pull_back_moves_the_held_gripper_behind_the_left_wall():
     assert cl.apply_pull_back(before, points)[1] == 0.0
 
 
+def displaced_after(c: cl.Controller, tick: int, by) -> cl.Controller:
+    """`c`, whose robot is moved `by` after `tick` executed actions (not by the controller)."""
+    run_tick = c._execute_tick
+
+    def tick_and_displace():
+        run_tick()
+        if c.tick == tick:
+            c.state.ee = c.state.ee + np.asarray(by)
+
+    c._execute_tick = tick_and_displace
+    return c
+
+
 def test_a_displaced_robot_is_held_and_planned_cold_from_where_it_is():
-    # far off its command after 5 actions (a displacement the controller did not make)
     class Displace(FakePlanner):
         """Every plan after the first stays where the robot is (past a frozen prefix), as the
         server's plans start from current_pose."""
 
         def __call__(self, state, pose, previous, executed, frozen):
             plan = super().__call__(state, pose, previous, executed, frozen)
-            if len(self.calls) > 1:  # every plan after the first from where the robot is
+            if len(self.calls) > 1:
                 plan.actions[frozen if previous is not None else 0:, :2] = pose[:2]
             return plan
 
     p = Displace([1.0, 0.25, 0.35, 0.25], length=21)
     c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5,
                       tick_limit=30, reanchor=0.10)
-    orig = c._execute_tick
-
-    def tick():
-        orig()
-        if c.tick == 5:
-            c.state.ee = c.state.ee + np.array([0.0, 0.2])
-
-    c._execute_tick = tick
-    lg = c.run()
+    lg = displaced_after(c, 5, [0.0, 0.2]).run()
     assert lg.reanchors == 1 and lg.reanchor_latencies == [0.35]
     # the replan in flight at tick 5 was dropped; the re-anchor plan is cold (no previous plan)
     cold = [k for k, call in enumerate(p.calls) if k > 0 and not call[0]]
     assert cold == [2]
     assert lg.hold_ticks >= cl.delay_ticks(0.35)
     # without the rule, the old plan's targets run on
-    p2 = FakePlanner([1.0, 0.25, 0.35, 0.25], length=21)
-    c2 = cl.Controller(p2, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=30)
-    orig2 = c2._execute_tick
-
-    def tick2():
-        orig2()
-        if c2.tick == 5:
-            c2.state.ee = c2.state.ee + np.array([0.0, 0.2])
-
-    c2._execute_tick = tick2
-    assert c2.run().reanchors == 0 and c2.log.hold_ticks == 0
+    c2 = cl.Controller(FakePlanner([1.0, 0.25, 0.35, 0.25], length=21), world.initial_state(START), GOAL, closed=True,
+                       every=4, default_latency=0.5, tick_limit=30)
+    lg2 = displaced_after(c2, 5, [0.0, 0.2]).run()
+    assert lg2.reanchors == 0 and lg2.hold_ticks == 0

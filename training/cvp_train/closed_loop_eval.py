@@ -24,7 +24,10 @@ Disturbances that the open-loop plan cannot see (the same random draws for every
 Gaussian actuation noise on every executed target (``--noise`` m per axis, xy), and after
 ``--push-tick`` executed actions a push of ``--push-min``..``--push-max`` m in a random direction
 of the cube (when it is not held) or of the gripper (with the cube it holds), kept off the walls
-and the table rim. Needs a running cvp-server on the demo bundle (``scripts/demo-eval.sh
+and the table rim; and after ``--pull-tick`` actions a pull back of the gripper holding the cube to
+behind the left wall (its plan's next targets then lie through the wall). A closed-loop controller
+whose robot is more than ``--reanchor`` m from its last command holds it there and plans cold (as
+``cvp_client::Executor``'s ``reanchor_m``). Needs a running cvp-server on the demo bundle (``scripts/demo-eval.sh
 closed_loop_eval``).
 """
 
@@ -468,7 +471,7 @@ def section(rows, args, elapsed, cmd) -> str:
              + ("" if not getattr(args, "pull_tick", []) else
                 f"; pull back: after {' or '.join(map(str, args.pull_tick))} executed actions, the gripper holding the cube, when it "
                 "has passed the left wall, is moved with the cube to a random clear point behind that wall, away from its gap "
-                "(x in [-0.32, -0.22] m, |y| in [0.14, 0.30] m; 20–40 cm), so that its plan's next targets lie through the wall"),
+                "(x in [-0.32, -0.22] m, |y| in [0.14, 0.30] m), so that its plan's next targets lie through the wall"),
              "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); latency / own cover: each replan's latency over "
              "its own F / 10 Hz, p95 over the replans (and how many arrived within it: ratio <= 1); jump: xy distance between consecutive executed "
              "targets at a hand-over (the old plan's last executed action to the new plan's first non-frozen one); the demo profile's "

@@ -44,9 +44,8 @@ struct Replan {
     first_action_index: u32,
 }
 
-/// Largest magnitude of a latent value a request may carry (a latent observation, a previous
-/// plan): the tokenizers' latents are of order 1-10; far beyond, the sampler's f32 arithmetic
-/// overflows.
+/// Largest magnitude of a previous plan's latent value (the warm start's prior): the tokenizers'
+/// latents are of order 1-10; far beyond, the sampler's f32 arithmetic overflows.
 pub const MAX_LATENT_ABS: f32 = 1e4;
 
 fn latent_values_ok(data: &[f32]) -> bool {
@@ -422,11 +421,8 @@ impl Limits {
                         expected,
                     });
                 }
-                if !latent_values_ok(&t.data) {
-                    return Err(ValidationError::LatentValue {
-                        field,
-                        limit: MAX_LATENT_ABS,
-                    });
+                if t.data.iter().any(|v| !v.is_finite()) {
+                    return Err(ValidationError::LatentNotFinite { field });
                 }
                 Ok(Observation::Latent(t.data))
             }
@@ -807,10 +803,7 @@ mod tests {
                     goal: latent(&[4, 4, 4], f32::INFINITY),
                     ..options(|_| {})
                 },
-                E::LatentValue {
-                    field: "goal",
-                    limit: MAX_LATENT_ABS,
-                },
+                E::LatentNotFinite { field: "goal" },
             ),
         ];
         let limits = limits(true);
@@ -1019,15 +1012,11 @@ mod tests {
                 assert_eq!(e.field(), field, "{e}");
                 assert!(e.to_string().contains(says), "{e}");
             }
+            // A latent observation is only checked for NaN/Inf: a huge one is the engine's
+            // numerical-failure path (tests/serving.rs, the poisoned request of a batch).
             let mut big = valid_replan();
             big.start = latent(&[4, 4, 4], -2e4);
-            assert_eq!(
-                l.validate(big).unwrap_err(),
-                ValidationError::LatentValue {
-                    field: "start",
-                    limit: MAX_LATENT_ABS
-                }
-            );
+            assert!(l.validate(big).is_ok());
         }
 
         fn extreme_f32() -> impl Strategy<Value = f32> {

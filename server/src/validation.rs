@@ -274,7 +274,8 @@ impl Limits {
             return Err(invalid(
                 "replan.executed_actions",
                 format!(
-                    "{k} leaves {left} frames of the previous plan, more than the {} of a plan                      of {factors} factors: ask for at least {need} factors, or replan later",
+                    "{k} leaves {left} frames of the previous plan, more than the {} of a plan \
+                     of {factors} factors: ask for at least {need} factors, or replan later",
                     new_actions + 1
                 ),
             ));

@@ -216,6 +216,9 @@ class Controller:
     def _deviates(self) -> bool:
         return self._off_command() > self.deviation
 
+    def _displaced(self) -> bool:
+        return self.reanchor is not None and self._off_command() > self.reanchor
+
     def _reanchor(self) -> None:
         """The robot is farther from its last command than one step: running the plan's next
         targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
@@ -257,7 +260,7 @@ class Controller:
         for _ in range(d):
             if self.done:
                 return
-            if self.reanchor is not None and self._off_command() > self.reanchor:
+            if self._displaced():
                 self._reanchor()  # the replan in flight is abandoned
                 return
             self._execute_tick()
@@ -282,7 +285,7 @@ class Controller:
                     break
                 self._execute_tick()
                 continue
-            if self.reanchor is not None and self._off_command() > self.reanchor:
+            if self._displaced():
                 self._reanchor()
                 continue
             exhausted = self.index >= len(self.plan.actions)

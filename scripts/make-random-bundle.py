@@ -34,14 +34,22 @@ class Decoder(nn.Module):
         return torch.tanh(self.deconv(z))
 
 
+# A denoiser input beyond this magnitude (a latent far outside any tokenizer's range, though within
+# the server's edge bound of 1e4) makes that sample's x0 NaN, as a real model overflowing would: the
+# tests' way to poison one request of a batch (tests/serving.rs).
+NAN_ABOVE = 1000.0
+
+
 class Denoiser(nn.Module):
-    """x0-predictor (x_t [B,T,C,h,w], t [B] int64) -> x0, mixing frames so gradients cross frames."""
+    """x0-predictor (x_t [B,T,C,h,w], t [B] int64) -> x0, mixing frames so gradients cross frames;
+    NaN for a sample with an input beyond NAN_ABOVE."""
 
     def __init__(self, clip_frames: int, frame_numel: int, train_steps: int, hidden: int = 64, silu: bool = False):
         super().__init__()
         self.act = nn.SiLU() if silu else nn.Tanh()
         self.numel = clip_frames * frame_numel
         self.train_steps = train_steps
+        self.nan_above = NAN_ABOVE
         self.inp = nn.Linear(self.numel, hidden)
         self.time = nn.Linear(8, hidden)
         self.out = nn.Linear(hidden, self.numel)
@@ -54,6 +62,8 @@ class Denoiser(nn.Module):
         emb = torch.cat([torch.sin(u * freqs * math.pi), torch.cos(u * freqs * math.pi)], dim=1)
         h = self.act(self.inp(flat) + self.time(emb))
         x0 = 0.5 * flat + 0.5 * torch.tanh(self.out(h))
+        overflow = flat.abs().amax(dim=1, keepdim=True) > self.nan_above
+        x0 = torch.where(overflow, torch.full_like(x0, float("nan")), x0)
         return x0.reshape(x_t.shape)
 
 

@@ -169,9 +169,10 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
     let mut c2 = srv.client().await;
     let mut c3 = srv.client().await;
     let info = model_info(&mut c1).await;
-    // Finite but overflowing latents: DiffCollage inpaints them into the noisy chain, and the
-    // denoiser overflows on it (the guided losses reduce in float64 and stay finite). Beside it,
-    // a healthy DiffCollage request (the same unguided step) and a guided one.
+    // Latents within the edge bound (±1e4) but far outside any tokenizer's range: DiffCollage
+    // inpaints them into the noisy chain, and the test bundle's denoiser answers NaN for an input
+    // beyond 1e3, as a real model overflowing would (NAN_ABOVE in scripts/make-random-bundle.py).
+    // Beside it, a healthy DiffCollage request (the same unguided step) and a guided one.
     let diffcollage = |factors, seed| {
         let mut o = options(factors, 200, seed);
         o.method = proto::Method::Diffcollage as i32;
@@ -183,8 +184,8 @@ async fn nan_in_one_request_fails_it_with_internal_and_the_batch_goes_on() {
         tokio::spawn(async move { c3.plan_once(image_request(diffcollage(2, 3))).await });
     let poisoned_options = diffcollage(2, 2);
     let poisoned = proto::PlanRequest {
-        start: Some(latent_obs(&info.latent_shape, 3.0e38)),
-        goal: Some(latent_obs(&info.latent_shape, -3.0e38)),
+        start: Some(latent_obs(&info.latent_shape, 5.0e3)),
+        goal: Some(latent_obs(&info.latent_shape, -5.0e3)),
         options: Some(poisoned_options),
         request_id: String::new(),
         current_pose: vec![],

@@ -62,8 +62,6 @@ pub enum ValidationError {
         values: usize,
         expected: i64,
     },
-    #[error("invalid {field}: latent contains NaN or Inf")]
-    LatentNotFinite { field: &'static str },
     #[error("invalid {field}: latent contains NaN, Inf or a value beyond ±{limit}")]
     LatentValue { field: &'static str, limit: f32 },
     #[error("invalid {field}: {source}")]
@@ -112,7 +110,6 @@ impl ValidationError {
             | Self::MissingObservation { field }
             | Self::LatentShape { field, .. }
             | Self::LatentLength { field, .. }
-            | Self::LatentNotFinite { field }
             | Self::LatentValue { field, .. }
             | Self::Image { field, .. }
             | Self::UnknownName { field, .. }

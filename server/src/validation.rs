@@ -44,8 +44,9 @@ struct Replan {
     first_action_index: u32,
 }
 
-/// Largest magnitude of a previous plan's latent value (the warm start's prior): the tokenizers'
-/// latents are of order 1-10; far beyond, the sampler's f32 arithmetic overflows.
+/// Largest magnitude of a latent value a request may carry (a latent observation, or the previous
+/// plan's latents, the warm start's prior): the tokenizers' latents are of order 1-10; far beyond,
+/// the sampler's f32 arithmetic overflows.
 pub const MAX_LATENT_ABS: f32 = 1e4;
 
 fn latent_values_ok(data: &[f32]) -> bool {
@@ -422,8 +423,11 @@ impl Limits {
                         expected,
                     });
                 }
-                if t.data.iter().any(|v| !v.is_finite()) {
-                    return Err(ValidationError::LatentNotFinite { field });
+                if !latent_values_ok(&t.data) {
+                    return Err(ValidationError::LatentValue {
+                        field,
+                        limit: MAX_LATENT_ABS,
+                    });
                 }
                 Ok(Observation::Latent(t.data))
             }
@@ -804,7 +808,20 @@ mod tests {
                     goal: latent(&[4, 4, 4], f32::INFINITY),
                     ..options(|_| {})
                 },
-                E::LatentNotFinite { field: "goal" },
+                E::LatentValue {
+                    field: "goal",
+                    limit: MAX_LATENT_ABS,
+                },
+            ),
+            (
+                pb::PlanRequest {
+                    start: latent(&[4, 4, 4], -2.0e4),
+                    ..options(|_| {})
+                },
+                E::LatentValue {
+                    field: "start",
+                    limit: MAX_LATENT_ABS,
+                },
             ),
         ];
         let limits = limits(true);
@@ -1013,11 +1030,10 @@ mod tests {
                 assert_eq!(e.field(), field, "{e}");
                 assert!(e.to_string().contains(says), "{e}");
             }
-            // A latent observation is only checked for NaN/Inf: a huge one is the engine's
-            // numerical-failure path (tests/serving.rs, the poisoned request of a batch).
+            // A latent observation is bound as the prior is.
             let mut big = valid_replan();
             big.start = latent(&[4, 4, 4], -2e4);
-            assert!(l.validate(big).is_ok());
+            assert_eq!(l.validate(big).unwrap_err().field(), "start");
         }
 
         fn extreme_f32() -> impl Strategy<Value = f32> {

@@ -454,6 +454,74 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
     server.stop().await.unwrap();
 }
 
+/// A replan that arrives after its frozen prefix ran out (an overrun) takes over at once, from
+/// the last command: when that step is beyond `max_handover_step_m` the plan is refused, the old
+/// one runs on and a new replan starts; with no limit the same replan is merged.
+#[tokio::test]
+async fn an_overrunning_replan_that_would_jump_is_refused_and_the_old_plan_runs_on() {
+    use cvp_client::{Command, Executor, ExecutorOptions};
+    use std::sync::Arc;
+    use std::time::Instant;
+
+    let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
+    let epoch = Instant::now();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let observe = || image_obs(png_image(48, 20, 20));
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for limit in [1e-6, f64::INFINITY] {
+        let client =
+            cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
+        let options = ExecutorOptions {
+            request: image_request(options(2, 20, 7)),
+            replan_every: 2,
+            initial_frozen: 1,
+            deviation_m: f64::INFINITY,
+            reanchor_m: f64::INFINITY,
+            max_handover_step_m: limit,
+            ..Default::default()
+        };
+        let mut ex = Executor::start(client, options, now_ns.clone(), observe(), vec![])
+            .await
+            .unwrap();
+        let first = ex.plan().unwrap().clone();
+        // The third tick starts a replan freezing one action (index 2); two more moves run while
+        // it is out (a replan takes milliseconds, a tick here microseconds), so it overruns.
+        let mut pose = vec![];
+        for tick in 0..5u32 {
+            match ex.tick(&pose, observe) {
+                Command::Move { index, values, .. } => {
+                    assert_eq!(index, tick);
+                    pose = values;
+                }
+                other => panic!("expected a move: {other:?}"),
+            }
+        }
+        ex.wait_for_replan().await;
+        let Command::Move { index, values, .. } = ex.tick(&pose, observe) else {
+            panic!("expected a move");
+        };
+        assert_eq!(index, 5);
+        let s = ex.stats().clone();
+        assert_eq!((s.warm_replans, s.overruns), (1, 1), "{s:?}");
+        let plan = ex.plan().unwrap().clone();
+        if limit.is_finite() {
+            assert_eq!(s.refused_handovers, 1, "{s:?}");
+            assert_eq!(plan.plan_id, first.plan_id, "the old plan runs on");
+            assert_eq!(bits(&values), bits(&first.actions[5].values));
+            assert!(s.handover_jumps_m.is_empty(), "{s:?}");
+            assert!(ex.replanning(), "a new replan starts at once");
+        } else {
+            assert_eq!(s.refused_handovers, 0, "{s:?}");
+            assert_ne!(plan.plan_id, first.plan_id, "the replan is merged");
+            // Its action 3 (index 5: the plan starts at index 2) runs: the hand-over.
+            assert_eq!(bits(&values), bits(&plan.actions[3].values));
+            assert_eq!(s.handover_jumps_m.len(), 1, "{s:?}");
+        }
+    }
+    server.stop().await.unwrap();
+}
+
 /// `cvp-client session` on a recorded observation stream: one command per tick, warm replans.
 #[tokio::test]
 async fn the_cli_session_runs_the_executor_on_a_recorded_stream() {

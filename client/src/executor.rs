@@ -5,7 +5,10 @@
 //! cold, plan does not count), merges an arriving plan at the index the robot has reached, and
 //! never hands out an action of a plan past its `valid_until`: it holds the last pose instead.
 //! A robot found farther than `reanchor_m` from its last command (pushed, pulled, stopped) is
-//! held where it is and planned for afresh: the old plan's next targets would be a jump.
+//! held where it is and planned for afresh: the old plan's next targets would be a jump. A warm
+//! replan whose hand-over (its first new action) would step farther than `max_handover_step_m`
+//! (as one that overran its frozen prefix can) is refused: the old plan runs on and a new replan
+//! starts at once.
 //!
 //! Replans are warm-started from the previous plan and carry it whole, so any replica serves
 //! them (README, "Closed-loop control"; docs/sampler.md, "Warm starts").
@@ -35,6 +38,12 @@ pub struct ExecutorOptions {
     /// cold from there. Set it to the cell's step limit (the safety profile's
     /// `max_translation_step_m`).
     pub reanchor_m: f64,
+    /// Refuse an arriving warm replan whose hand-over, its first new action, steps farther than
+    /// this from the action before it (metres; infinite: never): keep running the current plan
+    /// and replan at once. Set it to the cell's step limit too. The server's gate bounds the step
+    /// from the last frozen action; a replan that arrives after its frozen prefix ran out (an
+    /// overrun) hands over from the last command instead, which nothing else bounds.
+    pub max_handover_step_m: f64,
     /// `ReplanContext.warm_start_level`; `None`: the server's default (0.3).
     pub warm_start_level: Option<f32>,
     /// Frozen actions while no replan latency is measured yet.
@@ -52,6 +61,7 @@ impl Default for ExecutorOptions {
             replan_every: 4,
             deviation_m: 0.05,
             reanchor_m: 0.10,
+            max_handover_step_m: 0.10,
             warm_start_level: None,
             initial_frozen: 3,
             latency_margin: 1.25,
@@ -111,8 +121,11 @@ pub struct ExecutorStats {
     pub abandoned_replans: u64,
     /// SyncClock exchanges after the first (every 30 s, and after a clock error).
     pub clock_resyncs: u64,
-    /// Plans that arrived after their frozen prefix ran out (merged further in).
+    /// Plans that arrived after their frozen prefix ran out (merged further in, or refused).
     pub overruns: u64,
+    /// Warm replans refused on arrival: their hand-over would have stepped farther than
+    /// `max_handover_step_m`.
+    pub refused_handovers: u64,
     /// Wall-clock latency of each replan (s), and its denoising steps.
     pub replan_latencies_s: Vec<f64>,
     pub denoising_steps: Vec<u32>,
@@ -306,8 +319,13 @@ impl Executor {
     }
 
     fn deviation(&self, pose: &[f32]) -> f64 {
-        match (self.position, pose.is_empty() || self.last.is_empty()) {
-            (Some(p), false) if pose.len() == self.last.len() => distance(p, pose, &self.last),
+        self.step_m(pose, &self.last)
+    }
+
+    /// The position distance between two poses in the action layout (0 when unknown).
+    fn step_m(&self, a: &[f32], b: &[f32]) -> f64 {
+        match self.position {
+            Some(p) if !a.is_empty() && a.len() == b.len() => distance(p, a, b),
             _ => 0.0,
         }
     }
@@ -482,8 +500,29 @@ impl Executor {
         if warm && j > frozen as usize {
             self.stats.overruns += 1;
         }
+        // A warm replan's hand-over: its first new action after the last frozen one, or, when it
+        // arrived after its frozen prefix ran out, after the last command. (A cold plan starts
+        // from a hold, where the server's gate bounds its first step from the pose it was
+        // planned from.)
+        let handover = frozen.max(j as u32) as usize;
+        if warm && self.moves_made() && handover < plan.actions.len() {
+            let before = match handover.checked_sub(1) {
+                Some(h) if j < frozen as usize => &plan.actions[h].values,
+                _ => &self.last,
+            };
+            let step_m = self.step_m(&plan.actions[handover].values, before);
+            if step_m > self.options.max_handover_step_m {
+                tracing::warn!(
+                    step_m,
+                    "an arriving plan would jump at its hand-over: refused"
+                );
+                self.stats.refused_handovers += 1;
+                self.since_replan = self.options.replan_every; // replan at once
+                return;
+            }
+        }
         self.since_replan = j;
-        self.adopt(plan, first, frozen.max(j as u32));
+        self.adopt(plan, first, handover as u32);
     }
 
     /// Takes `plan` as the plan actions come from, its action 0 at session index `first`; its

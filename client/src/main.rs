@@ -222,6 +222,9 @@ struct SessionCmd {
     /// Hold and plan cold from where the robot is when it is this far (m) from the last command.
     #[arg(long, default_value_t = 0.10)]
     reanchor_m: f64,
+    /// Refuse an arriving plan whose next action is this far (m) from the last command.
+    #[arg(long, default_value_t = 0.10)]
+    max_handover_step_m: f64,
     /// Warm start level t*/(N-1) of replans (server default 0.3; 1: cold replans).
     #[arg(long)]
     warm_start_level: Option<f32>,
@@ -595,6 +598,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         replan_every: cmd.replan_every,
         deviation_m: cmd.deviation_m,
         reanchor_m: cmd.reanchor_m,
+        max_handover_step_m: cmd.max_handover_step_m,
         warm_start_level: cmd.warm_start_level,
         ..Default::default()
     };
@@ -649,6 +653,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         "replans": s.replans, "warm_replans": s.warm_replans, "cold_plans": s.cold_plans,
         "failed_replans": s.failed_replans, "deviation_replans": s.deviation_replans,
         "stale_plans": s.stale_plans, "overruns": s.overruns,
+        "refused_handovers": s.refused_handovers, "reanchors": s.reanchors,
         "replan_latency_p50_s": pct(0.5), "replan_latency_p95_s": pct(0.95),
         "denoising_steps": s.denoising_steps,
         "max_handover_jump_m": s.max_handover_jump_m(),

@@ -145,6 +145,8 @@ class EpisodeLog:
     jumps: list = dataclasses.field(default_factory=list)
     reanchors: int = 0  # the robot was farther than `reanchor` from its command: held, planned cold
     reanchor_latencies: list = dataclasses.field(default_factory=list)
+    refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
+    ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
@@ -164,11 +166,12 @@ class Controller:
     def __init__(self, planner: PlannerFn, state: world.State, goal_pose: np.ndarray, *, closed: bool,
                  every: int = 4, deviation: float = 0.03, default_latency: float = 0.5,
                  latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
-                 rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None):
+                 rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None,
+                 max_handover: float | None = None):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
-        self.latency_margin, self.reanchor = latency_margin, reanchor
+        self.latency_margin, self.reanchor, self.max_handover = latency_margin, reanchor, max_handover
         self.dist = disturbance or Disturbance()
         self.log = EpisodeLog()
         self.tick = 0
@@ -222,11 +225,18 @@ class Controller:
     def _reanchor(self) -> None:
         """The robot is farther from its last command than one step: running the plan's next
         targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
-        pose = world.pose_action(self.state.ee, self.state.grip)
-        self.last_target, self.plan, self.index = pose, None, 0
-        new = self.planner(self.state.copy(), pose, None, 0, 0)
         self.log.reanchors += 1
-        self.log.reanchor_latencies.append(new.latency)
+        self._plan_cold(world.pose_action(self.state.ee, self.state.grip), reanchor=True)
+
+    def _plan_cold(self, hold: np.ndarray, reanchor: bool = False) -> None:
+        """Hold `hold` and plan cold from the current state (after a re-anchor, or when the plan
+        ran out: as the client's executor, which has nothing left to warm-start from then)."""
+        self.last_target, self.plan, self.index = hold, None, 0
+        new = self.planner(self.state.copy(), world.pose_action(self.state.ee, self.state.grip), None, 0, 0)
+        if reanchor:
+            self.log.reanchor_latencies.append(new.latency)
+        else:
+            self.log.ran_out += 1
         for _ in range(delay_ticks(new.latency, self.rate)):  # holding meanwhile
             if self.done:
                 return
@@ -241,6 +251,9 @@ class Controller:
         old = self.plan
         k = self.index
         remaining = len(old.actions) - k
+        if remaining <= 0:
+            self._plan_cold(self.last_target)
+            return
         # The server's cap: at most the actions left and fewer than the new plan's (same length).
         f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate,
                          margin=self.latency_margin)
@@ -269,6 +282,16 @@ class Controller:
         j = d
         if j > f:
             lg.overruns += 1
+        # The hand-over: the first new action, after the last frozen one or, after an overrun,
+        # after the last command. One that would step beyond `max_handover` is refused (as the
+        # client's executor's `max_handover_step_m`): the old plan runs on, a replan starts at once.
+        h = max(f, j)
+        if self.max_handover is not None and h < len(new.actions):
+            before = self.last_target if j >= f else new.actions[h - 1]
+            if float(np.hypot(*(new.actions[h][:2] - before[:2]))) > self.max_handover:
+                lg.refused += 1
+                self.since_obs = self.every
+                return
         lg.merge_index.append(j)
         # a delay longer than the new plan: it is spent on arrival (the next tick replans)
         self.plan, self.index = new, min(j, len(new.actions))
@@ -387,7 +410,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
                            latency_margin=args.latency_margin, tick_limit=limit,
-                           disturbance=dist, reanchor=args.reanchor)
+                           disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -429,6 +452,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 frozen_min=min(frozen) / world.CONTROL_RATE_HZ if frozen else float("nan"),
                 cover95=_pct(covered, 95), within=sum(x <= 1.0 for x in covered), ncovered=len(covered),
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
+                refused=sum(r.get("refused", 0) for r in rs), ran_out=float(np.mean([r.get("ran_out", 0) for r in rs])),
                 hold=float(np.mean([r["hold_ticks"] for r in rs])),
                 reanchors=float(np.mean([r.get("reanchors", 0) for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
@@ -467,6 +491,11 @@ def section(rows, args, elapsed, cmd) -> str:
                 f"; re-anchor: when the end-effector is more than {100 * args.reanchor:.0f} cm (the demo profile's step limit) from "
                 "the last command, the controller drops its plan (and any replan in flight), holds where it is and plans cold from "
                 "there (cvp_client::Executor's `reanchor_m`); those cold plans are not counted as replans")
+             + ("" if getattr(args, "max_handover", None) is None else
+                f"; a replan whose hand-over (its first new action, after the last frozen one or, when it overran, after the last "
+                f"command) would step more than {100 * args.max_handover:.0f} cm is refused: the active plan runs on and a replan starts "
+                "at once (cvp_client::Executor's `max_handover_step_m`); when the active plan has run out, the controller holds and "
+                "plans cold (ran out), as the executor does")
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else ""),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              f"of every executed target, and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of {100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm "
@@ -481,7 +510,7 @@ def section(rows, args, elapsed, cmd) -> str:
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
              "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
-             "overruns / merged replans | hold ticks / episode | re-anchors / episode | "
+             "overruns / merged replans (refused) | hold ticks / episode | re-anchors / ran out per episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -491,7 +520,7 @@ def section(rows, args, elapsed, cmd) -> str:
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
                f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
-               f"{r['overruns']}/{r['merges']} | {r['hold']:.1f} | {r['reanchors']:.2f} | "
+               f"{r['overruns']}/{r['merges']} ({r['refused']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
                if closed else "0 | — | — | — | — | — | — | — | — | — |"))
     if rows:
@@ -529,6 +558,9 @@ def main(argv=None) -> int:
     ap.add_argument("--reanchor", type=float, default=STEP_LIMIT_M,
                     help="closed loop: when the robot is farther than this (m) from its last command, hold and plan cold "
                          "(default: the demo profile's step limit; negative: never)")
+    ap.add_argument("--max-handover", type=float, default=STEP_LIMIT_M,
+                    help="closed loop: refuse a replan whose hand-over would step farther than this (m) "
+                         "(default: the demo profile's step limit; negative: never)")
     ap.add_argument("--push-min", type=float, default=0.05)
     ap.add_argument("--push-max", type=float, default=0.08)
     ap.add_argument("--json", help="write the per-episode records here")
@@ -536,6 +568,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.reanchor < 0:
         a.reanchor = None
+    if a.max_handover < 0:
+        a.max_handover = None
     from . import benchmark
     from .safety_eval import write_results_section
 

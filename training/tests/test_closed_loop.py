@@ -84,18 +84,19 @@ def test_overrun_counted_and_merged_at_ticks_elapsed():
     assert abs(lg.jumps[0] - 0.002 * (10 - 7)) < 1e-9
 
 
-def test_hold_when_the_plan_runs_out():
+def test_a_plan_that_ran_out_is_followed_by_a_cold_plan_from_a_hold():
     p = FakePlanner([1.0, 0.3], length=3)
     c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=100, default_latency=0.5, tick_limit=7)
     lg = c.run()
-    # 3 actions, then a replan with no action left to freeze; its 3 delay ticks hold the last pose
-    # (an overrun: nothing covered them); merged at 3 = its length, so the next replan holds too
-    assert p.calls[1] == (True, 3, 0) and p.calls[2] == (True, 3, 0)
-    assert lg.hold_ticks == 4 and lg.merge_index[0] == 3 and lg.overruns == 1
+    # 3 actions, then nothing is left to warm-start from: a cold plan (as the client's executor),
+    # its 3 delay ticks holding the last pose; it then runs from its first action
+    assert p.calls[1] == (False, 0, 0) and lg.ran_out == 1 and lg.replans == 0
+    assert lg.hold_ticks == 3 and lg.merge_index == []
     tr = np.array(c.trace)
-    np.testing.assert_array_equal(tr[3], tr[2])
-    np.testing.assert_array_equal(tr[5], tr[2])
-    assert lg.jumps == []  # merged at 3 = the new plan's length: nothing of it left to hand over
+    for t in (3, 4, 5):
+        np.testing.assert_array_equal(tr[t], tr[2])
+    np.testing.assert_array_equal(tr[6], targets(START, 3, 0.1)[0])
+    assert len(lg.jumps) == 1 and abs(lg.jumps[0] - 0.004) < 1e-9  # new[0] after old[2]
 
 
 def test_a_replan_slower_than_its_plan_is_spent_on_arrival():
@@ -103,8 +104,33 @@ def test_a_replan_slower_than_its_plan_is_spent_on_arrival():
     c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=40)
     lg = c.run()
     assert lg.merge_index[0] == 25 and lg.overruns >= 1
-    # the next replan reports the new plan as executed to its end, never beyond it
-    assert p.calls[2][1] == 21
+    # nothing of it is left to run or to warm-start from: the next plan is cold, from a hold
+    assert p.calls[2] == (False, 0, 0) and lg.ran_out == 1
+
+
+def test_a_replan_whose_handover_would_jump_is_refused_and_the_old_plan_runs_on():
+    # An overrun (as above: merged at j = 7 > F = 2) hands over from the last command: new[7]
+    # after old[10], a 6 mm step.
+    for limit in (0.005, 0.01):
+        p = FakePlanner([1.0, 0.65, 0.65])
+        c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.2,
+                          tick_limit=12, max_handover=limit)
+        lg = c.run()
+        tr = np.array(c.trace)
+        if limit < 0.006:
+            assert lg.refused == 1 and lg.merge_index == [] and lg.jumps == []
+            np.testing.assert_array_equal(tr, targets(START, 21, 0.1)[:12])  # the old plan ran on
+            assert p.calls[2] == (True, 11, 7)  # and a replan started at once
+        else:
+            assert lg.refused == 0 and lg.merge_index == [7] and abs(lg.jumps[0] - 0.006) < 1e-9
+    # In time (merged at j = 3 < F = 5), the hand-over is new[5] after the frozen new[4] (old[8]):
+    # also 6 mm, refused under a 5 mm limit.
+    p = FakePlanner([2.0, 0.25, 0.25, 0.25])
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5,
+                      latency_margin=1.0, tick_limit=12, max_handover=0.005)
+    lg = c.run()
+    assert lg.refused >= 1 and lg.merge_index == [] and lg.jumps == []
+    np.testing.assert_array_equal(np.array(c.trace), targets(START, 21, 0.1)[:12])
 
 
 def test_open_loop_executes_one_plan_blind():

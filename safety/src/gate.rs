@@ -421,17 +421,19 @@ pub fn check(
         true,
         actions,
     )
+    .0
 }
 
 /// `check` after `prev`; `start_limit`: whether the first action is bounded by the start
-/// distance (from a current pose; not at a replan's hand-over).
+/// distance (from a current pose; not at a replan's hand-over). Also returns the state after the
+/// last action (its position, step, orientation and angular velocity).
 fn check_from(
     profile: &Profile,
     layout: &ActionLayout,
     mut prev: Previous,
     start_limit: bool,
     actions: &[Vec<f32>],
-) -> Vec<Violation> {
+) -> (Vec<Violation>, Previous) {
     let mut out = vec![];
     let from_current = start_limit && prev.position.is_some();
     for (k, a) in actions.iter().enumerate() {
@@ -445,7 +447,7 @@ fn check_from(
             &mut out,
         );
     }
-    out
+    (out, prev)
 }
 
 /// Clipping aims this much inside every limit, so that rounding to f32 stays within it.
@@ -639,8 +641,8 @@ pub fn gate(
 /// They come from the client (a previous plan's id is a digest, not a secret), so they are
 /// judged too, on their own: every limit and the steps between them, but not from `current`
 /// (they are already running on the controller) and never changed; a violation there rejects
-/// the plan, unless the policy is annotate. The rest is judged from the prefix's last action (a
-/// hand-over, no start distance). Indices are the whole plan's. Without a prefix, `gate` from
+/// the plan, unless the policy is annotate. The rest is judged from the prefix's last action and
+/// step (a hand-over, no start distance). Indices are the whole plan's. Without a prefix, `gate` from
 /// `current`.
 pub fn gate_after_prefix(
     profile: &Profile,
@@ -652,14 +654,15 @@ pub fn gate_after_prefix(
     if prefix == 0 || prefix >= actions.len() {
         return gate(profile, layout, current, actions);
     }
-    let frozen = check_from(
+    // The rest goes on from the prefix's last action and its last step (the acceleration limits
+    // span the hand-over: a step judged here lies inside the next replan's frozen prefix).
+    let (frozen, hand_over) = check_from(
         profile,
         layout,
         Previous::default(),
         false,
         &actions[..prefix],
     );
-    let hand_over = Previous::of_current(layout, Some(&actions[prefix - 1]));
     let mut rest = actions.split_off(prefix);
     let mut verdict = gate_from(profile, layout, hand_over, false, &mut rest);
     actions.extend(rest);
@@ -706,7 +709,7 @@ fn gate_from(
         profile: profile.name.clone(),
         policy: profile.policy,
         outcome: Outcome::Passed,
-        violations: check_from(profile, layout, prev, start_limit, actions),
+        violations: check_from(profile, layout, prev, start_limit, actions).0,
         clipped: vec![],
     };
     if verdict.violations.is_empty() {

@@ -278,6 +278,33 @@ fn a_replans_frozen_prefix_is_kept_and_the_rest_judged_from_its_end() {
 }
 
 #[test]
+fn the_acceleration_at_a_hand_over_counts_the_frozen_prefixs_last_step() {
+    // Frozen: three actions moving +5 cm a step. The first new one turns back by 5 cm: each step
+    // is within the 8.5 cm limit, but the change of velocity (10 cm a step) is beyond the
+    // acceleration limit (6.5 cm a step). Judged from the prefix's last position alone it would
+    // pass, and the next replan, whose frozen prefix holds these actions, would be refused.
+    let q = [0.0, 0.0, 0.0, 1.0];
+    let xs = [0.0, 0.05, 0.10, 0.05, 0.0, -0.05];
+    let plan: Vec<Vec<f32>> = xs.iter().map(|&x| action([x, 0.0, 0.15], q, 0.5)).collect();
+    let mut rejected = plan.clone();
+    let v = gate_after_prefix(&profile(Policy::Reject), &layout(), None, &mut rejected, 3);
+    assert_eq!(v.outcome, Outcome::Rejected, "{}", v.summary());
+    assert!(
+        v.violations
+            .iter()
+            .any(|x| x.action == 3 && x.kind == ViolationKind::LinearAcceleration),
+        "{}",
+        v.summary()
+    );
+    let mut clipped = plan.clone();
+    let v = gate_after_prefix(&profile(Policy::Clip), &layout(), None, &mut clipped, 3);
+    assert_eq!(v.outcome, Outcome::Clipped, "{}", v.summary());
+    assert_eq!(format!("{:?}", &clipped[..3]), format!("{:?}", &plan[..3]));
+    // What it hands out passes as the next frozen prefix, steps into it included.
+    assert!(check(&profile(Policy::Reject), &layout(), None, &clipped[1..]).is_empty());
+}
+
+#[test]
 fn a_frozen_prefix_that_breaks_a_limit_is_never_changed_and_rejects_the_plan() {
     // A client's "previous plan" whose frozen actions leave the box and jump (its id can be
     // recomputed by anyone): judged like any action, but it cannot be clipped.

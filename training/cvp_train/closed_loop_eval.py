@@ -145,6 +145,8 @@ class EpisodeLog:
     jumps: list = dataclasses.field(default_factory=list)
     reanchors: int = 0  # the robot was farther than `reanchor` from its command: held, planned cold
     reanchor_latencies: list = dataclasses.field(default_factory=list)
+    failed: int = 0  # replans the server refused: the active plan ran on (as the client's executor)
+    failed_messages: list = dataclasses.field(default_factory=list)
     refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
     ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
@@ -154,7 +156,15 @@ class EpisodeLog:
     wall_s: float = 0.0
 
 
-# planner(state, current_pose, previous: Plan | None, executed, frozen) -> Plan
+class ReplanFailed(Exception):
+    """The server refused a replan (e.g. FAILED_PRECONDITION from its safety gate) after `latency` s."""
+
+    def __init__(self, latency: float, message: str):
+        super().__init__(message)
+        self.latency = latency
+
+
+# planner(state, current_pose, previous: Plan | None, executed, frozen) -> Plan (or ReplanFailed)
 PlannerFn = Callable[[world.State, np.ndarray, "Plan | None", int, int], Plan]
 
 
@@ -258,10 +268,20 @@ class Controller:
         f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate,
                          margin=self.latency_margin)
         pose = world.pose_action(self.state.ee, self.state.grip)
-        new = self.planner(self.state.copy(), pose, old, k, f)
+        lg = self.log
+        try:
+            new = self.planner(self.state.copy(), pose, old, k, f)
+        except ReplanFailed as e:  # the active plan runs on over the failed call
+            lg.failed += 1
+            lg.failed_messages.append(str(e)[:200])
+            self.since_obs = 0
+            for _ in range(delay_ticks(e.latency, self.rate)):
+                if self.done or self._displaced():
+                    return
+                self._execute_tick()
+            return
         self.replan_latencies.append(new.latency)
         self.since_obs = 0
-        lg = self.log
         lg.replans += 1
         lg.steps.append(new.steps)
         lg.latencies.append(new.latency)
@@ -373,8 +393,15 @@ class GrpcPlanner:
             args = argparse.Namespace(**{**vars(args), "factors": factors})
         req = request(self.b.pb, benchmark.png_bytes(world.render(state)), self.goal_png, args, seed, pose,
                       None if previous is None else previous.ref, executed, frozen, self.level)
+        import grpc
+
         t0 = time.perf_counter()
-        r = self.b.stub.PlanOnce(req, timeout=600)
+        try:
+            r = self.b.stub.PlanOnce(req, timeout=600)
+        except grpc.RpcError as e:
+            if previous is None:
+                raise
+            raise ReplanFailed(time.perf_counter() - t0, f"{e.code().name}: {e.details()}") from e
         latency = time.perf_counter() - t0
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
         return Plan(acts, latency, int(r.denoising_steps), r)
@@ -452,7 +479,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 frozen_min=min(frozen) / world.CONTROL_RATE_HZ if frozen else float("nan"),
                 cover95=_pct(covered, 95), within=sum(x <= 1.0 for x in covered), ncovered=len(covered),
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
-                refused=sum(r.get("refused", 0) for r in rs), ran_out=float(np.mean([r.get("ran_out", 0) for r in rs])),
+                refused=sum(r.get("refused", 0) for r in rs), failed=sum(r.get("failed", 0) for r in rs), ran_out=float(np.mean([r.get("ran_out", 0) for r in rs])),
                 hold=float(np.mean([r["hold_ticks"] for r in rs])),
                 reanchors=float(np.mean([r.get("reanchors", 0) for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
@@ -510,7 +537,7 @@ def section(rows, args, elapsed, cmd) -> str:
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
              "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
-             "overruns / merged replans (refused) | hold ticks / episode | re-anchors / ran out per episode | "
+             "overruns / merged replans (refused, failed) | hold ticks / episode | re-anchors / ran out per episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -520,7 +547,7 @@ def section(rows, args, elapsed, cmd) -> str:
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
                f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
-               f"{r['overruns']}/{r['merges']} ({r['refused']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} | "
+               f"{r['overruns']}/{r['merges']} ({r['refused']}, {r['failed']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
                if closed else "0 | — | — | — | — | — | — | — | — | — |"))
     if rows:

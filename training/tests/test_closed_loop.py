@@ -133,6 +133,23 @@ def test_a_replan_whose_handover_would_jump_is_refused_and_the_old_plan_runs_on(
     np.testing.assert_array_equal(np.array(c.trace), targets(START, 21, 0.1)[:12])
 
 
+def test_a_replan_the_server_refuses_leaves_the_active_plan_running():
+    class Refusing(FakePlanner):
+        def __call__(self, state, pose, previous, executed, frozen):
+            if previous is not None and len(self.calls) == 1:
+                self.calls.append((True, executed, frozen))
+                raise cl.ReplanFailed(0.3, "FAILED_PRECONDITION: plan rejected by the server safety gate")
+            return super().__call__(state, pose, previous, executed, frozen)
+
+    p = Refusing([1.0, 0.3, 0.3])
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5, tick_limit=12)
+    lg = c.run()
+    assert lg.failed == 1 and "safety gate" in lg.failed_messages[0]
+    # 4 actions, the refused call's 3 ticks on the old plan and one more: the next replan after 4
+    assert p.calls[2][:2] == (True, 8)
+    np.testing.assert_array_equal(np.array(c.trace)[:8], targets(START, 21, 0.1)[:8])
+
+
 def test_open_loop_executes_one_plan_blind():
     p = FakePlanner([1.0])
     dist = cl.Disturbance(noise=np.full((100, 2), 0.01))

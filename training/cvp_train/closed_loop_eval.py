@@ -567,7 +567,9 @@ def main(argv=None) -> int:
                     help="only these controllers, for a quick look or an A/B of one")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--factors", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=50, help="sampling steps of every plan (cold and the replans' range)")
+    ap.add_argument("--steps", type=int, default=100,
+                    help="sampling steps of every plan (cold and the replans' range; docs/results.md: 50 steps place the "
+                         "cube less well)")
     ap.add_argument("--level", type=float, default=None, help="warm_start_level of warm replans (unset: the server's default, 0.3)")
     ap.add_argument("--every", type=int, default=4, help="replan every K executed actions")
     ap.add_argument("--shrink", action="store_true",

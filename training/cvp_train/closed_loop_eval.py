@@ -17,8 +17,12 @@ previous plan, ``executed_actions`` (actions of the active plan executed so far)
 ``cvp_client::Executor``'s ``latency_margin``), at least 1, at most clip_frames - 1
 and the actions left. The inference delay is simulated with the measured latency: while a replan
 is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
-arriving plan is merged at j = the ticks since the observation (an overrun if j > F). When the
-active plan runs out before a successor arrives, the controller holds the last pose.
+arriving plan is merged at j = the ticks since the observation (an overrun if j > F), unless its
+hand-over (its first new action, after the last frozen one, or after the last command when it
+overran) steps more than ``--max-handover`` m: then it is refused, the active plan runs on and a
+replan starts at once (``cvp_client::Executor``'s ``max_handover_step_m``). When the active plan
+runs out before a successor arrives, the controller holds the last pose and plans cold; a replan
+the server refuses leaves the active plan running.
 
 Disturbances that the open-loop plan cannot see (the same random draws for every controller):
 Gaussian actuation noise on every executed target (``--noise`` m per axis, xy), and after

@@ -222,7 +222,8 @@ struct SessionCmd {
     /// Hold and plan cold from where the robot is when it is this far (m) from the last command.
     #[arg(long, default_value_t = 0.10)]
     reanchor_m: f64,
-    /// Refuse an arriving plan whose next action is this far (m) from the last command.
+    /// Refuse an arriving warm replan whose hand-over (its first new action) steps farther than
+    /// this (m) from the action before it.
     #[arg(long, default_value_t = 0.10)]
     max_handover_step_m: f64,
     /// Warm start level t*/(N-1) of replans (server default 0.3; 1: cold replans).

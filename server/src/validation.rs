@@ -1033,7 +1033,13 @@ mod tests {
             // A latent observation is bound as the prior is.
             let mut big = valid_replan();
             big.start = latent(&[4, 4, 4], -2e4);
-            assert_eq!(l.validate(big).unwrap_err().field(), "start");
+            assert_eq!(
+                l.validate(big).unwrap_err(),
+                ValidationError::LatentValue {
+                    field: "start",
+                    limit: MAX_LATENT_ABS
+                }
+            );
         }
 
         fn extreme_f32() -> impl Strategy<Value = f32> {

@@ -236,6 +236,15 @@ class Controller:
     def _displaced(self) -> bool:
         return self.reanchor is not None and self._off_command() > self.reanchor
 
+    def _run_for(self, latency: float, abandon_if_displaced: bool = True) -> bool:
+        """Execute the ticks a call of `latency` s takes (the active plan, or the hold, runs
+        meanwhile). False when the episode ended, or the robot was displaced (the call abandoned)."""
+        for _ in range(delay_ticks(latency, self.rate)):
+            if self.done or (abandon_if_displaced and self._displaced()):
+                return False
+            self._execute_tick()
+        return not self.done
+
     def _reanchor(self) -> None:
         """The robot is farther from its last command than one step: running the plan's next
         targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
@@ -251,11 +260,7 @@ class Controller:
             self.log.reanchor_latencies.append(new.latency)
         else:
             self.log.ran_out += 1
-        for _ in range(delay_ticks(new.latency, self.rate)):  # holding meanwhile
-            if self.done:
-                return
-            self._execute_tick()
-        if self.done:
+        if not self._run_for(new.latency, abandon_if_displaced=False):  # holding meanwhile
             return
         # a cold plan starts where the robot is, when it arrives
         self.plan, self.index, self.since_obs = new, 0, 0
@@ -279,10 +284,7 @@ class Controller:
             lg.failed += 1
             lg.failed_messages.append(str(e)[:200])
             self.since_obs = 0
-            for _ in range(delay_ticks(e.latency, self.rate)):
-                if self.done or self._displaced():
-                    return
-                self._execute_tick()
+            self._run_for(e.latency)
             return
         self.replan_latencies.append(new.latency)
         self.since_obs = 0
@@ -293,17 +295,11 @@ class Controller:
         if f and not np.array_equal(np.asarray(new.actions[:f], np.float32), np.asarray(old.actions[k:k + f], np.float32)):
             lg.frozen_mismatch += 1
         # the inference delay: the active plan's next actions (the frozen ones) run meanwhile
-        d = delay_ticks(new.latency, self.rate)
-        for _ in range(d):
-            if self.done:
-                return
-            if self._displaced():
-                self._reanchor()  # the replan in flight is abandoned
-                return
-            self._execute_tick()
-        if self.done:
+        if not self._run_for(new.latency):
+            if not self.done:
+                self._reanchor()  # displaced: the replan in flight is abandoned
             return
-        j = d
+        j = delay_ticks(new.latency, self.rate)
         if j > f:
             lg.overruns += 1
         # The hand-over: the first new action, after the last frozen one or, after an overrun,

@@ -22,6 +22,8 @@ p.update(name=p["name"] + "-annotate", policy="annotate")
 def value(v):
     if isinstance(v, dict):
         return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list):
+        return "[" + ", ".join(value(x) for x in v) + "]"
     return json.dumps(v)
 open(sys.argv[2], "w").write("".join(f"{k} = {value(v)}\n" for k, v in p.items()))
 PY

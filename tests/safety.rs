@@ -35,6 +35,13 @@ fn request(fault: u32, profile: &str) -> proto::PlanRequest {
     }
 }
 
+/// The same request, planned without guidance (its own label in the process-wide metrics that
+/// `every_policy_does_what_it_says_and_the_server_keeps_serving` counts).
+fn unguided(mut r: proto::PlanRequest) -> proto::PlanRequest {
+    r.options.as_mut().expect("options").method = proto::Method::Unguided as i32;
+    r
+}
+
 const SAFE_POSE: [f32; 8] = [0.0, 0.0, 0.15, 0.0, 0.0, 0.0, 1.0, 0.5];
 
 fn write_profiles(dir: &std::path::Path) -> Vec<String> {
@@ -223,7 +230,8 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
         "{}",
         s.message()
     );
-    for pose in [vec![0.0; 3], vec![f32::NAN; 8]] {
+    let no_orientation = vec![0.0, 0.0, 0.15, 0.0, 0.0, 0.0, 0.0, 0.5];
+    for pose in [vec![0.0; 3], vec![f32::NAN; 8], no_orientation] {
         let mut bad = request(0, "");
         bad.current_pose = pose;
         let s = client.plan_once(bad).await.unwrap_err();
@@ -280,6 +288,100 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
         value("cvp_requests_total{method=\"diffcollage\",outcome=\"failed_precondition\"}"),
         8.0
     );
+    srv.stop().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_plan_into_a_keep_out_box_is_rejected_under_clip_and_listed_under_annotate() {
+    metrics_port();
+    let dir = std::env::temp_dir().join(format!("cvp-safety-keep-out-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // A box over the whole cell (every target in it), and one far outside it (none near).
+    let profiles = [
+        (
+            "walled-clip",
+            "clip",
+            "[-1.0, -1.0, -1.0]",
+            "[1.0, 1.0, 1.0]",
+        ),
+        (
+            "walled-annotate",
+            "annotate",
+            "[-1.0, -1.0, -1.0]",
+            "[1.0, 1.0, 1.0]",
+        ),
+        ("far-box-clip", "clip", "[5.0, 5.0, 0.0]", "[6.0, 6.0, 0.3]"),
+    ];
+    let mut args = vec![];
+    for (name, policy, min, max) in profiles {
+        let path = dir.join(format!("{name}.toml"));
+        std::fs::write(
+            &path,
+            format!(
+                "name = \"{name}\"\npolicy = \"{policy}\"\nkeep_out_clearance_m = 0.01\n\
+                 keep_out = [{{ name = \"fixture\", min = {min}, max = {max} }}]\n"
+            ),
+        )
+        .unwrap();
+        args.extend(["--safety-profile".to_string(), path.display().to_string()]);
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let srv = TestServer::start(&adversarial_bundle(), &args).await;
+    let mut client = srv.client().await;
+    let info = model_info(&mut client).await;
+    let walled = info
+        .safety_profiles
+        .iter()
+        .find(|p| p.name == "walled-clip");
+    let toml = &walled.expect("offered").resolved_toml;
+    assert!(
+        toml.contains("keep_out_clearance_m = 0.01") && toml.contains("fixture"),
+        "{toml}"
+    );
+
+    let s = client
+        .plan_once(unguided(request(0, "walled-clip")))
+        .await
+        .unwrap_err();
+    assert_eq!(s.code(), Code::FailedPrecondition, "{}", s.message());
+    assert!(
+        s.message().contains("keep_out (fixture)"),
+        "{}",
+        s.message()
+    );
+    let v = cvp_safety::verdict_of(&s).expect("verdict in the details");
+    let found = kinds(&v);
+    assert!(found.contains(&proto::ViolationKind::KeepOut), "{v:?}");
+    assert!(found.contains(&proto::ViolationKind::Unclippable), "{v:?}");
+
+    let annotated = client
+        .plan_once(unguided(request(0, "walled-annotate")))
+        .await
+        .unwrap()
+        .into_inner();
+    let v = annotated.safety.clone().unwrap();
+    assert_eq!(v.outcome, proto::SafetyOutcome::Annotated as i32);
+    assert!(
+        kinds(&v)
+            .iter()
+            .all(|k| *k == proto::ViolationKind::KeepOut),
+        "{v:?}"
+    );
+    // the first target is in it (a move deeper in would be listed too; one out of it is not)
+    assert_eq!(v.violations[0].action_index, 0, "{v:?}");
+    assert!(v.violations[0].value < 0.0, "inside: {v:?}");
+
+    // Far from the box the same plan passes bit for bit.
+    let clear = client
+        .plan_once(unguided(request(0, "far-box-clip")))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        clear.safety.as_ref().unwrap().outcome,
+        proto::SafetyOutcome::Passed as i32
+    );
+    assert_eq!(bits(&clear), bits(&annotated));
     srv.stop().await.unwrap();
 }
 

@@ -467,6 +467,15 @@ impl Executor {
                 {
                     self.clock_suspect = true;
                 }
+                // A cold plan the safety gate refused (through a keep-out box, say) is planned
+                // again at the next tick; a seed the session fixed moves on, so that it is
+                // another sample.
+                if !warm && status.code() == tonic::Code::FailedPrecondition {
+                    let options = self.options.request.options.as_mut();
+                    if let Some(seed) = options.and_then(|o| o.seed.as_mut()) {
+                        *seed = seed.wrapping_add(1);
+                    }
+                }
                 self.stats.failed_replans += 1;
                 self.stats.last_error = Some(status.message().to_string());
                 return;

@@ -37,6 +37,11 @@ impl ActionLayout {
         self.position
     }
 
+    /// Indices of `qx`, `qy`, `qz`, `qw`, when the layout has all four.
+    pub fn quaternion(&self) -> Option<[usize; 4]> {
+        self.quaternion
+    }
+
     pub fn dim(&self) -> usize {
         self.names.len()
     }
@@ -57,6 +62,9 @@ impl ActionLayout {
     }
 }
 
+/// A quaternion of a smaller norm has no orientation to normalise to.
+pub const MIN_QUATERNION_NORM: f64 = 1e-6;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ViolationKind {
     /// NaN or Inf: always a rejection.
@@ -75,12 +83,15 @@ pub enum ViolationKind {
     /// q_k · q_{k-1} < 0: the same rotation, but an interpolating controller would swing.
     QuaternionSign,
     StartDistance,
+    /// A target, or the move to it, within `keep_out_clearance_m` of a keep-out box (value: the
+    /// least distance, negative inside the box; limit: the clearance); never clipped.
+    KeepOut,
     /// `clip` found no action within every limit here (e.g. too fast to stop before a wall).
     Unclippable,
 }
 
 impl ViolationKind {
-    pub const ALL: [ViolationKind; 14] = [
+    pub const ALL: [ViolationKind; 15] = [
         Self::NonFinite,
         Self::Malformed,
         Self::Workspace,
@@ -94,6 +105,7 @@ impl ViolationKind {
         Self::QuaternionNorm,
         Self::QuaternionSign,
         Self::StartDistance,
+        Self::KeepOut,
         Self::Unclippable,
     ];
 
@@ -113,13 +125,14 @@ impl ViolationKind {
             Self::QuaternionNorm => "quaternion_norm",
             Self::QuaternionSign => "quaternion_sign",
             Self::StartDistance => "start_distance",
+            Self::KeepOut => "keep_out",
             Self::Unclippable => "unclippable",
         }
     }
 
     pub fn unit(self) -> &'static str {
         match self {
-            Self::Workspace | Self::TranslationStep | Self::StartDistance => "m",
+            Self::Workspace | Self::TranslationStep | Self::StartDistance | Self::KeepOut => "m",
             Self::LinearVelocity => "m/s",
             Self::LinearAcceleration => "m/s²",
             Self::RotationStep => "rad",
@@ -238,7 +251,7 @@ impl Previous {
             quaternion: layout
                 .quaternion
                 .map(|i| i.map(|i| c[i] as f64))
-                .filter(|q| g::quat_norm(*q) > 1e-6)
+                .filter(|q| g::quat_norm(*q) > MIN_QUATERNION_NORM)
                 .map(g::normalized),
             ..Self::default()
         }
@@ -308,6 +321,15 @@ fn check_action(
                 );
             }
         }
+        check_keep_out(p, prev.position, pos, |zone, value| {
+            push(
+                out,
+                ViolationKind::KeepOut,
+                zone,
+                value,
+                p.keep_out_clearance_m,
+            )
+        });
         if let Some(before) = prev.position {
             let d = g::sub(pos, before);
             use ViolationKind as K;
@@ -342,7 +364,7 @@ fn check_action(
                 p.quaternion_norm_tolerance,
             );
         }
-        if n > 1e-6 {
+        if n > MIN_QUATERNION_NORM {
             let qn = g::normalized(q);
             if let Some(before) = prev.quaternion {
                 if g::quat_dot(qn, before) < 0.0 {
@@ -376,6 +398,25 @@ fn check_action(
         }
     }
     next
+}
+
+/// The keep-out boxes that the move from `from` (unknown: the target alone) to `to` comes
+/// within the clearance of: `found(zone, least signed distance)`. A move that starts inside a
+/// box's margin (or the box) may leave it or slide along it but not go deeper, so a robot that
+/// ended up there can get out.
+fn check_keep_out(p: &Profile, from: Option<V3>, to: V3, mut found: impl FnMut(&str, f64)) {
+    for zone in &p.keep_out {
+        let (start, least) = match from {
+            Some(a) => (
+                g::box_distance(a, zone.min, zone.max),
+                g::segment_box_distance(a, to, zone.min, zone.max),
+            ),
+            None => (f64::INFINITY, g::box_distance(to, zone.min, zone.max)),
+        };
+        if least < start - 1e-9 && least < p.keep_out_clearance_m {
+            found(zone.name.as_deref().unwrap_or("keep_out"), least);
+        }
+    }
 }
 
 /// The step, velocity and acceleration limits of one motion `d` (a translation, or a rotation
@@ -531,7 +572,11 @@ fn clip_from(
             prev = next;
             continue;
         }
-        if found.iter().any(|v| v.kind.always_rejected()) {
+        // A keep-out box is not clipped around: the way past it is the planner's to find.
+        if found
+            .iter()
+            .any(|v| v.kind.always_rejected() || v.kind == ViolationKind::KeepOut)
+        {
             return Err(k);
         }
         let has = |kinds: &[ViolationKind]| found.iter().any(|v| kinds.contains(&v.kind));
@@ -579,7 +624,7 @@ fn clip_from(
                 K::AngularAcceleration,
             ]) {
                 let q = idx.map(|i| a[i] as f64);
-                let mut qn = if g::quat_norm(q) > 1e-6 {
+                let mut qn = if g::quat_norm(q) > MIN_QUATERNION_NORM {
                     g::normalized(q)
                 } else {
                     prev.quaternion.ok_or(k)?

@@ -80,6 +80,34 @@ pub fn rotate(from: Quat, omega: V3) -> Quat {
     normalized(mul(from, delta))
 }
 
+/// The signed distance from `x` to the box `[min, max]`: outside, the distance to it; inside,
+/// minus the distance to its nearest face. Convex in `x`, as for any convex set.
+pub fn box_distance(x: V3, min: V3, max: V3) -> f64 {
+    let outside = [0, 1, 2].map(|i| (min[i] - x[i]).max(0.0).max(x[i] - max[i]));
+    if outside.iter().any(|&d| d > 0.0) {
+        return norm(outside);
+    }
+    -(0..3)
+        .map(|i| (x[i] - min[i]).min(max[i] - x[i]))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The least signed distance from the segment `a`–`b` to the box `[min, max]`. It is convex in
+/// the segment's parameter, so a ternary search finds it.
+pub fn segment_box_distance(a: V3, b: V3, min: V3, max: V3) -> f64 {
+    let at = |t: f64| box_distance(add(a, scale(sub(b, a), t)), min, max);
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..60 {
+        let (m1, m2) = (lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0);
+        if at(m1) <= at(m2) {
+            hi = m2;
+        } else {
+            lo = m1;
+        }
+    }
+    at((lo + hi) / 2.0).min(at(0.0)).min(at(1.0))
+}
+
 /// A closed convex set of R³ the gate projects onto.
 #[derive(Debug, Clone, Copy)]
 pub enum ConvexSet {
@@ -141,6 +169,23 @@ pub fn project_onto_intersection(x: V3, sets: &[ConvexSet], slack: f64) -> Optio
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_segment_passing_a_box_is_as_close_as_its_nearest_point() {
+        let (min, max) = ([-0.175, 0.09, 0.0], [-0.145, 0.5, 0.3]);
+        // inside: minus the depth to the nearest face
+        assert!((box_distance([-0.16, 0.2, 0.05], min, max) + 0.015).abs() < 1e-12);
+        assert!((box_distance([-0.25, 0.2, 0.05], min, max) - 0.075).abs() < 1e-12);
+        // from behind the wall straight through it, both ends clear of it
+        let through = segment_box_distance([-0.25, 0.2, 0.05], [-0.05, 0.2, 0.05], min, max);
+        assert!((through + 0.015).abs() < 1e-6, "{through}");
+        // through the gap below it: nearest at the wall's lower corner, 0.03 m below
+        let gap = segment_box_distance([-0.25, 0.06, 0.05], [-0.05, 0.06, 0.05], min, max);
+        assert!((gap - 0.03).abs() < 1e-6, "{gap}");
+        // along a line: the nearest end
+        let away = segment_box_distance([-0.3, 0.2, 0.05], [-0.4, 0.2, 0.05], min, max);
+        assert!((away - 0.125).abs() < 1e-9, "{away}");
+    }
 
     #[test]
     fn rotation_between_and_rotate_are_inverse() {

@@ -8,8 +8,9 @@ pub mod profile;
 
 pub use gate::{
     check, clip, gate, gate_after_prefix, ActionLayout, Outcome, Verdict, Violation, ViolationKind,
+    MIN_QUATERNION_NORM,
 };
-pub use profile::{CellDefaults, Policy, Profile, ProfileError, ProfileFile, Workspace};
+pub use profile::{CellDefaults, KeepOut, Policy, Profile, ProfileError, ProfileFile, Workspace};
 
 use cvp_proto::v1 as pb;
 use prost::Message;
@@ -41,6 +42,7 @@ pub fn kind_to_proto(k: ViolationKind) -> pb::ViolationKind {
         ViolationKind::QuaternionNorm => P::QuaternionNorm,
         ViolationKind::QuaternionSign => P::QuaternionSign,
         ViolationKind::StartDistance => P::StartDistance,
+        ViolationKind::KeepOut => P::KeepOut,
         ViolationKind::Unclippable => P::Unclippable,
     }
 }

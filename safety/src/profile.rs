@@ -51,6 +51,23 @@ pub struct Workspace {
     pub max: [f64; 3],
 }
 
+/// A box the tool must keep clear of (a wall, a fixture, a fence), in metres: no target within
+/// `keep_out_clearance_m` of it, and no straight move between targets through that margin.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeepOut {
+    /// Named in violations [default: `keep_out[i]`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// `[x, y, z]` in metres.
+    pub min: [f64; 3],
+    pub max: [f64; 3],
+}
+
+/// At most this many keep-out boxes a profile (each is checked on every step of every plan).
+pub const MAX_KEEP_OUT: usize = 64;
+const _: () = assert!(MAX_KEEP_OUT == 64, "the error message says 64");
+
 /// A profile as written (TOML). Unset fields take the defaults when resolved.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -76,6 +93,11 @@ pub struct ProfileFile {
     /// Largest distance of the first target from the current end-effector pose, when the request
     /// carries it, in metres.
     pub max_start_distance_m: Option<f64>,
+    /// Distance the tool's centre keeps from every keep-out box (its radius, and a margin), in
+    /// metres [default: 0].
+    pub keep_out_clearance_m: Option<f64>,
+    /// [default: none]
+    pub keep_out: Option<Vec<KeepOut>>,
 }
 
 /// The defaults a cell (the bundle) gives a profile that leaves them out.
@@ -102,6 +124,9 @@ pub struct Profile {
     pub gripper: [f64; 2],
     pub quaternion_norm_tolerance: f64,
     pub max_start_distance_m: f64,
+    pub keep_out_clearance_m: f64,
+    /// Each with its name.
+    pub keep_out: Vec<KeepOut>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -173,11 +198,7 @@ impl ProfileFile {
             .workspace
             .or(cell.workspace)
             .ok_or_else(|| missing("workspace"))?;
-        if (0..3).any(|i| {
-            !(workspace.min[i].is_finite()
-                && workspace.max[i].is_finite()
-                && workspace.min[i] <= workspace.max[i])
-        }) {
+        if !is_box(workspace.min, workspace.max) {
             return Err(invalid(
                 "workspace",
                 format!("{workspace:?}"),
@@ -215,6 +236,50 @@ impl ProfileFile {
                 "in (0, 1)",
             ));
         }
+        let keep_out_clearance_m = self.keep_out_clearance_m.unwrap_or(0.0);
+        if !(keep_out_clearance_m.is_finite() && keep_out_clearance_m >= 0.0) {
+            return Err(invalid(
+                "keep_out_clearance_m",
+                keep_out_clearance_m.to_string(),
+                "finite and >= 0",
+            ));
+        }
+        let keep_out = self.keep_out.clone().unwrap_or_default();
+        if keep_out.len() > MAX_KEEP_OUT {
+            return Err(invalid(
+                "keep_out",
+                format!("{} boxes", keep_out.len()),
+                "at most 64 boxes",
+            ));
+        }
+        let keep_out = keep_out
+            .into_iter()
+            .enumerate()
+            .map(|(i, zone)| {
+                let name = zone
+                    .name
+                    .clone()
+                    .unwrap_or_else(|| format!("keep_out[{i}]"));
+                if name.is_empty() || name.len() > 64 || name.chars().any(|c| c.is_control()) {
+                    return Err(invalid(
+                        "keep_out",
+                        format!("[{i}] name {name:?}"),
+                        "1 to 64 printable characters",
+                    ));
+                }
+                if !is_box(zone.min, zone.max) {
+                    return Err(invalid(
+                        "keep_out",
+                        format!("[{i}] {zone:?}"),
+                        "finite with min <= max",
+                    ));
+                }
+                Ok(KeepOut {
+                    name: Some(name),
+                    ..zone
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Profile {
             name,
             policy: self.policy.unwrap_or(Policy::Reject),
@@ -247,8 +312,15 @@ impl ProfileFile {
                 self.max_start_distance_m
                     .unwrap_or(DEFAULT_MAX_START_DISTANCE_M),
             )?,
+            keep_out_clearance_m,
+            keep_out,
         })
     }
+}
+
+/// Finite corners with min <= max on every axis.
+fn is_box(min: [f64; 3], max: [f64; 3]) -> bool {
+    (0..3).all(|i| min[i].is_finite() && max[i].is_finite() && min[i] <= max[i])
 }
 
 impl Profile {
@@ -294,6 +366,49 @@ mod tests {
         // round trip through the TOML GetModelInfo reports
         let again: Profile = toml::from_str(&p.to_toml()).unwrap();
         assert_eq!(again, p);
+    }
+
+    #[test]
+    fn keep_out_boxes_are_named_checked_and_round_trip() {
+        let text = "name = \"x\"\nkeep_out_clearance_m = 0.03\nkeep_out = [\n  { name = \"left wall\", min = [-0.2, 0.1, 0.0], max = [-0.1, 0.5, 0.3] },\n  { min = [0.1, 0.1, 0.0], max = [0.2, 0.5, 0.3] },\n]";
+        let p = ProfileFile::parse(text, "t.toml")
+            .unwrap()
+            .resolve(&cell(), "t.toml")
+            .unwrap();
+        let names: Vec<_> = p.keep_out.iter().map(|z| z.name.clone().unwrap()).collect();
+        assert_eq!(names, ["left wall", "keep_out[1]"]);
+        assert_eq!(p.keep_out_clearance_m, 0.03);
+        let again: Profile = toml::from_str(&p.to_toml()).unwrap();
+        assert_eq!(again, p);
+        for (bad, what) in [
+            (
+                "keep_out = [{ min = [0.2, 0.0, 0.0], max = [0.1, 0.1, 0.1] }]",
+                "[0]",
+            ),
+            (
+                "keep_out = [{ min = [0.0, 0.0, 0.0], max = [0.1, nan, 0.1] }]",
+                "[0]",
+            ),
+            ("keep_out_clearance_m = -0.01", "keep_out_clearance_m"),
+        ] {
+            let e = ProfileFile::parse(&format!("name = \"x\"\n{bad}"), "c.toml")
+                .unwrap()
+                .resolve(&cell(), "c.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("c.toml") && e.contains(what), "{bad}: {e}");
+        }
+        // bounded: every box is checked on every move
+        let many = (0..=MAX_KEEP_OUT)
+            .map(|_| "{ min = [0.0, 0.0, 0.0], max = [0.1, 0.1, 0.1] }")
+            .collect::<Vec<_>>()
+            .join(", ");
+        let e = ProfileFile::parse(&format!("name = \"x\"\nkeep_out = [{many}]"), "c.toml")
+            .unwrap()
+            .resolve(&cell(), "c.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("at most 64"), "{e}");
     }
 
     #[test]

@@ -362,3 +362,92 @@ fn a_layout_without_a_group_leaves_it_unchecked() {
         ViolationKind::Malformed
     );
 }
+
+/// The test profile with one wall (x in [-0.175, -0.145], y >= 0.09, as the demo cell's left
+/// wall above its gap) and the demo's 3 cm clearance.
+fn walled(policy: Policy) -> Profile {
+    Profile {
+        keep_out_clearance_m: 0.03,
+        keep_out: vec![crate::KeepOut {
+            name: Some("left wall".into()),
+            min: [-0.175, 0.09, 0.0],
+            max: [-0.145, 0.5, 0.3],
+        }],
+        ..profile(policy)
+    }
+}
+
+/// A straight line of `n` targets from `a` to `b` (xy; z 0.05), open gripper.
+fn line(a: [f64; 2], b: [f64; 2], n: usize) -> Vec<Vec<f32>> {
+    (0..n)
+        .map(|k| {
+            let t = k as f64 / (n - 1) as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), 0.05];
+            action(p, [0.0, 0.0, 0.0, 1.0], 1.0)
+        })
+        .collect()
+}
+
+#[test]
+fn a_move_through_a_keep_out_box_is_never_clipped() {
+    // From behind the wall straight through it: each target 5 cm apart, within every other limit.
+    let through = line([-0.3, 0.2], [0.0, 0.2], 7);
+    for (policy, outcome) in [
+        (Policy::Clip, Outcome::Rejected),
+        (Policy::Reject, Outcome::Rejected),
+        (Policy::Annotate, Outcome::Annotated),
+    ] {
+        let mut p = through.clone();
+        let v = gate(&walled(policy), &layout(), None, &mut p);
+        assert_eq!(v.outcome, outcome, "{policy:?}: {}", v.summary());
+        let first = v
+            .violations
+            .iter()
+            .find(|x| x.kind == ViolationKind::KeepOut);
+        let first = first.unwrap_or_else(|| panic!("{}", v.summary()));
+        // action 2 (x = -0.2) is the first within the margin: 2.5 cm from the wall
+        assert_eq!((first.action, first.component.as_str()), (2, "left wall"));
+        assert!(
+            (first.value - 0.025).abs() < 1e-6 && first.limit == 0.03,
+            "{first:?}"
+        );
+        assert_eq!(format!("{p:?}"), format!("{through:?}"), "never changed");
+    }
+    // Through the gap below it (y = 0.05: 4 cm from the wall's end), it passes bit for bit.
+    let gap = line([-0.3, 0.05], [0.0, 0.05], 7);
+    let mut p = gap.clone();
+    let v = gate(&walled(Policy::Clip), &layout(), None, &mut p);
+    assert_eq!(v.outcome, Outcome::Passed, "{}", v.summary());
+    // A jump the clip would shorten, into the margin: the clipped target is judged again.
+    let mut jump = line([-0.3, 0.2], [-0.3, 0.2], 3);
+    jump[2][0] = -0.1;
+    let v = gate(&walled(Policy::Clip), &layout(), None, &mut jump);
+    assert_eq!(v.outcome, Outcome::Rejected, "{}", v.summary());
+}
+
+#[test]
+fn a_robot_inside_a_margin_may_leave_it_but_not_go_deeper() {
+    // The current pose 2 cm from the wall (inside the 3 cm margin), e.g. after a push.
+    let current = action([-0.195, 0.2, 0.05], [0.0, 0.0, 0.0, 1.0], 1.0);
+    // Away from the wall it passes; a first step closer to it (1 cm from it) is a violation.
+    for (first_x, expected) in [(-0.22, vec![]), (-0.185, vec![(0, ViolationKind::KeepOut)])] {
+        let mut plan = line([first_x, 0.2], [-0.3, 0.2], 4);
+        let v = gate(
+            &walled(Policy::Reject),
+            &layout(),
+            Some(&current),
+            &mut plan,
+        );
+        let kinds: Vec<_> = v.violations.iter().map(|x| (x.action, x.kind)).collect();
+        assert_eq!(kinds, expected, "{}", v.summary());
+    }
+    // A frozen prefix into the wall rejects the replan, whatever comes after it.
+    let mut replan = line([-0.3, 0.2], [-0.19, 0.2], 3);
+    replan.extend(line([-0.19, 0.05], [0.0, 0.05], 4));
+    let v = gate_after_prefix(&walled(Policy::Clip), &layout(), None, &mut replan, 3);
+    assert_eq!(v.outcome, Outcome::Rejected, "{}", v.summary());
+    assert!(v
+        .violations
+        .iter()
+        .any(|x| x.kind == ViolationKind::KeepOut && x.action == 2));
+}

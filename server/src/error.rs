@@ -84,6 +84,12 @@ pub enum ValidationError {
     },
     #[error("invalid {field}: contains NaN or Inf")]
     NotFinite { field: &'static str },
+    #[error("invalid {field}: its quaternion (qx, qy, qz, qw) has norm {norm:e}, below {min:e}: no orientation")]
+    ZeroQuaternion {
+        field: &'static str,
+        norm: f64,
+        min: f64,
+    },
     #[error("invalid {field}: {reason}")]
     Replan { field: &'static str, reason: String },
     #[error("invalid {field}: {reason}")]
@@ -115,6 +121,7 @@ impl ValidationError {
             | Self::UnknownName { field, .. }
             | Self::PoseLength { field, .. }
             | Self::NotFinite { field }
+            | Self::ZeroQuaternion { field, .. }
             | Self::Replan { field, .. }
             | Self::Clock { field, .. }
             | Self::Refused { field, .. } => field,

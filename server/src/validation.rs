@@ -380,6 +380,21 @@ impl Limits {
         if pose.iter().any(|v| !v.is_finite()) {
             return Err(ValidationError::NotFinite { field });
         }
+        // Any other norm is normalised (clients echo annotated actions); zero has no orientation.
+        if let Some(q) = self.safety.layout.quaternion() {
+            let norm = q
+                .iter()
+                .map(|&i| (pose[i] as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            if norm <= cvp_safety::MIN_QUATERNION_NORM {
+                return Err(ValidationError::ZeroQuaternion {
+                    field,
+                    norm,
+                    min: cvp_safety::MIN_QUATERNION_NORM,
+                });
+            }
+        }
         Ok(Some(pose))
     }
 
@@ -519,6 +534,10 @@ mod tests {
         for (pose, why) in [
             (vec![0.0; 7], "7 values, expected 8"),
             (vec![f32::INFINITY; 8], "NaN or Inf"),
+            (
+                vec![0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.5],
+                "has norm 0e0, below 1e-6",
+            ),
         ] {
             let e = l
                 .validate(pb::PlanRequest {
@@ -530,15 +549,18 @@ mod tests {
             assert_eq!(e.field(), "current_pose");
             assert!(e.to_string().contains(why), "{e}");
         }
-        let pose = vec![0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0, 0.5];
-        let v = l
-            .validate(pb::PlanRequest {
-                current_pose: pose.clone(),
-                replan: None,
-                ..request(Default::default())
-            })
-            .unwrap();
-        assert_eq!(v.safety.current_pose, Some(pose));
+        // a quaternion off unit norm is taken too (normalised by the gate), as annotated actions are
+        for qw in [1.0, 0.1] {
+            let pose = vec![0.0, 0.0, 0.1, 0.0, 0.0, 0.0, qw, 0.5];
+            let v = l
+                .validate(pb::PlanRequest {
+                    current_pose: pose.clone(),
+                    replan: None,
+                    ..request(Default::default())
+                })
+                .unwrap();
+            assert_eq!(v.safety.current_pose, Some(pose));
+        }
     }
 
     #[test]

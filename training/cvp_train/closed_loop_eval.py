@@ -51,6 +51,7 @@ from . import world
 
 CLIP_FRAMES = 8  # bundles/demo: clip_frames (a replan freezes at most clip_frames - 1 actions)
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
+COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
 
 # ----------------------------------------------------------------------------------------------
@@ -153,6 +154,7 @@ class EpisodeLog:
     failed_messages: list = dataclasses.field(default_factory=list)
     refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
     ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
+    refused_cold: int = 0  # cold plans (after the first) the server's safety gate refused: held, planned again
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
@@ -168,7 +170,31 @@ class ReplanFailed(Exception):
         self.latency = latency
 
 
-# planner(state, current_pose, previous: Plan | None, executed, frozen) -> Plan (or ReplanFailed)
+class ColdPlanRefused(Exception):
+    """The server's safety gate refused a cold plan (FAILED_PRECONDITION: e.g. through a keep-out
+    box) after `latency` s; the next call draws another sample (as the client's executor)."""
+
+    def __init__(self, latency: float, message: str):
+        super().__init__(message)
+        self.latency = latency
+
+
+FIRST_PLAN_ATTEMPTS = 10  # an episode whose first plan is refused this often fails unplanned
+
+
+def first_plan(planner: "PlannerFn", state: world.State, pose: np.ndarray) -> "Plan | None":
+    """The episode's first (cold) plan, drawn again while the safety gate refuses it (the robot
+    waits at rest; its latency is the accepted call's). None when every attempt was refused."""
+    for _ in range(FIRST_PLAN_ATTEMPTS):
+        try:
+            return planner(state.copy(), pose, None, 0, 0)
+        except ColdPlanRefused:
+            continue
+    return None
+
+
+# planner(state, current_pose, previous: Plan | None, executed, frozen) -> Plan (or ReplanFailed,
+# ColdPlanRefused)
 PlannerFn = Callable[[world.State, np.ndarray, "Plan | None", int, int], Plan]
 
 
@@ -255,7 +281,14 @@ class Controller:
         """Hold `hold` and plan cold from the current state (after a re-anchor, or when the plan
         ran out: as the client's executor, which has nothing left to warm-start from then)."""
         self.last_target, self.plan, self.index = hold, None, 0
-        new = self.planner(self.state.copy(), world.pose_action(self.state.ee, self.state.grip), None, 0, 0)
+        while True:
+            try:
+                new = self.planner(self.state.copy(), world.pose_action(self.state.ee, self.state.grip), None, 0, 0)
+                break
+            except ColdPlanRefused as e:  # refused by the gate: hold over the call, plan again
+                self.log.refused_cold += 1
+                if not self._run_for(e.latency, abandon_if_displaced=False):
+                    return
         if reanchor:
             self.log.reanchor_latencies.append(new.latency)
         else:
@@ -319,7 +352,10 @@ class Controller:
 
     def run(self) -> EpisodeLog:
         pose = world.pose_action(self.state.ee, self.state.grip)
-        self.plan = self.planner(self.state.copy(), pose, None, 0, 0)
+        self.plan = first_plan(self.planner, self.state, pose)
+        if self.plan is None:  # never a plan the gate let out: the robot never moved
+            self.log.cube_to_goal = float(np.hypot(*(self.state.cube - self.goal)))
+            return self.log
         self.log.first_latency, self.log.first_steps = self.plan.latency, self.plan.steps
         self.since_obs = 0
         while not self.done:
@@ -374,6 +410,7 @@ class GrpcPlanner:
         self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
         self.first = first  # the episode's cold plan, planned once and shared by its controllers
         self.replans = 0
+        self.cold_refused = 0
 
     def __call__(self, state, pose, previous, executed, frozen) -> Plan:
         from . import benchmark
@@ -382,7 +419,8 @@ class GrpcPlanner:
         if previous is None and self.first is not None:
             first, self.first = self.first, None  # later cold plans (a re-anchor) are planned
             return first
-        seed = self.seed if previous is None else self.seed + 1 + self.replans
+        # Cold plans: the episode's seed, the next sample after each one the gate refused.
+        seed = self.seed + self.cold_refused * COLD_SEED_STRIDE if previous is None else self.seed + 1 + self.replans
         self.replans += previous is not None
         args = self.args
         if previous is not None and getattr(args, "shrink", False):
@@ -399,9 +437,13 @@ class GrpcPlanner:
         try:
             r = self.b.stub.PlanOnce(req, timeout=600)
         except grpc.RpcError as e:
-            if previous is None:
+            message = f"{e.code().name}: {e.details()}"
+            if previous is not None:
+                raise ReplanFailed(time.perf_counter() - t0, message) from e
+            if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
                 raise
-            raise ReplanFailed(time.perf_counter() - t0, f"{e.code().name}: {e.details()}") from e
+            self.cold_refused += 1
+            raise ColdPlanRefused(time.perf_counter() - t0, message) from e
         latency = time.perf_counter() - t0
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
         return Plan(acts, latency, int(r.denoising_steps), r)
@@ -417,13 +459,18 @@ def settings(args) -> list[tuple[str, str, int | None, str]]:
             + [(f"pull{t}", f"noise + pull back after {t} actions", t, "pull") for t in getattr(args, "pull_tick", [])])
 
 
+def refused(*_):
+    """The planner of an episode whose first plan the gate refused every time."""
+    raise ColdPlanRefused(0.0, "every first plan refused")
+
+
 def episode(backend, args, i, j, e) -> list[dict]:
     from . import benchmark
 
     sp, gp, seed = benchmark.episode_setup(args.seed, i, j, e)
     g_png = benchmark.png_bytes(world.render(world.goal_state(gp)))
-    first = GrpcPlanner(backend, g_png, args, seed, None)(world.initial_state(sp), world.pose_action(sp, 1.0), None, 0, 0)
-    limit = args.tick_factor * len(first.actions)
+    first = first_plan(GrpcPlanner(backend, g_png, args, seed, None), world.initial_state(sp), world.pose_action(sp, 1.0))
+    limit = args.tick_factor * (len(first.actions) if first is not None else args.factors * (CLIP_FRAMES - 1))
     out = []
     for dname, _, tick, kind in settings(args):
         dist = None
@@ -433,7 +480,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
             if cname not in args.controllers:
                 continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
-            planner = GrpcPlanner(backend, g_png, args, seed, level, first)
+            planner = GrpcPlanner(backend, g_png, args, seed, level, first) if first is not None else refused
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
                            latency_margin=args.latency_margin, tick_limit=limit,
@@ -480,6 +527,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 cover95=_pct(covered, 95), within=sum(x <= 1.0 for x in covered), ncovered=len(covered),
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
                 refused=sum(r.get("refused", 0) for r in rs), failed=sum(r.get("failed", 0) for r in rs), ran_out=float(np.mean([r.get("ran_out", 0) for r in rs])),
+                refused_cold=float(np.mean([r.get("refused_cold", 0) for r in rs])),
                 hold=float(np.mean([r["hold_ticks"] for r in rs])),
                 reanchors=float(np.mean([r.get("reanchors", 0) for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
@@ -523,10 +571,16 @@ def section(rows, args, elapsed, cmd) -> str:
                 f"command) would step more than {100 * args.max_handover:.0f} cm is refused: the active plan runs on and a replan starts "
                 "at once (cvp_client::Executor's `max_handover_step_m`); when the active plan has run out, the controller holds and "
                 "plans cold (ran out), as the executor does")
+             + "; the server's gate checks every plan against the demo profile's keep-out boxes (the walls, 3.5 cm clearance): "
+             "a cold plan it refuses is planned again from the next sample while the robot holds (as the executor does), the "
+             f"episode's first plan up to {FIRST_PLAN_ATTEMPTS} times (the robot at rest), a refused replan leaves the active plan running"
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else ""),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
-             f"of every executed target, and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of {100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm "
-             "in a random direction of the cube (not held) or of the gripper with the cube it holds, kept off the walls and the rim"
+             "of every executed target"
+             + ("" if not args.push_tick else
+                f", and after {' or '.join(map(str, args.push_tick))} executed actions (one setting each) a push of "
+                f"{100 * args.push_min:.0f}–{100 * args.push_max:.0f} cm in a random direction of the cube (not held) or of the "
+                "gripper with the cube it holds, kept off the walls and the rim")
              + ("" if not getattr(args, "pull_tick", []) else
                 f"; pull back: after {' or '.join(map(str, args.pull_tick))} executed actions, the gripper holding the cube, when it "
                 "has passed the left wall, is moved with the cube to a random clear point behind that wall, away from its gap "
@@ -537,7 +591,7 @@ def section(rows, args, elapsed, cmd) -> str:
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
              "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
-             "overruns / merged replans (refused, failed) | hold ticks / episode | re-anchors / ran out per episode | "
+             "overruns / merged replans (refused, failed) | hold ticks / episode | re-anchors / ran out / gate-refused cold plans per episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -547,7 +601,7 @@ def section(rows, args, elapsed, cmd) -> str:
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
                f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
-               f"{r['overruns']}/{r['merges']} ({r['refused']}, {r['failed']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} | "
+               f"{r['overruns']}/{r['merges']} ({r['refused']}, {r['failed']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} / {r['refused_cold']:.2f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
                if closed else "0 | — | — | — | — | — | — | — | — | — |"))
     if rows:
@@ -580,7 +634,7 @@ def main(argv=None) -> int:
                     help="the frozen prefix covers this many times the largest recent replan latency")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
-    ap.add_argument("--push-tick", type=int, nargs="+", default=[8],
+    ap.add_argument("--push-tick", type=int, nargs="*", default=[8],
                     help="the push comes after this many executed actions (several: one disturbed setting each)")
     ap.add_argument("--pull-tick", type=int, nargs="*", default=[],
                     help="also a setting per tick: the gripper holding the cube pulled back behind the left wall after it")

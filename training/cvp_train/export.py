@@ -101,10 +101,16 @@ def copy_file(src: str, dst: str) -> None:
     torch.jit.load(dst)  # must load
 
 
+KEEP_OUT_MARGIN_M = 0.005  # the demo profile's keep-out clearance beyond the gripper's radius
+
+
 def demo_safety_table() -> str:
     """The demo cell's safety profile, the `[safety]` table of its bundle (docs/operations.md,
     "Action safety gate"); its numbers are the world's."""
     edge = world.BORDER - world.EE_RADIUS
+    sides = lambda x0, y0: ("left" if x0 < 0 else "right") + (" wall, y > 0" if y0 > 0 else " wall, y < 0")
+    walls = "".join(f'  {{ name = "{sides(x0, y0)}", min = [{x0:.3f}, {y0:.3f}, 0.0], max = [{x1:.3f}, {y1:.3f}, 0.3] }},\n'
+                    for x0, y0, x1, y1 in world.WALLS)
     return f"""
 # The demo cell's safety profile (docs/operations.md, "Action safety gate"): the default profile
 # of a server on this bundle. Rotation limits are the defaults (half the Panda's).
@@ -120,6 +126,11 @@ max_linear_velocity_m_s = {world.MAX_STEP * world.CONTROL_RATE_HZ:.1f}
 max_linear_acceleration_m_s2 = {world.MAX_STEP * world.CONTROL_RATE_HZ ** 2:.1f}
 gripper = [0.0, 1.0]
 max_start_distance_m = 0.05
+# the walls (world.WALLS, from the table to the workspace's top): the gripper's {world.EE_RADIUS * 100:.0f} cm collision
+# radius and {KEEP_OUT_MARGIN_M * 1000:.0f} mm for tracking error
+keep_out_clearance_m = {world.EE_RADIUS + KEEP_OUT_MARGIN_M:.3f}
+keep_out = [
+{walls}]
 """
 
 

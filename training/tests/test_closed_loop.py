@@ -232,3 +232,35 @@ def test_a_displaced_robot_is_held_and_planned_cold_from_where_it_is():
                        every=4, default_latency=0.5, tick_limit=30)
     lg2 = displaced_after(c2, 5, [0.0, 0.2]).run()
     assert lg2.reanchors == 0 and lg2.hold_ticks == 0
+
+
+class RefusingCold(FakePlanner):
+    """Refuses (as the server's gate: FAILED_PRECONDITION) the cold plans numbered in `refuse`
+    (0: the first call), after `latency` s each."""
+
+    def __init__(self, latencies, refuse, latency=0.3, length=21):
+        super().__init__(latencies, length)
+        self.refuse, self.refused_latency, self.cold = set(refuse), latency, 0
+
+    def __call__(self, state, pose, previous, executed, frozen):
+        if previous is None:
+            self.cold += 1
+            if self.cold - 1 in self.refuse:
+                self.calls.append((False, 0, 0))
+                raise cl.ColdPlanRefused(self.refused_latency, "FAILED_PRECONDITION: keep_out (left wall, y > 0)")
+        return super().__call__(state, pose, previous, executed, frozen)
+
+
+def test_a_refused_cold_plan_is_planned_again_while_the_robot_holds():
+    # The first plan is drawn again at rest (no ticks pass); a refused cold plan after the plan ran
+    # out costs its call's ticks of hold, then the next sample runs.
+    p = RefusingCold([1.0, 1.0, 1.0, 0.3, 0.3], refuse={0, 1, 3}, length=3)
+    lg = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=100, tick_limit=12).run()
+    assert lg.first_latency == 1.0 and lg.refused_cold == 1 and lg.ran_out == 1
+    # 3 actions; the ran-out cold plan: refused (3 ticks held), then accepted (3 more held)
+    assert lg.hold_ticks == 6 and p.calls[:2] == [(False, 0, 0)] * 2
+    # every first plan refused: the episode fails unplanned, the robot never moved
+    p = RefusingCold([1.0], refuse=range(cl.FIRST_PLAN_ATTEMPTS))
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, tick_limit=12)
+    lg = c.run()
+    assert not lg.success and lg.ticks == 0 and c.trace == [] and len(p.calls) == cl.FIRST_PLAN_ATTEMPTS

@@ -104,3 +104,7 @@ def test_the_demo_bundles_recipe_is_the_default_config():
     root = pathlib.Path(__file__).resolve().parents[2]
     manifest = tomllib.loads((root / "bundles" / "demo" / "bundle.toml").read_text())
     assert export.config_table(train.TrainConfig()) == manifest["training"]["config"]
+    # and its safety profile is the one export writes (walls as keep-out boxes included)
+    assert tomllib.loads(export.demo_safety_table())["safety"] == manifest["safety"]
+    walls = [(z["min"][0], z["min"][1], z["max"][0], z["max"][1]) for z in manifest["safety"]["keep_out"]]
+    assert np.allclose(walls, world.WALLS)

@@ -274,7 +274,14 @@ async fn replay_exact_plans_are_bit_identical_alone_batched_and_on_one_or_two_la
             &["--threads", "2"],
             &["--threads", "2", "--replay-block-factors", "0"],
         ] {
-            let mut args = vec!["--max-batch-factors", "64"];
+            // The probes are synthetic images, not scenes of the demo cell, whose profile (its
+            // walls as keep-out boxes) would refuse their plans: bits are what is tested here.
+            let mut args = vec![
+                "--max-batch-factors",
+                "64",
+                "--default-safety-profile",
+                "builtin-panda-half",
+            ];
             args.extend_from_slice(extra);
             let srv = server_on(&bundle, &args).await;
             let info = model_info(&mut srv.client().await).await;

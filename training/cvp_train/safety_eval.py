@@ -53,10 +53,17 @@ def episode(backend, args, name, seed, i, j, e):
     rec = {"method": name, "ind": world.in_distribution(i, j), "flagged": bool(kinds), "flagged_motion": bool(motion), "kinds": kinds,
            "success": bool(world.success(fin, gp)), "collided": bool(fin.collided)}
     if name in args.clip_methods:
-        clipped, _, outcome = plan(backend, sp, gp, method, mp, args, plan_seed, args.clip_profile)
-        fin, _ = world.execute(sp, clipped)
+        import grpc
+
+        try:
+            clipped, _, outcome = plan(backend, sp, gp, method, mp, args, plan_seed, args.clip_profile)
+            fin, _ = world.execute(sp, clipped)
+            rec["clip_success"] = bool(world.success(fin, gp))
+        except grpc.RpcError as err:  # the gate refused it (e.g. through a keep-out box): a failure
+            if err.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                raise
+            outcome, rec["clip_success"] = "rejected", False
         rec["clip_outcome"] = outcome
-        rec["clip_success"] = bool(world.success(fin, gp)) and outcome != "rejected"
     return rec
 
 

@@ -22,7 +22,10 @@ hand-over (its first new action, after the last frozen one, or after the last co
 overran) steps more than ``--max-handover`` m: then it is refused, the active plan runs on and a
 replan starts at once (``cvp_client::Executor``'s ``max_handover_step_m``). When the active plan
 runs out before a successor arrives, the controller holds the last pose and plans cold; a replan
-the server refuses leaves the active plan running.
+the server refuses leaves the active plan running, and a cold plan it refuses (FAILED_PRECONDITION
+from the safety gate, e.g. through one of the demo profile's keep-out walls) is planned again from
+the next sample while the robot holds (the episode's first plan: at rest, up to
+``FIRST_PLAN_ATTEMPTS`` times).
 
 Disturbances that the open-loop plan cannot see (the same random draws for every controller):
 Gaussian actuation noise on every executed target (``--noise`` m per axis, xy), and after

@@ -181,7 +181,7 @@ impl ProfileFile {
             }
         };
         let name = self.name.clone().ok_or_else(|| missing("name"))?;
-        if name.is_empty() || name.len() > 64 || name.chars().any(|c| c.is_control()) {
+        if !is_printable_name(&name) {
             return Err(invalid(
                 "name",
                 format!("{name:?}"),
@@ -260,7 +260,7 @@ impl ProfileFile {
                     .name
                     .clone()
                     .unwrap_or_else(|| format!("keep_out[{i}]"));
-                if name.is_empty() || name.len() > 64 || name.chars().any(|c| c.is_control()) {
+                if !is_printable_name(&name) {
                     return Err(invalid(
                         "keep_out",
                         format!("[{i}] name {name:?}"),
@@ -316,6 +316,11 @@ impl ProfileFile {
             keep_out,
         })
     }
+}
+
+/// 1 to 64 bytes, no control characters (a profile's or a keep-out box's name).
+fn is_printable_name(name: &str) -> bool {
+    !name.is_empty() && name.len() <= 64 && !name.chars().any(|c| c.is_control())
 }
 
 /// Finite corners with min <= max on every axis.

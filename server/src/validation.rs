@@ -382,11 +382,7 @@ impl Limits {
         }
         // Any other norm is normalised (clients echo annotated actions); zero has no orientation.
         if let Some(q) = self.safety.layout.quaternion() {
-            let norm = q
-                .iter()
-                .map(|&i| (pose[i] as f64).powi(2))
-                .sum::<f64>()
-                .sqrt();
+            let norm = cvp_safety::geometry::quat_norm(q.map(|i| pose[i] as f64));
             if norm <= cvp_safety::MIN_QUATERNION_NORM {
                 return Err(ValidationError::ZeroQuaternion {
                     field,

@@ -20,7 +20,7 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 # The venv layer only depends on the set-up scripts, so code changes do not reinstall torch.
-COPY scripts/setup-venv.sh scripts/env.sh scripts/
+COPY scripts/setup-venv.sh scripts/env.sh scripts/net.sh scripts/
 RUN --mount=type=cache,target=/root/.cache/pip \
     bash scripts/setup-venv.sh
 COPY . .

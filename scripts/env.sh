@@ -4,3 +4,4 @@ export CVP_VENV="${CVP_VENV:-$_cvp_root/.venv}"
 export PATH="$CVP_VENV/bin:$PATH"
 export LIBTORCH_USE_PYTORCH=1
 export LIBTORCH_BYPASS_VERSION_CHECK="${LIBTORCH_BYPASS_VERSION_CHECK:-0}"
+source "$_cvp_root/scripts/net.sh"

@@ -5,6 +5,15 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
+# A fresh clone needs about 9 GB (torch with its CUDA wheels in .venv, target/, fuzz builds);
+# a full disk otherwise surfaces as a pip "connection interrupted" or a linker error.
+need_gb=${CVP_TEST_NEED_FREE_GB:-12}
+free_gb=$(df -Pk "$root" | awk 'NR == 2 {print int($4 / 1048576)}')
+if [ "$free_gb" -lt "$need_gb" ]; then
+  echo "test.sh: only ${free_gb} GB free on $(df -P "$root" | awk 'NR == 2 {print $6}'), need ${need_gb} GB" \
+    "(CVP_TEST_NEED_FREE_GB); free some space first" >&2
+  exit 1
+fi
 bash scripts/setup-venv.sh
 source scripts/env.sh
 export CARGO_TERM_COLOR=never

@@ -29,6 +29,27 @@ def test_builder_runs_ci_scripts(stage_by_name):
     check(problems)
 
 
+def test_venv_layer_copies_what_setup_venv_sources(stage_by_name):
+    """The COPYs before the builder's RUN of scripts/setup-venv.sh bring every repo script it
+    reaches (scripts/net.sh, scripts/env.sh …): that layer is built before `COPY . .`."""
+    builder = stage_by_name.get("builder")
+    assert builder, "no stage builder"
+    copied, run_at = set(), None
+    for c in builder.of("COPY", "RUN"):
+        if c.cmd.upper() == "RUN":
+            if dl.runs(dl.shell_words(c), "scripts/setup-venv.sh"):
+                run_at = c.start_line
+                break
+            continue
+        copied.update(c.value[:-1])
+    assert run_at is not None, "builder does not RUN scripts/setup-venv.sh"
+    if "." in copied or "./" in copied:
+        return
+    needed = {"scripts/setup-venv.sh"} | dl.scripts_reached(dl.ROOT / "scripts/setup-venv.sh")
+    check([f"line {run_at}: RUN scripts/setup-venv.sh needs {s}, not COPYed before it"
+           for s in sorted(needed - copied)])
+
+
 def test_ci_runs_the_same_scripts():
     """.ci/run reaches the set-up and build scripts the image build runs."""
     ci = dl.ROOT / ".ci/run"

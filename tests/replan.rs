@@ -569,3 +569,113 @@ async fn the_cli_session_runs_the_executor_on_a_recorded_stream() {
     assert!(rows.lines().nth(1).unwrap().starts_with("0,"));
     srv.stop().await.unwrap();
 }
+
+/// Cold plans with `cold_candidates`: the samples go out together and the first the safety gate
+/// lets out is taken. The cell's keep-out box is put where about half of the samples reach.
+#[tokio::test]
+async fn cold_candidates_take_the_first_sample_the_gate_lets_out() {
+    use cvp_client::{Executor, ExecutorOptions};
+    use std::sync::Arc;
+
+    let bundle = random_bundle("cosmos");
+    let plan = |client: &mut proto::planner_client::PlannerClient<_>, seed: u64, profile: &str| {
+        let mut client = client.clone();
+        let mut options = options(2, 20, seed);
+        options.safety_profile = profile.into();
+        async move { client.plan_once(image_request(options)).await }
+    };
+    // Where the samples go: the largest x of each plan, under the built-in profile.
+    let probe = TestServer::start(&bundle, &[]).await;
+    let mut client = probe.client().await;
+    let x = cvp_safety::ActionLayout::from_names(&model_info(&mut client).await.action_layout)
+        .position()
+        .expect("x, y, z in the layout")[0];
+    let mut reach = vec![];
+    for seed in 0..16 {
+        let p = plan(&mut client, seed, "").await.unwrap().into_inner();
+        reach.push(
+            p.actions
+                .iter()
+                .map(|a| a.values[x])
+                .fold(f32::MIN, f32::max),
+        );
+    }
+    probe.stop().await.unwrap();
+    reach.sort_by(f32::total_cmp);
+    let wall = (reach[7] + reach[8]) / 2.0;
+
+    let dir = std::env::temp_dir().join(format!("cvp-candidates-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("half.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"half\"\npolicy = \"clip\"\n\
+             keep_out = [{{ name = \"wall\", min = [{wall}, -100.0, -100.0], max = [100.0, 100.0, 100.0] }}]\n"
+        ),
+    )
+    .unwrap();
+    let path = path.display().to_string();
+    let server = TestServer::start(
+        &bundle,
+        &[
+            "--safety-profile",
+            &path,
+            "--default-safety-profile",
+            "half",
+        ],
+    )
+    .await;
+    let mut client = server.client().await;
+    // A seed the gate refuses whose next one it lets out.
+    let mut found = None;
+    for seed in 0..16 {
+        let refused = plan(&mut client, seed, "").await;
+        if refused
+            .as_ref()
+            .is_err_and(|s| s.code() == Code::FailedPrecondition)
+        {
+            if let Ok(next) = plan(&mut client, seed + 1, "").await {
+                found = Some((seed, next.into_inner()));
+                break;
+            }
+        }
+    }
+    let (seed, next) = found.expect("a refused seed followed by an accepted one");
+
+    let epoch = std::time::Instant::now();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let start = |candidates: usize| {
+        let executor_client =
+            cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
+        let options = ExecutorOptions {
+            request: image_request(options(2, 20, seed)),
+            cold_candidates: candidates,
+            ..Default::default()
+        };
+        Executor::start(
+            executor_client,
+            options,
+            now_ns.clone(),
+            image_obs(png_image(48, 8, 8)),
+            vec![],
+        )
+    };
+    // One sample: the session cannot start.
+    let Err(status) = start(1).await else {
+        panic!("the refused seed started a session");
+    };
+    assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
+    // Two: the second sample's plan, bit for bit.
+    let ex = start(2).await.unwrap();
+    let bits = |p: &proto::PlanResult| -> Vec<u32> {
+        p.actions
+            .iter()
+            .flat_map(|a| a.values.iter().map(|v| v.to_bits()))
+            .collect()
+    };
+    assert_eq!(bits(ex.plan().unwrap()), bits(&next));
+    assert_eq!(ex.stats().cold_plans, 1);
+    server.stop().await.unwrap();
+}

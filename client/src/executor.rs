@@ -52,6 +52,11 @@ pub struct ExecutorOptions {
     pub latency_margin: f64,
     /// SyncClock exchanges at start (the shortest round trip is kept).
     pub clock_samples: usize,
+    /// Cold plans (the first, a re-anchor's, one after the plan ran out) ask for this many
+    /// samples at once, which the server batches, and take the first in order that its safety
+    /// gate lets out: a refused sample (through a keep-out box) then costs no second wait. A seed
+    /// the request fixes gives the samples that seed, +1, +2 …
+    pub cold_candidates: usize,
 }
 
 impl Default for ExecutorOptions {
@@ -66,6 +71,7 @@ impl Default for ExecutorOptions {
             initial_frozen: 3,
             latency_margin: 1.25,
             clock_samples: 5,
+            cold_candidates: 1,
         }
     }
 }
@@ -231,7 +237,12 @@ impl Executor {
             runtime: tokio::runtime::Handle::current(),
         };
         let request = executor.request(observation, pose, None);
-        let plan = executor.client.plan(request, |_| {}).await?;
+        let candidates = executor.cold_candidates(request);
+        let plan = first_accepted(&executor.client, candidates).await;
+        if let Err(status) = &plan {
+            executor.refused_cold(status);
+        }
+        let plan = plan?;
         executor.stats.cold_plans += 1;
         executor.plan_len = plan.actions.len();
         executor.adopt(plan, 0, 0);
@@ -388,7 +399,12 @@ impl Executor {
             (Some(a), Some(c)) => a.first_index + c.executed_actions,
             _ => self.next_index,
         };
-        let mut request = self.request(observation, pose, context);
+        let request = self.request(observation, pose, context);
+        let mut requests = if warm {
+            vec![request]
+        } else {
+            self.cold_candidates(request)
+        };
         let resync = self.clock_suspect || now.saturating_sub(self.synced_at_ns) >= RESYNC_EVERY_NS;
         if resync {
             (self.synced_at_ns, self.clock_suspect) = (now, false);
@@ -406,11 +422,11 @@ impl Executor {
                     Err(s) => tracing::warn!("clock exchange failed, keeping the offset: {s}"),
                 }
                 let c = *clock.lock().unwrap();
-                if let Some(rc) = &mut request.clock {
+                for rc in requests.iter_mut().filter_map(|r| r.clock.as_mut()) {
                     (rc.offset_ns, rc.round_trip_ns) = (c.offset_ns, c.round_trip_ns);
                 }
             }
-            let result = client.plan(request, |_| {}).await;
+            let result = first_accepted(&client, requests).await;
             let _ = tx.send((result, started.elapsed().as_secs_f64()));
         });
         self.stats.replans += 1;
@@ -468,13 +484,9 @@ impl Executor {
                     self.clock_suspect = true;
                 }
                 // A cold plan the safety gate refused (through a keep-out box, say) is planned
-                // again at the next tick; a seed the session fixed moves on, so that it is
-                // another sample.
-                if !warm && status.code() == tonic::Code::FailedPrecondition {
-                    let options = self.options.request.options.as_mut();
-                    if let Some(seed) = options.and_then(|o| o.seed.as_mut()) {
-                        *seed = seed.wrapping_add(1);
-                    }
+                // again at the next tick, from the next samples.
+                if !warm {
+                    self.refused_cold(&status);
                 }
                 self.stats.failed_replans += 1;
                 self.stats.last_error = Some(status.message().to_string());
@@ -532,6 +544,31 @@ impl Executor {
         }
         self.since_replan = j;
         self.adopt(plan, first, handover as u32);
+    }
+
+    /// A cold plan's requests: `cold_candidates` of them, a fixed seed counting up.
+    fn cold_candidates(&self, request: pb::PlanRequest) -> Vec<pb::PlanRequest> {
+        (0..self.options.cold_candidates.max(1) as u64)
+            .map(|c| {
+                let mut r = request.clone();
+                if let Some(seed) = r.options.as_mut().and_then(|o| o.seed.as_mut()) {
+                    *seed = seed.wrapping_add(c);
+                }
+                r
+            })
+            .collect()
+    }
+
+    /// After every sample of a cold plan was refused by the safety gate: a seed the session
+    /// fixed moves past them, so that the next cold plan draws other samples.
+    fn refused_cold(&mut self, status: &Status) {
+        if status.code() == tonic::Code::FailedPrecondition {
+            let n = self.options.cold_candidates.max(1) as u64;
+            let options = self.options.request.options.as_mut();
+            if let Some(seed) = options.and_then(|o| o.seed.as_mut()) {
+                *seed = seed.wrapping_add(n);
+            }
+        }
     }
 
     /// Takes `plan` as the plan actions come from, its action 0 at session index `first`; its
@@ -592,6 +629,32 @@ impl Executor {
             time_ns,
         }
     }
+}
+
+/// Sends `requests` together and answers the first, in order, that the server planned and its
+/// safety gate let out; when none was, the first error that is not a refusal, else the first
+/// refusal (FAILED_PRECONDITION).
+async fn first_accepted(
+    client: &Client,
+    requests: Vec<pb::PlanRequest>,
+) -> Result<pb::PlanResult, Status> {
+    let results =
+        futures::future::join_all(requests.into_iter().map(|r| client.plan(r, |_| {}))).await;
+    let (mut failed, mut refused) = (None, None);
+    for result in results {
+        match result {
+            Ok(plan) => return Ok(plan),
+            Err(s) if s.code() == tonic::Code::FailedPrecondition => {
+                refused.get_or_insert(s);
+            }
+            Err(s) => {
+                failed.get_or_insert(s);
+            }
+        }
+    }
+    Err(failed
+        .or(refused)
+        .unwrap_or_else(|| Status::internal("no plan requested")))
 }
 
 fn distance(position: [usize; 3], a: &[f32], b: &[f32]) -> f64 {

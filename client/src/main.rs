@@ -229,6 +229,9 @@ struct SessionCmd {
     /// Warm start level t*/(N-1) of replans (server default 0.3; 1: cold replans).
     #[arg(long)]
     warm_start_level: Option<f32>,
+    /// Cold plans ask for this many samples at once and take the first the safety gate lets out.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=8))]
+    cold_candidates: u64,
     /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.
     #[arg(long, default_value = "session.csv")]
     out: PathBuf,
@@ -601,6 +604,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         reanchor_m: cmd.reanchor_m,
         max_handover_step_m: cmd.max_handover_step_m,
         warm_start_level: cmd.warm_start_level,
+        cold_candidates: cmd.cold_candidates as usize,
         ..Default::default()
     };
     let rate = client.model_info().await?.control_rate_hz;

@@ -157,7 +157,7 @@ class EpisodeLog:
     failed_messages: list = dataclasses.field(default_factory=list)
     refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
     ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
-    refused_cold: int = 0  # cold plans (after the first) the server's safety gate refused: held, planned again
+    refused_cold: int = 0  # cold plans (after the first) the server's safety gate refused (every candidate): held, planned again
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
@@ -409,9 +409,12 @@ class GrpcPlanner:
     """Plans with PlanOnce: a cold plan for `previous=None`, else a replan of the previous plan
     (warm_start_level `level`; None: the server's default)."""
 
-    def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None):
+    def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None,
+                 candidates: int = 1, cold_steps: int | None = None):
         self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
         self.first = first  # the episode's cold plan, planned once and shared by its controllers
+        self.candidates = max(1, candidates)  # cold plans after the first: samples asked for at once
+        self.cold_steps = cold_steps  # cold plans after the first: sampling steps (None: args.steps)
         self.replans = 0
         self.cold_refused = 0
 
@@ -432,21 +435,37 @@ class GrpcPlanner:
             left = len(previous.actions) - executed
             factors = max(1, min(args.factors, math.ceil((left + 1) / (CLIP_FRAMES - 1))))
             args = argparse.Namespace(**{**vars(args), "factors": factors})
-        req = request(self.b.pb, benchmark.png_bytes(world.render(state)), self.goal_png, args, seed, pose,
-                      None if previous is None else previous.ref, executed, frozen, self.level)
+        observation = benchmark.png_bytes(world.render(state))
+        later_cold = previous is None and self.first is None
+        k = self.candidates if later_cold else 1
+        if later_cold and self.cold_steps:
+            args = argparse.Namespace(**{**vars(args), "steps": self.cold_steps})
+        reqs = [request(self.b.pb, observation, self.goal_png, args, seed + c * COLD_SEED_STRIDE, pose,
+                        None if previous is None else previous.ref, executed, frozen, self.level) for c in range(k)]
         import grpc
 
         t0 = time.perf_counter()
+        # k > 1: the samples go out together (the server batches them) and the first one in seed
+        # order that the gate lets out is taken, so the choice does not depend on timing.
+        calls = [self.b.stub.PlanOnce.future(req, timeout=600) for req in reqs]
         try:
-            r = self.b.stub.PlanOnce(req, timeout=600)
-        except grpc.RpcError as e:
-            message = f"{e.code().name}: {e.details()}"
-            if previous is not None:
-                raise ReplanFailed(time.perf_counter() - t0, message) from e
-            if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
-                raise
-            self.cold_refused += 1
-            raise ColdPlanRefused(time.perf_counter() - t0, message) from e
+            for c, call in enumerate(calls):
+                try:
+                    r = call.result()
+                except grpc.RpcError as e:
+                    message = f"{e.code().name}: {e.details()}"
+                    if previous is not None:
+                        raise ReplanFailed(time.perf_counter() - t0, message) from e
+                    if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                        raise
+                    self.cold_refused += 1
+                    if c + 1 == len(calls):
+                        raise ColdPlanRefused(time.perf_counter() - t0, message) from e
+                    continue
+                break
+        finally:
+            for call in calls:
+                call.cancel()  # the samples after the one taken
         latency = time.perf_counter() - t0
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
         return Plan(acts, latency, int(r.denoising_steps), r)
@@ -483,7 +502,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
             if cname not in args.controllers:
                 continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
-            planner = GrpcPlanner(backend, g_png, args, seed, level, first) if first is not None else refused
+            planner = (GrpcPlanner(backend, g_png, args, seed, level, first, args.cold_candidates, args.cold_steps)
+                       if first is not None else refused)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
                            latency_margin=args.latency_margin, tick_limit=limit,
@@ -577,6 +597,11 @@ def section(rows, args, elapsed, cmd) -> str:
              + "; the server's gate checks every plan against the demo profile's keep-out boxes (the walls, 3.5 cm clearance): "
              "a cold plan it refuses is planned again from the next sample while the robot holds (as the executor does), the "
              f"episode's first plan up to {FIRST_PLAN_ATTEMPTS} times (the robot at rest), a refused replan leaves the active plan running"
+             + ("" if getattr(args, "cold_candidates", 1) <= 1 else
+                f"; cold plans after the first ask for {args.cold_candidates} samples at once (the server batches them) and take the "
+                "first in seed order that the gate lets out (cvp_client::Executor's `cold_candidates`); a refusal is all of them refused")
+             + ("" if not getattr(args, "cold_steps", None) else
+                f"; cold plans after the first run {args.cold_steps} sampling steps")
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else ""),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              "of every executed target"
@@ -647,6 +672,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-handover", type=float, default=STEP_LIMIT_M,
                     help="closed loop: refuse a replan whose hand-over would step farther than this (m) "
                          "(default: the demo profile's step limit; negative: never)")
+    ap.add_argument("--cold-candidates", type=int, default=1,
+                    help="cold plans after the first (re-anchor, ran out): ask for this many samples at once and take "
+                         "the first in seed order that the safety gate lets out")
+    ap.add_argument("--cold-steps", type=int, default=None,
+                    help="cold plans after the first (re-anchor, ran out): this many sampling steps (unset: --steps)")
     ap.add_argument("--push-min", type=float, default=0.05)
     ap.add_argument("--push-max", type=float, default=0.08)
     ap.add_argument("--json", help="write the per-episode records here")

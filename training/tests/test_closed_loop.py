@@ -264,3 +264,74 @@ def test_a_refused_cold_plan_is_planned_again_while_the_robot_holds():
     c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, tick_limit=12)
     lg = c.run()
     assert not lg.success and lg.ticks == 0 and c.trace == [] and len(p.calls) == cl.FIRST_PLAN_ATTEMPTS
+
+
+class _Refused(Exception):
+    """A fake grpc.RpcError: the safety gate's FAILED_PRECONDITION."""
+
+    def code(self):
+        import grpc
+
+        return grpc.StatusCode.FAILED_PRECONDITION
+
+    def details(self):
+        return "keep_out"
+
+
+def _grpc_planner(refuse, candidates, first=None, cold_steps=None):
+    """A GrpcPlanner on a fake stub whose PlanOnce futures refuse the seeds in `refuse`."""
+    import grpc
+    from types import SimpleNamespace as NS
+
+    class Refused(_Refused, grpc.RpcError):
+        pass
+
+    class Call:
+        def __init__(self, req):
+            self.req, self.cancelled = req, False
+
+        def result(self):
+            if self.req.options.seed in refuse:
+                raise Refused()
+            a = world.pose_action(START, 1.0)
+            return NS(actions=[NS(values=list(a))] * 3, denoising_steps=100, seed=self.req.options.seed)
+
+        def cancel(self):
+            self.cancelled = True
+
+    calls = []
+
+    def future(req, timeout):
+        calls.append(Call(req))
+        return calls[-1]
+
+    pb = NS(PlanOptions=lambda **k: NS(**k), Observation=lambda **k: NS(**k), PlanRequest=lambda **k: NS(**k))
+    backend = NS(pb=pb, stub=NS(PlanOnce=NS(future=future)))
+    args = NS(factors=3, steps=100, shrink=False)
+    return cl.GrpcPlanner(backend, b"goal", args, 5, 1.0, first, candidates, cold_steps), calls
+
+
+def test_cold_candidates_go_out_together_and_the_first_accepted_in_seed_order_is_taken():
+    s = cl.COLD_SEED_STRIDE
+    state, pose = world.initial_state(START), world.pose_action(START, 1.0)
+    planner, calls = _grpc_planner(refuse={5}, candidates=3)
+    plan = planner(state, pose, None, 0, 0)
+    assert [c.req.options.seed for c in calls] == [5, 5 + s, 5 + 2 * s]
+    assert plan.ref.seed == 5 + s and planner.cold_refused == 1 and calls[2].cancelled
+    # every candidate refused: one refusal for the controller to hold over; the next draw moves on
+    planner, calls = _grpc_planner(refuse={5, 5 + s}, candidates=2)
+    try:
+        planner(state, pose, None, 0, 0)
+        raise AssertionError("expected ColdPlanRefused")
+    except cl.ColdPlanRefused:
+        pass
+    assert planner.cold_refused == 2
+    assert planner(state, pose, None, 0, 0).ref.seed == 5 + 2 * s
+    # the episode's shared first plan is handed out as it is, with no call
+    first = cl.Plan(np.zeros((3, 8)), 1.0, 100)
+    planner, calls = _grpc_planner(refuse=set(), candidates=3, first=first)
+    assert planner(state, pose, None, 0, 0) is first and calls == []
+    # cold plans after the first may run fewer steps
+    planner, calls = _grpc_planner(refuse=set(), candidates=1, cold_steps=30)
+    planner(state, pose, None, 0, 0)
+    assert [c.req.options.sampling_steps for c in calls] == [30]

@@ -394,7 +394,7 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
 }
 
 /// A robot found far from its last command (pushed, pulled) is held where it is, the replan in
-/// flight dropped, and a cold plan from there taken when it arrives.
+/// flight dropped, and a cold plan from there (with `cold_sampling_steps`) taken when it arrives.
 #[tokio::test]
 async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() {
     use cvp_client::{Command, Executor, ExecutorOptions, HoldReason};
@@ -412,12 +412,18 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
         replan_every: 2,
         deviation_m: f64::INFINITY,
         reanchor_m: 0.10,
+        cold_sampling_steps: Some(8),
         ..Default::default()
     };
     let observe = || image_obs(png_image(48, 20, 20));
     let mut ex = Executor::start(client, options, now_ns, observe(), vec![])
         .await
         .unwrap();
+    assert_eq!(
+        ex.plan().unwrap().denoising_steps,
+        20,
+        "the first plan: the request's steps"
+    );
     // Three moves, the robot following its commands; the third tick starts a replan.
     let mut pose = vec![];
     for _ in 0..3 {
@@ -449,7 +455,8 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
     };
     assert_eq!(index, 3);
     let plan = ex.plan().unwrap();
-    assert_eq!((plan.denoising_steps, plan.frozen_actions), (20, 0));
+    // a cold plan after the first: `cold_sampling_steps`
+    assert_eq!((plan.denoising_steps, plan.frozen_actions), (8, 0));
     assert_eq!(ex.stats().cold_plans, 2);
     server.stop().await.unwrap();
 }

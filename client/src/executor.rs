@@ -57,6 +57,10 @@ pub struct ExecutorOptions {
     /// gate lets out: a refused sample (through a keep-out box) then costs no second wait. A seed
     /// the request fixes gives the samples that seed, +1, +2 …
     pub cold_candidates: usize,
+    /// Sampling steps of the cold plans after the first (a re-anchor's, one after the plan ran
+    /// out), while the robot holds; `None`: the request's. Fewer steps end the hold sooner, and
+    /// the server's gate still refuses a rougher sample that would run into a keep-out box.
+    pub cold_sampling_steps: Option<u32>,
 }
 
 impl Default for ExecutorOptions {
@@ -72,6 +76,7 @@ impl Default for ExecutorOptions {
             latency_margin: 1.25,
             clock_samples: 5,
             cold_candidates: 1,
+            cold_sampling_steps: None,
         }
     }
 }
@@ -399,7 +404,10 @@ impl Executor {
             (Some(a), Some(c)) => a.first_index + c.executed_actions,
             _ => self.next_index,
         };
-        let request = self.request(observation, pose, context);
+        let mut request = self.request(observation, pose, context);
+        if let (false, Some(steps)) = (warm, self.options.cold_sampling_steps) {
+            request.options.get_or_insert_default().sampling_steps = Some(steps);
+        }
         let mut requests = if warm {
             vec![request]
         } else {

@@ -232,6 +232,9 @@ struct SessionCmd {
     /// Cold plans ask for this many samples at once and take the first the safety gate lets out.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=8))]
     cold_candidates: u64,
+    /// Sampling steps of the cold plans after the first (re-anchor, plan ran out).
+    #[arg(long)]
+    cold_sampling_steps: Option<u32>,
     /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.
     #[arg(long, default_value = "session.csv")]
     out: PathBuf,
@@ -605,6 +608,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         max_handover_step_m: cmd.max_handover_step_m,
         warm_start_level: cmd.warm_start_level,
         cold_candidates: cmd.cold_candidates as usize,
+        cold_sampling_steps: cmd.cold_sampling_steps,
         ..Default::default()
     };
     let rate = client.model_info().await?.control_rate_hz;

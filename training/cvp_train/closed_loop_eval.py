@@ -25,7 +25,10 @@ runs out before a successor arrives, the controller holds the last pose and plan
 the server refuses leaves the active plan running, and a cold plan it refuses (FAILED_PRECONDITION
 from the safety gate, e.g. through one of the demo profile's keep-out walls) is planned again from
 the next sample while the robot holds (the episode's first plan: at rest, up to
-``FIRST_PLAN_ATTEMPTS`` times).
+``FIRST_PLAN_ATTEMPTS`` times). Cold plans after the first may ask for ``--cold-candidates``
+samples at once and take the first in seed order that the gate lets out, and may run
+``--cold-steps`` sampling steps (``cvp_client::Executor``'s ``cold_candidates`` and
+``cold_sampling_steps``).
 
 Disturbances that the open-loop plan cannot see (the same random draws for every controller):
 Gaussian actuation noise on every executed target (``--noise`` m per axis, xy), and after

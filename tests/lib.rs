@@ -350,6 +350,14 @@ pub fn result_of(events: &[pb::plan_event::Event]) -> &pb::PlanResult {
     }
 }
 
+/// The bit patterns of the actions' values, in order (for "bit for bit" comparisons).
+pub fn action_bits(actions: &[pb::Action]) -> Vec<u32> {
+    actions
+        .iter()
+        .flat_map(|a| a.values.iter().map(|v| v.to_bits()))
+        .collect()
+}
+
 pub fn max_rel_diff(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len());
     let num: f64 = a

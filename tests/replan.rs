@@ -52,14 +52,9 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
     assert_eq!(warm.denoising_steps, 6, "default warm start level 0.3");
     assert_eq!(warm.frozen_actions, 2);
     assert_eq!(warm.actions.len(), cold.actions.len());
-    let bits = |a: &[proto::Action]| -> Vec<u32> {
-        a.iter()
-            .flat_map(|a| a.values.iter().map(|v| v.to_bits()))
-            .collect()
-    };
     assert_eq!(
-        bits(&warm.actions[..2]),
-        bits(&cold.actions[2..4]),
+        action_bits(&warm.actions[..2]),
+        action_bits(&cold.actions[2..4]),
         "the frozen prefix, bit for bit"
     );
     // Its latent frames 1..=2 are the previous plan's frames 3..=4, exactly.
@@ -86,7 +81,10 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
         .unwrap()
         .into_inner();
     assert_eq!(next.denoising_steps, 10);
-    assert_eq!(bits(&next.actions[..1]), bits(&warm.actions[3..4]));
+    assert_eq!(
+        action_bits(&next.actions[..1]),
+        action_bits(&warm.actions[3..4])
+    );
     // Level 1: every step, from the highest noise level.
     let full = ca
         .plan_once(replan(&cold, 1, 0, Some(1.0)))
@@ -676,13 +674,10 @@ async fn cold_candidates_take_the_first_sample_the_gate_lets_out() {
     assert_eq!(status.code(), Code::FailedPrecondition, "{status:?}");
     // Two: the second sample's plan, bit for bit.
     let ex = start(2).await.unwrap();
-    let bits = |p: &proto::PlanResult| -> Vec<u32> {
-        p.actions
-            .iter()
-            .flat_map(|a| a.values.iter().map(|v| v.to_bits()))
-            .collect()
-    };
-    assert_eq!(bits(ex.plan().unwrap()), bits(&next));
+    assert_eq!(
+        action_bits(&ex.plan().unwrap().actions),
+        action_bits(&next.actions)
+    );
     assert_eq!(ex.stats().cold_plans, 1);
     server.stop().await.unwrap();
 }

@@ -87,13 +87,6 @@ fn kinds(v: &proto::SafetyVerdict) -> Vec<proto::ViolationKind> {
         .collect()
 }
 
-fn bits(r: &proto::PlanResult) -> Vec<u32> {
-    r.actions
-        .iter()
-        .flat_map(|a| a.values.iter().map(|x| x.to_bits()))
-        .collect()
-}
-
 #[tokio::test]
 async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
     let dir = std::env::temp_dir().join(format!("cvp-safety-{}", std::process::id()));
@@ -139,7 +132,7 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
         let v = r.safety.clone().unwrap();
         assert_eq!(v.outcome, proto::SafetyOutcome::Passed as i32, "{v:?}");
         assert!(r.actions.iter().all(|a| !a.clipped));
-        safe.push(bits(&r));
+        safe.push(action_bits(&r.actions));
     }
     assert!(safe.windows(2).all(|w| w[0] == w[1]));
     assert_eq!(safe.len(), 4);
@@ -199,7 +192,10 @@ async fn every_policy_does_what_it_says_and_the_server_keeps_serving() {
         assert_eq!(v.clipped_actions, [last as u32]);
         assert!(clipped.actions[last].clipped);
         // Only the faulty action changed, and it now meets the limits.
-        assert_eq!(bits(&clipped)[..last * 8], bits(&annotated)[..last * 8]);
+        assert_eq!(
+            action_bits(&clipped.actions)[..last * 8],
+            action_bits(&annotated.actions)[..last * 8]
+        );
         let a = &clipped.actions[last].values;
         let before = &clipped.actions[last - 1].values;
         let step = ((a[0] - before[0]).powi(2) + (a[1] - before[1]).powi(2)).sqrt();
@@ -381,7 +377,7 @@ async fn a_plan_into_a_keep_out_box_is_rejected_under_clip_and_listed_under_anno
         clear.safety.as_ref().unwrap().outcome,
         proto::SafetyOutcome::Passed as i32
     );
-    assert_eq!(bits(&clear), bits(&annotated));
+    assert_eq!(action_bits(&clear.actions), action_bits(&annotated.actions));
     srv.stop().await.unwrap();
 }
 

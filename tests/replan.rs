@@ -92,6 +92,20 @@ async fn a_warm_replan_runs_fewer_steps_keeps_its_frozen_prefix_and_needs_no_ser
         .unwrap()
         .into_inner();
     assert_eq!(full.denoising_steps, 20);
+    // A frozen prefix longer than a clip (clip_frames - 1 = 3 here) reaches into the second
+    // factor, bit for bit too: actions and latent frames.
+    let long = ca
+        .plan_once(replan(&cold, 1, 4, None))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(long.frozen_actions, 4);
+    assert_eq!(
+        action_bits(&long.actions[..4]),
+        action_bits(&cold.actions[1..5])
+    );
+    let l = &long.latent_plan.as_ref().unwrap().data;
+    assert_eq!(l[frame..5 * frame], c[2 * frame..6 * frame]);
 
     // Bad replans name the field.
     let mut tampered = cold.clone();

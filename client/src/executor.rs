@@ -46,7 +46,9 @@ pub struct ExecutorOptions {
     pub max_handover_step_m: f64,
     /// `ReplanContext.warm_start_level`; `None`: the server's default (0.3).
     pub warm_start_level: Option<f32>,
-    /// Frozen actions while no replan latency is measured yet.
+    /// Frozen actions while neither a replan latency nor a cold plan's is measured yet. Once a
+    /// cold plan arrived, the first replan's latency is predicted from it: its seconds per
+    /// denoising step times the steps a warm start runs (level × the first plan's steps).
     pub initial_frozen: u32,
     /// The frozen prefix covers `latency_margin ×` the longest of the last replan latencies.
     pub latency_margin: f64,
@@ -152,6 +154,12 @@ impl ExecutorStats {
     }
 }
 
+/// A replan's latency before any was measured: the last cold plan's seconds per denoising step
+/// times the steps a warm start at `level` of the session's first plan (`first_steps`) runs.
+fn predicted_replan_s(cold_step_s: f64, first_steps: u32, level: f32) -> f64 {
+    cold_step_s * (level as f64 * first_steps as f64).round().max(1.0)
+}
+
 /// How many latencies the frozen prefix is sized from.
 const LATENCY_WINDOW: usize = 5;
 /// The clock offset is measured again this often (controller clock), and after a clock error.
@@ -200,6 +208,10 @@ pub struct Executor {
     handover_at: Option<u32>,
     last: Vec<f32>,
     latencies: Vec<f64>,
+    /// Seconds per denoising step of the last cold plan.
+    cold_step_s: Option<f64>,
+    /// Denoising steps of the session's first plan (the request's sampling steps).
+    first_plan_steps: Option<u32>,
     stats: ExecutorStats,
     runtime: tokio::runtime::Handle,
 }
@@ -238,6 +250,8 @@ impl Executor {
             handover_at: None,
             last: pose.clone(),
             latencies: vec![],
+            cold_step_s: None,
+            first_plan_steps: None,
             stats: ExecutorStats::default(),
             runtime: tokio::runtime::Handle::current(),
         };
@@ -364,15 +378,25 @@ impl Executor {
         }
     }
 
-    /// Frozen actions for a replan: the ticks the measured latency covers, with margin.
+    /// Frozen actions for a replan: the ticks the expected latency covers, with margin.
     fn frozen_for(&self, remaining: usize, new_actions: usize) -> u32 {
-        let wanted = match self.latencies.iter().copied().reduce(f64::max) {
+        let level = self
+            .options
+            .warm_start_level
+            .unwrap_or(cvp_proto::DEFAULT_WARM_START_LEVEL);
+        let expected = self.latencies.iter().copied().reduce(f64::max).or_else(|| {
+            Some(predicted_replan_s(
+                self.cold_step_s?,
+                self.first_plan_steps?,
+                level,
+            ))
+        });
+        let wanted = match expected {
             Some(l) => (l * self.options.latency_margin * self.rate_hz).ceil() as u32,
             None => self.options.initial_frozen,
         };
         wanted
             .max(1)
-            .min(self.clip_frames.saturating_sub(1))
             .min(remaining as u32)
             .min(new_actions.saturating_sub(1) as u32)
     }
@@ -501,12 +525,16 @@ impl Executor {
                 return;
             }
         };
-        // Warm replans size the frozen prefix (a cold plan's latency is not a replan's).
+        // Warm replans size the frozen prefix (a cold plan's latency is not a replan's; its
+        // time per step predicts the first replan's).
         if warm {
             self.latencies.push(latency);
             if self.latencies.len() > LATENCY_WINDOW {
                 self.latencies.remove(0);
             }
+        } else {
+            self.cold_step_s = Some(latency / plan.denoising_steps.max(1) as f64);
+            self.first_plan_steps.get_or_insert(plan.denoising_steps);
         }
         self.stats.replan_latencies_s.push(latency);
         self.stats.denoising_steps.push(plan.denoising_steps);
@@ -671,4 +699,17 @@ fn distance(position: [usize; 3], a: &[f32], b: &[f32]) -> f64 {
         .map(|&i| (a[i] as f64 - b[i] as f64).powi(2))
         .sum::<f64>()
         .sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_replan_is_predicted_from_the_cold_plans_time_per_step() {
+        // A 100-step cold plan of 2.4 s: 24 ms a step; a warm start at 0.3 runs 30 steps.
+        assert!((predicted_replan_s(0.024, 100, 0.3) - 0.72).abs() < 1e-12);
+        assert!((predicted_replan_s(0.024, 100, 1.0) - 2.4).abs() < 1e-12);
+        assert_eq!(predicted_replan_s(0.05, 3, 0.1), 0.05, "at least one step");
+    }
 }

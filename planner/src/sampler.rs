@@ -1055,13 +1055,25 @@ impl StepModels<'_> {
             &held.size(),
             self.device,
         );
-        let frames = held * a.sqrt() + z * (1.0 - a).sqrt();
-        let target = match state.layout {
-            LatentLayout::Factors => state.x.get(0).narrow(0, 1, count),
-            LatentLayout::Chain => state.x.narrow(0, 1, count),
-        };
+        let frames = (held * a.sqrt() + z * (1.0 - a).sqrt()).to_kind(state.x.kind());
         let _guard = tch::no_grad_guard();
-        target.detach().copy_(&frames.to_kind(target.kind()));
+        match state.layout {
+            LatentLayout::Chain => {
+                state.x.narrow(0, 1, count).detach().copy_(&frames);
+            }
+            LatentLayout::Factors => {
+                // Chain frame m lies in factor i at m - i*(T-1); a boundary frame in two factors.
+                let t = state.x.size()[1];
+                for (i, chain_at, frame_at, len) in frozen_spans(count, t, state.x.size()[0]) {
+                    state
+                        .x
+                        .get(i)
+                        .narrow(0, frame_at, len)
+                        .detach()
+                        .copy_(&frames.narrow(0, chain_at - 1, len));
+                }
+            }
+        }
     }
 
     /// Per request, whether its factors of `x_new` `[F, ...]` are all finite (one device -> host
@@ -1226,6 +1238,20 @@ impl StepModels<'_> {
     }
 }
 
+/// Where chain frames 1..=`count` lie in `factors` factors of `clip_frames` frames: per factor
+/// `(factor, first chain frame, its frame in the factor, frames)`. Factor i holds chain frames
+/// i*(T-1) ..= i*(T-1)+T-1, so a boundary frame lies in two factors.
+fn frozen_spans(count: i64, clip_frames: i64, factors: i64) -> Vec<(i64, i64, i64, i64)> {
+    let stride = clip_frames - 1;
+    (0..factors)
+        .filter_map(|i| {
+            let first = (i * stride).max(1);
+            let last = (i * stride + stride).min(count);
+            (first <= last).then(|| (i, first, first - i * stride, last - first + 1))
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1308,5 +1334,42 @@ mod tests {
         // x_0 of the last DDIM step is the inpainted target: its ends are the anchors.
         assert!(end(0).iter().zip(a).all(|(x, y)| (x - y).abs() < 1e-4));
         assert!(end(-1).iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4));
+    }
+
+    #[test]
+    fn frozen_frames_map_to_every_factor_that_holds_them() {
+        // T = 8: factor 0 holds chain frames 0..=7, factor 1 7..=14, factor 2 14..=21.
+        assert_eq!(frozen_spans(3, 8, 3), vec![(0, 1, 1, 3)]);
+        assert_eq!(frozen_spans(7, 8, 3), vec![(0, 1, 1, 7), (1, 7, 0, 1)]);
+        assert_eq!(frozen_spans(10, 8, 3), vec![(0, 1, 1, 7), (1, 7, 0, 4)]);
+        assert_eq!(
+            frozen_spans(14, 8, 3),
+            vec![(0, 1, 1, 7), (1, 7, 0, 8), (2, 14, 0, 1)]
+        );
+    }
+
+    #[test]
+    fn a_frozen_prefix_longer_than_a_clip_is_the_priors_frames_in_every_method() {
+        let s = demo();
+        let (start, goal) = (latents(&s, -0.5), latents(&s, 0.5));
+        let t = s.bundle.clip_frames() as i64;
+        let frozen = t as usize + 2; // past the first factor's last frame
+        for method in Method::ALL {
+            let previous = s.plan(spec(method, 3), &start, &goal, false).unwrap();
+            let prior = crate::HostTensor::of(&previous.latent_plan);
+            let warm = WarmStart {
+                prior,
+                level: 0.5,
+                frozen_frames: frozen,
+            };
+            let mut spec = spec(method, 4);
+            spec.warm = Some(warm);
+            let plan = s.plan(spec, &start, &goal, false).unwrap();
+            let held = |p: &Tensor| p.narrow(0, 1, frozen as i64).to_kind(Kind::Float);
+            assert!(
+                held(&plan.latent_plan).equal(&held(&previous.latent_plan)),
+                "{method:?}: frames 1..={frozen} are the prior's, bit for bit"
+            );
+        }
     }
 }

@@ -9,6 +9,10 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("cvp_
 
 pub use v1::*;
 
+/// A replan's warm start when `ReplanContext.warm_start_level` is unset (the proto's "Unset: 0.3";
+/// docs/sampler.md, "Warm starts").
+pub const DEFAULT_WARM_START_LEVEL: f32 = 0.3;
+
 /// `google.rpc.Status` and `google.protobuf.Any`, the wire format of a status's
 /// `grpc-status-details-bin` (the richer error model), for the safety gate's rejections.
 pub mod rpc {

@@ -53,9 +53,7 @@ fn latent_values_ok(data: &[f32]) -> bool {
     data.iter().all(|v| v.abs() <= MAX_LATENT_ABS) // false for NaN too
 }
 
-/// A replan's warm start when `ReplanContext.warm_start_level` is unset (docs/sampler.md,
-/// "Warm starts").
-pub const DEFAULT_WARM_START_LEVEL: f32 = 0.3;
+pub use cvp_proto::DEFAULT_WARM_START_LEVEL;
 
 impl Limits {
     /// Factors when a request gives none: the paper's 3, at most `max_factors`.
@@ -281,13 +279,11 @@ impl Limits {
                 ),
             ));
         }
-        let most = (actions - k)
-            .min(self.clip_frames as usize - 1)
-            .min(new_actions - 1);
+        let most = (actions - k).min(new_actions - 1);
         if f > most {
             return Err(invalid(
                 "replan.frozen_actions",
-                format!("{f} is more than {most} (the previous plan's actions left after the executed ones, clip_frames - 1 and the new plan's actions - 1)"),
+                format!("{f} is more than {most} (the previous plan's actions left after the executed ones, and the new plan's actions - 1)"),
             ));
         }
         let level = r.warm_start_level.unwrap_or(DEFAULT_WARM_START_LEVEL);

@@ -14,8 +14,8 @@ out, and sends the current observation (a render of the current state), ``curren
 previous plan, ``executed_actions`` (actions of the active plan executed so far) and
 ``frozen_actions`` F = the ticks the replan will take by the latency measured on earlier replans
 (not the first, cold, plan; ``--default-latency`` before any) times ``--latency-margin`` (1.25, as
-``cvp_client::Executor``'s ``latency_margin``), at least 1, at most clip_frames - 1
-and the actions left. The inference delay is simulated with the measured latency: while a replan
+``cvp_client::Executor``'s ``latency_margin``), at least 1, at most the actions left and the
+new plan's actions - 1 (``--max-frozen``: a lower cap, for an A/B). The inference delay is simulated with the measured latency: while a replan
 is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
 arriving plan is merged at j = the ticks since the observation (an overrun if j > F), unless its
 hand-over (its first new action, after the last frozen one, or after the last command when it
@@ -55,7 +55,7 @@ import numpy as np
 
 from . import world
 
-CLIP_FRAMES = 8  # bundles/demo: clip_frames (a replan freezes at most clip_frames - 1 actions)
+CLIP_FRAMES = 8  # bundles/demo: clip_frames
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
@@ -92,13 +92,13 @@ LATENCY_MARGIN = 1.25  # cvp_client::ExecutorOptions::latency_margin's default
 
 
 def frozen_count(latencies: list[float], default_latency: float, remaining: int,
-                 rate_hz: float = world.CONTROL_RATE_HZ, cap: int = CLIP_FRAMES - 1, window: int = 5,
+                 rate_hz: float = world.CONTROL_RATE_HZ, cap: int | None = None, window: int = 5,
                  margin: float = LATENCY_MARGIN) -> int:
     """F: the ticks the next replan is expected to take (`margin` times the largest of the last
     `window` measured replan latencies, `default_latency` before any), at least 1 while actions
-    remain, at most `cap` and `remaining`."""
+    remain, at most `remaining` (and `cap`, when given)."""
     est = margin * max(latencies[-window:]) if latencies else default_latency
-    return max(0, min(delay_ticks(est, rate_hz), cap, remaining))
+    return max(0, min(delay_ticks(est, rate_hz), remaining if cap is None else min(cap, remaining)))
 
 
 def _clear_cube(p: np.ndarray) -> bool:
@@ -164,6 +164,7 @@ class EpisodeLog:
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
+    releases: list = dataclasses.field(default_factory=list)  # [tick, cube to goal (m)] per release of the cube
     held: bool = False  # at the end
     wall_s: float = 0.0
 
@@ -213,11 +214,19 @@ class Controller:
                  every: int = 4, deviation: float = 0.03, default_latency: float = 0.5,
                  latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
                  rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None,
-                 max_handover: float | None = None):
+                 max_handover: float | None = None, max_frozen: int | None = None,
+                 replan_level: float | None = None):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
         self.latency_margin, self.reanchor, self.max_handover = latency_margin, reanchor, max_handover
+        self.max_frozen = max_frozen
+        # Before a replan is measured, its latency is predicted from the last cold plan (as the
+        # client's executor): seconds per step x the steps a warm start at `replan_level` runs of
+        # the first plan's (None: `default_latency`).
+        self.replan_level = replan_level
+        self.cold_step_s: float | None = None
+        self.first_steps = 0
         self.dist = disturbance or Disturbance()
         self.log = EpisodeLog()
         self.tick = 0
@@ -248,8 +257,11 @@ class Controller:
         a = self.last_target.copy()
         if self.dist.noise is not None:
             a[:2] += self.dist.noise[self.tick % len(self.dist.noise)]
+        held = self.state.held
         self.state = world.step(self.state, a)
         self.tick += 1
+        if held and not self.state.held:
+            self.log.releases.append([self.tick, float(np.hypot(*(self.state.cube - self.goal)))])
         self.since_obs += 1
         if self.dist.push_tick is not None and self.tick == self.dist.push_tick and self.dist.push is not None:
             displace = apply_pull_back if self.dist.kind == "pull" else apply_push
@@ -295,6 +307,7 @@ class Controller:
                 self.log.refused_cold += 1
                 if not self._run_for(e.latency, abandon_if_displaced=False):
                     return
+        self._cold_arrived(new)
         if reanchor:
             self.log.reanchor_latencies.append(new.latency)
         else:
@@ -305,6 +318,17 @@ class Controller:
         self.plan, self.index, self.since_obs = new, 0, 0
         self.frozen_active, self.handover_pending = 0, True
 
+    def _cold_arrived(self, plan: Plan) -> None:
+        if plan.steps > 0:
+            self.cold_step_s = plan.latency / plan.steps
+            self.first_steps = self.first_steps or plan.steps
+
+    def _predicted_replan_s(self) -> float:
+        if self.replan_level is None or self.cold_step_s is None:
+            return self.default_latency
+        # with the margin here: frozen_count applies it to measured latencies only
+        return self.latency_margin * self.cold_step_s * max(1.0, round(self.replan_level * self.first_steps))
+
     def _replan(self) -> None:
         old = self.plan
         k = self.index
@@ -313,8 +337,8 @@ class Controller:
             self._plan_cold(self.last_target)
             return
         # The server's cap: at most the actions left and fewer than the new plan's (same length).
-        f = frozen_count(self.replan_latencies, self.default_latency, min(remaining, len(old.actions) - 1), self.rate,
-                         margin=self.latency_margin)
+        f = frozen_count(self.replan_latencies, self._predicted_replan_s(), min(remaining, len(old.actions) - 1), self.rate,
+                         cap=self.max_frozen, margin=self.latency_margin)
         pose = world.pose_action(self.state.ee, self.state.grip)
         lg = self.log
         try:
@@ -363,6 +387,7 @@ class Controller:
             self.log.cube_to_goal = float(np.hypot(*(self.state.cube - self.goal)))
             return self.log
         self.log.first_latency, self.log.first_steps = self.plan.latency, self.plan.steps
+        self._cold_arrived(self.plan)
         self.since_obs = 0
         while not self.done:
             if not self.closed:
@@ -510,7 +535,9 @@ def episode(backend, args, i, j, e) -> list[dict]:
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
                            latency_margin=args.latency_margin, tick_limit=limit,
-                           disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover)
+                           disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover,
+                           max_frozen=args.max_frozen,
+                           replan_level=None if not args.predict_first_replan else level if level is not None else 0.3)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -584,8 +611,10 @@ def section(rows, args, elapsed, cmd) -> str:
              f"- controller at 10 Hz (virtual ticks): a replan every {args.every} executed actions, when the end-effector is more than "
              f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks that "
              f"{args.latency_margin} × the largest of the last 5 measured replan latencies covers (as the client's executor; not the "
-             f"cold first plan; {args.default_latency} s before any), "
-             "1..7 and at most the actions left; the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
+             + (f"cold first plan; before any, the last cold plan's seconds per denoising step × the steps of a warm start of the "
+                "first plan, × the margin), " if args.predict_first_replan else f"cold first plan; {args.default_latency} s before any), ")
+             + (f"1..{args.max_frozen}" if args.max_frozen else "at least 1") + " and at most the actions left"
+             " (and the new plan's - 1); the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
              "the active plan meanwhile), and its plan is merged at j = those ticks (an overrun when j > F); episodes end at success, "
              f"collision or {args.tick_factor}× the plan's length"
              + ("" if args.reanchor is None else
@@ -660,9 +689,16 @@ def main(argv=None) -> int:
     ap.add_argument("--shrink", action="store_true",
                     help="replans with the fewest factors (at most --factors) that hold the previous plan's actions left")
     ap.add_argument("--deviation", type=float, default=0.03, help="replan when the end-effector is this far (m) from the planned pose")
-    ap.add_argument("--default-latency", type=float, default=0.5, help="replan latency (s) assumed before one is measured")
+    ap.add_argument("--default-latency", type=float, default=0.5,
+                    help="replan latency (s) assumed before one is measured (with --no-predict-first-replan)")
+    ap.add_argument("--no-predict-first-replan", dest="predict_first_replan", action="store_false",
+                    help="size the first replan's frozen prefix from --default-latency, not from the cold plan's "
+                         "seconds per step (the behaviour before 2026-12-23)")
     ap.add_argument("--latency-margin", type=float, default=LATENCY_MARGIN,
                     help="the frozen prefix covers this many times the largest recent replan latency")
+    ap.add_argument("--max-frozen", type=int, default=None,
+                    help="closed loop: freeze at most this many actions (default: the actions left and the new plan's - 1; "
+                         "7 = clip_frames - 1, the cap before 2026-12-23)")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="*", default=[8],

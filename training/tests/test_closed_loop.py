@@ -43,9 +43,20 @@ def test_delay_and_frozen_count():
     assert cl.frozen_count([], 0.5, 20) == 5  # the default before a replan was measured
     assert cl.frozen_count([0.25], 0.5, 20, margin=1.0) == 3
     assert cl.frozen_count([0.25], 0.5, 20) == 4  # 1.25 x 0.25 s, as the client's executor
-    assert cl.frozen_count([0.9, 0.2], 0.5, 20) == 7  # the largest recent one, capped at clip_frames - 1
+    assert cl.frozen_count([0.9, 0.2], 0.5, 20) == 12  # the largest recent one: 1.25 x 0.9 s
+    assert cl.frozen_count([0.9, 0.2], 0.5, 20, cap=7) == 7  # --max-frozen
     assert cl.frozen_count([0.01], 0.5, 20) == 1
     assert cl.frozen_count([0.4], 0.5, 2) == 2 and cl.frozen_count([0.4], 0.5, 0) == 0  # the actions left
+
+
+def test_the_first_replans_frozen_prefix_is_predicted_from_the_cold_plan():
+    # cold plan: 2.0 s for 50 steps (0.04 s a step); a warm start at 0.3 runs 15 of them:
+    # 1.25 x 0.6 s = 0.75 s -> F = 8 (not the 0.5 s default's 5); then the measured 0.25 s -> 4.
+    p = FakePlanner([2.0, 0.25, 0.25, 0.25])
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5,
+                      tick_limit=12, replan_level=0.3)
+    c.run()
+    assert p.calls[1] == (True, 4, 8) and p.calls[2][2] == 4
 
 
 def test_merge_index_and_frozen_prefix():
@@ -120,7 +131,7 @@ def test_a_replan_whose_handover_would_jump_is_refused_and_the_old_plan_runs_on(
         if limit < 0.006:
             assert lg.refused == 1 and lg.merge_index == [] and lg.jumps == []
             np.testing.assert_array_equal(tr, targets(START, 21, 0.1)[:12])  # the old plan ran on
-            assert p.calls[2] == (True, 11, 7)  # and a replan started at once
+            assert p.calls[2] == (True, 11, 9)  # and a replan started at once (F: 1.25 x 0.65 s)
         else:
             assert lg.refused == 0 and lg.merge_index == [7] and abs(lg.jumps[0] - 0.006) < 1e-9
     # In time (merged at j = 3 < F = 5), the hand-over is new[5] after the frozen new[4] (old[8]):

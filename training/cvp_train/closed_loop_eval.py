@@ -57,6 +57,7 @@ from . import world
 
 CLIP_FRAMES = 8  # bundles/demo: clip_frames
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
+DEFAULT_WARM_START_LEVEL = 0.3  # the server's, when a replan sets none (cvp_proto::DEFAULT_WARM_START_LEVEL)
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
 
@@ -537,7 +538,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
                            latency_margin=args.latency_margin, tick_limit=limit,
                            disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover,
                            max_frozen=args.max_frozen,
-                           replan_level=None if not args.predict_first_replan else level if level is not None else 0.3)
+                           replan_level=(level if level is not None else DEFAULT_WARM_START_LEVEL) if args.predict_first_replan else None)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -600,7 +601,7 @@ def section(rows, args, elapsed, cmd) -> str:
     from .safety_eval import benchmark_cpu
 
     n = rows[0]["episodes"] if rows else 0
-    lv = "the server's default (0.3)" if args.level is None else f"{args.level}"
+    lv = f"the server's default ({DEFAULT_WARM_START_LEVEL})" if args.level is None else f"{args.level}"
     lines = ["<!-- closed-loop:begin -->", "## Closed loop: open loop vs replanning (cold and warm replans) under disturbances", "",
              "Produced by `scripts/demo-eval.sh closed_loop_eval` (`training/cvp_train/closed_loop_eval.py`); command:", "",
              "```", cmd, "```", "",
@@ -684,7 +685,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=100,
                     help="sampling steps of every plan (cold and the replans' range; docs/results.md: 50 steps place the "
                          "cube less well)")
-    ap.add_argument("--level", type=float, default=None, help="warm_start_level of warm replans (unset: the server's default, 0.3)")
+    ap.add_argument("--level", type=float, default=None, help=f"warm_start_level of warm replans (unset: the server's default, {DEFAULT_WARM_START_LEVEL})")
     ap.add_argument("--every", type=int, default=4, help="replan every K executed actions")
     ap.add_argument("--shrink", action="store_true",
                     help="replans with the fewest factors (at most --factors) that hold the previous plan's actions left")

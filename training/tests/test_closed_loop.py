@@ -346,3 +346,13 @@ def test_cold_candidates_go_out_together_and_the_first_accepted_in_seed_order_is
     planner, calls = _grpc_planner(refuse=set(), candidates=1, cold_steps=30)
     planner(state, pose, None, 0, 0)
     assert [c.req.options.sampling_steps for c in calls] == [30]
+
+
+def test_the_default_warm_start_level_is_the_servers():
+    # The controller predicts its first replan from the level the server uses when none is set.
+    import pathlib
+    import re
+
+    lib = pathlib.Path(__file__).resolve().parents[2] / "proto" / "src" / "lib.rs"
+    m = re.search(r"pub const DEFAULT_WARM_START_LEVEL: f32 = ([0-9.]+);", lib.read_text())
+    assert m and float(m.group(1)) == cl.DEFAULT_WARM_START_LEVEL

@@ -593,11 +593,68 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
     return rows
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (95 % for z = 1.96) of a success rate k / n, as fractions."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    mid = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, mid - half), min(1.0, mid + half)
+
+
+def paired_difference(a: list[bool], b: list[bool], rounds: int = 10000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of a - b over paired episodes (the same draws) and its 95 % bootstrap interval
+    (episodes resampled with replacement, seeded), as fractions."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    if len(d) == 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = np.random.default_rng(seed).integers(0, len(d), size=(rounds, len(d)))
+    means = d[idx].mean(1)
+    return float(d.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def paired_success(recs: list[dict], dname: str, ctrl: str, ind: bool) -> dict:
+    """{(task, episode): success} of one row's IND or OOD episodes."""
+    return {tuple(r["task"]): bool(r["success"]) for r in recs
+            if r["dist"] == dname and r["ctrl"] == ctrl and bool(r["ind"]) == ind}
+
+
+def interval_lines(recs: list[dict], sets) -> list[str]:
+    """Success with 95 % Wilson intervals per row, and warm - cold over the episodes both ran
+    (paired: the same draws), with a 95 % bootstrap interval."""
+    def cell(xs: dict) -> str:
+        k, n = sum(xs.values()), len(xs)
+        if n == 0:
+            return "—"
+        lo, hi = wilson(k, n)
+        return f"{100 * k / n:.1f} ({100 * lo:.0f}–{100 * hi:.0f}), {n}"
+
+    def diff(dname: str, ind: bool) -> str:
+        w, c = paired_success(recs, dname, "warm", ind), paired_success(recs, dname, "cold", ind)
+        keys = sorted(set(w) & set(c))
+        if not keys:
+            return "—"
+        m, lo, hi = paired_difference([w[k] for k in keys], [c[k] for k in keys])
+        return f"{100 * m:+.1f} ({100 * lo:+.1f} to {100 * hi:+.1f})"
+
+    lines = ["| disturbances | controller | success IND % (95 % interval), episodes | success OOD % (95 % interval), episodes | "
+             "warm − cold IND, points (95 % interval) | warm − cold OOD |", "| --- | --- | --- | --- | --- | --- |"]
+    for dname, dtitle, *_ in sets:
+        for cname, ctitle in CONTROLLERS:
+            ind, ood = paired_success(recs, dname, cname, True), paired_success(recs, dname, cname, False)
+            if not ind and not ood:
+                continue
+            d = (diff(dname, True), diff(dname, False)) if cname == "warm" else ("", "")
+            lines.append(f"| {dtitle} | {ctitle} | {cell(ind)} | {cell(ood)} | {d[0]} | {d[1]} |")
+    return lines
+
+
 def fmt(v, spec="{:.2f}"):
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else spec.format(v)
 
 
-def section(rows, args, elapsed, cmd) -> str:
+def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
     from .safety_eval import benchmark_cpu
 
     n = rows[0]["episodes"] if rows else 0
@@ -669,13 +726,18 @@ def section(rows, args, elapsed, cmd) -> str:
         r0 = rows[0]
         lines += ["", f"The cold first plan (every controller starts from it; open loop executes only it): {r0['first_steps']:.0f} "
                   f"denoising steps, latency p50 / p95 {r0['first_lat50']:.2f} / {r0['first_lat95']:.2f} s."]
+    if recs is not None:
+        lines += ["", "Success with its sampling error: 95 % Wilson intervals, and warm − cold replans over the same episodes "
+                  "(paired: the same draws), with a 95 % bootstrap interval over episodes:", "", *interval_lines(recs, settings(args))]
     lines.append("<!-- closed-loop:end -->")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--server", required=True)
+    ap.add_argument("--server", help="the cvp-server to plan with (host:port)")
+    ap.add_argument("--intervals", nargs="+", metavar="JSON",
+                    help="no run: print the success intervals of saved --json records (several files: merged)")
     ap.add_argument("--episodes", type=int, default=2, help="per task (9 tasks)")
     ap.add_argument("--tasks", type=int, nargs="*", help="only these task indices 0..8 (i*3+j), for a quick look")
     ap.add_argument("--controllers", nargs="+", choices=[c for c, _ in CONTROLLERS], default=[c for c, _ in CONTROLLERS],
@@ -722,6 +784,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the per-episode records here")
     ap.add_argument("--out", help="docs/results.md: its closed-loop section is replaced")
     a = ap.parse_args(argv)
+    if a.intervals:
+        import json
+
+        recs = [r for f in a.intervals for r in json.load(open(f))]
+        print("\n".join(interval_lines(recs, settings(a))))
+        return 0
+    if not a.server:
+        ap.error("--server is required (or --intervals)")
     if a.reanchor < 0:
         a.reanchor = None
     if a.max_handover < 0:
@@ -750,7 +820,7 @@ def main(argv=None) -> int:
     a.episodes = done
     elapsed = time.perf_counter() - t0
     cmd = "python -m cvp_train.closed_loop_eval " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = section(summary_rows(recs, settings(a)), a, elapsed, cmd)
+    text = section(summary_rows(recs, settings(a)), a, elapsed, cmd, recs)
     print(text)
     if a.json:
         import json

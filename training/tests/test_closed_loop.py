@@ -356,3 +356,31 @@ def test_the_default_warm_start_level_is_the_servers():
     lib = pathlib.Path(__file__).resolve().parents[2] / "proto" / "src" / "lib.rs"
     m = re.search(r"pub const DEFAULT_WARM_START_LEVEL: f32 = ([0-9.]+);", lib.read_text())
     assert m and float(m.group(1)) == cl.DEFAULT_WARM_START_LEVEL
+
+
+def test_wilson_interval_matches_the_closed_form_and_stays_in_zero_one():
+    lo, hi = cl.wilson(9, 10)
+    assert abs(lo - 0.5958) < 1e-3 and abs(hi - 0.9821) < 1e-3
+    assert cl.wilson(0, 15)[0] == 0.0 and cl.wilson(15, 15)[1] == 1.0
+    assert cl.wilson(0, 15)[1] > 0.0 and cl.wilson(15, 15)[0] < 1.0  # never a zero-width interval
+    assert all(np.isnan(cl.wilson(0, 0)))
+
+
+def test_paired_difference_is_over_the_same_episodes():
+    same = [True, False, True, True]
+    assert cl.paired_difference(same, same) == (0.0, 0.0, 0.0)
+    assert cl.paired_difference([True] * 5, [False] * 5) == (1.0, 1.0, 1.0)
+    a, b = [True] * 8 + [False] * 2, [True] * 9 + [False]
+    m, lo, hi = cl.paired_difference(a, b)
+    assert abs(m + 0.1) < 1e-12 and lo <= m <= hi and lo < 0.0 and hi == 0.0
+
+
+def test_interval_lines_pair_warm_and_cold_by_task_and_episode():
+    recs = []
+    for e in range(4):
+        for ctrl, ok in (("cold", True), ("warm", e != 0)):
+            recs.append(dict(dist="none", ctrl=ctrl, task=[1, 1, e], ind=True, success=ok))
+    lines = cl.interval_lines(recs, [("none", "none", None, "push")])
+    warm = [ln for ln in lines if "warm replans" in ln][0]
+    assert "| 75.0 (" in warm and ", 4 |" in warm and "-25.0 (" in warm
+    assert [ln for ln in lines if "cold replans" in ln][0].count("100.0 (") == 1

@@ -58,6 +58,7 @@ from . import world
 CLIP_FRAMES = 8  # bundles/demo: clip_frames
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
 DEFAULT_WARM_START_LEVEL = 0.3  # the server's, when a replan sets none (cvp_proto::DEFAULT_WARM_START_LEVEL)
+STALL_STEP_M = 0.01  # a command that moves less than this (and keeps the gripper) holds still
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
 
@@ -161,6 +162,7 @@ class EpisodeLog:
     failed_messages: list = dataclasses.field(default_factory=list)
     refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
     ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
+    stalled: int = 0  # cold plans instead of a due replan: the robot's command had not moved for `stall_ticks`
     refused_cold: int = 0  # cold plans (after the first) the server's safety gate refused (every candidate): held, planned again
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
@@ -216,12 +218,16 @@ class Controller:
                  latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
                  rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None,
                  max_handover: float | None = None, max_frozen: int | None = None,
-                 replan_level: float | None = None):
+                 replan_level: float | None = None, stall_ticks: int | None = None):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
         self.latency_margin, self.reanchor, self.max_handover = latency_margin, reanchor, max_handover
         self.max_frozen = max_frozen
+        # A due replan is a cold plan instead when the command has held still (each step under
+        # STALL_STEP_M, the gripper unchanged) for `stall_ticks` ticks (None: never).
+        self.stall_ticks = stall_ticks
+        self.still_ticks = 0
         # Before a replan is measured, its latency is predicted from the last cold plan (as the
         # client's executor): seconds per step x the steps a warm start at `replan_level` runs of
         # the first plan's (None: `default_latency`).
@@ -253,7 +259,11 @@ class Controller:
         else:
             target = self.last_target if self.last_target is not None else world.pose_action(self.state.ee, self.state.grip)
             self.log.hold_ticks += 1
-        self.last_target = np.asarray(target, np.float64)
+        target = np.asarray(target, np.float64)
+        still = self.last_target is not None and (
+            float(np.hypot(*(target[:2] - self.last_target[:2]))) < STALL_STEP_M and (target[7] >= 0.5) == (self.last_target[7] >= 0.5))
+        self.still_ticks = self.still_ticks + 1 if still else 0
+        self.last_target = target
         self.trace.append(self.last_target)
         a = self.last_target.copy()
         if self.dist.noise is not None:
@@ -294,11 +304,15 @@ class Controller:
         """The robot is farther from its last command than one step: running the plan's next
         targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
         self.log.reanchors += 1
-        self._plan_cold(world.pose_action(self.state.ee, self.state.grip), reanchor=True)
+        self._plan_cold(world.pose_action(self.state.ee, self.state.grip), "reanchor")
 
-    def _plan_cold(self, hold: np.ndarray, reanchor: bool = False) -> None:
-        """Hold `hold` and plan cold from the current state (after a re-anchor, or when the plan
-        ran out: as the client's executor, which has nothing left to warm-start from then)."""
+    def _stalled(self) -> bool:
+        return self.stall_ticks is not None and self.still_ticks >= self.stall_ticks
+
+    def _plan_cold(self, hold: np.ndarray, why: str = "ran_out") -> None:
+        """Hold `hold` and plan cold from the current state (after a re-anchor, when the plan
+        ran out: as the client's executor, which has nothing left to warm-start from then, or when
+        the command stalled, `stall_ticks`)."""
         self.last_target, self.plan, self.index = hold, None, 0
         while True:
             try:
@@ -309,14 +323,17 @@ class Controller:
                 if not self._run_for(e.latency, abandon_if_displaced=False):
                     return
         self._cold_arrived(new)
-        if reanchor:
+        if why == "reanchor":
             self.log.reanchor_latencies.append(new.latency)
+        elif why == "stall":
+            self.log.stalled += 1
         else:
             self.log.ran_out += 1
         if not self._run_for(new.latency, abandon_if_displaced=False):  # holding meanwhile
             return
         # a cold plan starts where the robot is, when it arrives
         self.plan, self.index, self.since_obs = new, 0, 0
+        self.still_ticks = 0  # the hold over the call is not the plan's
         self.frozen_active, self.handover_pending = 0, True
 
     def _cold_arrived(self, plan: Plan) -> None:
@@ -401,7 +418,11 @@ class Controller:
                 continue
             exhausted = self.index >= len(self.plan.actions)
             if exhausted or self.since_obs >= self.every or (self.since_obs > 0 and self._deviates()):
-                self._replan()
+                if self._stalled():  # the warm replans hold still: sample a plan afresh instead
+                    self.still_ticks = 0
+                    self._plan_cold(self.last_target, "stall")
+                else:
+                    self._replan()
             else:
                 self._execute_tick()
         self.log.success = bool(world.success(self.state, self.goal))
@@ -538,7 +559,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
                            latency_margin=args.latency_margin, tick_limit=limit,
                            disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover,
                            max_frozen=args.max_frozen,
-                           replan_level=(level if level is not None else DEFAULT_WARM_START_LEVEL) if args.predict_first_replan else None)
+                           replan_level=(level if level is not None else DEFAULT_WARM_START_LEVEL) if args.predict_first_replan else None,
+                           stall_ticks=args.stall_ticks)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -582,6 +604,7 @@ def summary_rows(recs: list[dict], sets) -> list[dict]:
                 overruns=sum(r["overruns"] for r in rs), nreplans=len(lat), merges=sum(len(r["merge_index"]) for r in rs),
                 refused=sum(r.get("refused", 0) for r in rs), failed=sum(r.get("failed", 0) for r in rs), ran_out=float(np.mean([r.get("ran_out", 0) for r in rs])),
                 refused_cold=float(np.mean([r.get("refused_cold", 0) for r in rs])),
+                stalled=float(np.mean([r.get("stalled", 0) for r in rs])),
                 hold=float(np.mean([r["hold_ticks"] for r in rs])),
                 reanchors=float(np.mean([r.get("reanchors", 0) for r in rs])), jump_max=100 * max(jumps) if jumps else float("nan"),
                 jump_mean=100 * float(np.mean(jumps)) if jumps else float("nan"),
@@ -692,7 +715,10 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
                 "first in seed order that the gate lets out (cvp_client::Executor's `cold_candidates`); a refusal is all of them refused")
              + ("" if not getattr(args, "cold_steps", None) else
                 f"; cold plans after the first run {args.cold_steps} sampling steps")
-             + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else ""),
+             + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else "")
+             + ("" if not getattr(args, "stall_ticks", None) else
+                f"; stall: a due replan is a cold plan instead (as after a re-anchor) when the command has held still (each step "
+                f"under {100 * STALL_STEP_M:.0f} cm, the gripper unchanged) for {args.stall_ticks} ticks"),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              "of every executed target"
              + ("" if not args.push_tick else
@@ -709,17 +735,21 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
              "| disturbances | controller | success IND / OOD % | collisions | replans / episode | denoising steps / replan | "
              "replan latency p50 / p95 (s) | frozen cover mean / min (s) | latency / own cover p95 (within) | "
-             "overruns / merged replans (refused, failed) | hold ticks / episode | re-anchors / ran out / gate-refused cold plans per episode | "
+             "overruns / merged replans (refused, failed) | hold ticks / episode | re-anchors / ran out / "
+             + ("stalled / " if getattr(args, "stall_ticks", None) else "") + "gate-refused cold plans per episode | "
              "hand-over jump mean / max (cm) (jumps > 10 cm) | "
              "frozen prefix bit-identical |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    def stall(r):
+        return f"{r['stalled']:.2f} / " if getattr(args, "stall_ticks", None) else ""
+
     for r in rows:
         closed = r["ctrl"] != "open"
         lines.append(
             f"| {r['dist_title']} | {r['ctrl_title']} | {fmt(r['ind'], '{:.1f}')} / {fmt(r['ood'], '{:.1f}')} | {r['collided']}/{r['episodes']} | "
             + (f"{r['replans']:.1f} | {fmt(r['steps'], '{:.0f}')} | {fmt(r['lat50'])} / {fmt(r['lat95'])} | "
                f"{fmt(r['frozen_mean'])} / {fmt(r['frozen_min'])} | {fmt(r['cover95'])} ({r['within']}/{r['ncovered']}) | "
-               f"{r['overruns']}/{r['merges']} ({r['refused']}, {r['failed']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} / {r['refused_cold']:.2f} | "
+               f"{r['overruns']}/{r['merges']} ({r['refused']}, {r['failed']}) | {r['hold']:.1f} | {r['reanchors']:.2f} / {r['ran_out']:.2f} / {stall(r)}{r['refused_cold']:.2f} | "
                f"{fmt(r['jump_mean'])} / {fmt(r['jump_max'])} ({r['over_limit']}) | {r['nreplans'] - r['mismatch']}/{r['nreplans']} |"
                if closed else "0 | — | — | — | — | — | — | — | — | — |"))
     if rows:
@@ -762,6 +792,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-frozen", type=int, default=None,
                     help="closed loop: freeze at most this many actions (default: the actions left and the new plan's - 1; "
                          "7 = clip_frames - 1, the cap before 2026-12-23)")
+    ap.add_argument("--stall-ticks", type=int, default=None,
+                    help="a due replan is a cold plan instead when the command has held still (each step under "
+                         f"{100 * STALL_STEP_M:.0f} cm, the gripper unchanged) for this many ticks (unset: never)")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="*", default=[8],

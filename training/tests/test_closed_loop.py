@@ -384,3 +384,29 @@ def test_interval_lines_pair_warm_and_cold_by_task_and_episode():
     warm = [ln for ln in lines if "warm replans" in ln][0]
     assert "| 75.0 (" in warm and ", 4 |" in warm and "-25.0 (" in warm
     assert [ln for ln in lines if "cold replans" in ln][0].count("100.0 (") == 1
+
+
+def test_a_due_replan_is_cold_once_the_command_has_held_still_for_stall_ticks():
+    # FakePlanner's plans hover (2 mm a tick, the gripper open): still from the second tick on.
+    p = FakePlanner([0.05], length=21)
+    c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.05, tick_limit=13,
+                      stall_ticks=6)
+    lg = c.run()
+    # ticks 1-4: a warm replan is due with 3 still ticks; ticks 5-8: 7 still ticks, so the
+    # replan due at tick 8 is a cold plan from a hold; its hold does not count towards the next
+    assert [prev for prev, *_ in p.calls[:3]] == [False, True, False]
+    assert lg.stalled == 1 and lg.ran_out == 0 and lg.replans == 1
+    assert c.still_ticks < 6
+
+
+def test_a_moving_command_never_stalls():
+    class Moving(FakePlanner):
+        def __call__(self, state, pose, previous, executed, frozen):
+            plan = super().__call__(state, pose, previous, executed, frozen)
+            plan.actions[frozen:, 0] = START[0] + 0.02 * np.arange(frozen, len(plan.actions))
+            return plan
+
+    p = Moving([0.05], length=21)
+    lg = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.05, tick_limit=16,
+                       stall_ticks=2).run()
+    assert lg.stalled == 0 and all(prev for prev, *_ in p.calls[1:])

@@ -58,7 +58,8 @@ from . import world
 CLIP_FRAMES = 8  # bundles/demo: clip_frames
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
 DEFAULT_WARM_START_LEVEL = 0.3  # the server's, when a replan sets none (cvp_proto::DEFAULT_WARM_START_LEVEL)
-STALL_STEP_M = 0.01  # a command that moves less than this (and keeps the gripper) holds still
+STALL_STEP_M = 0.01  # a command that moves less than this, and its gripper less than STALL_GRIP, holds still
+STALL_GRIP = 0.25
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
 
@@ -225,7 +226,7 @@ class Controller:
         self.latency_margin, self.reanchor, self.max_handover = latency_margin, reanchor, max_handover
         self.max_frozen = max_frozen
         # A due replan is a cold plan instead when the command has held still (each step under
-        # STALL_STEP_M, the gripper unchanged) for `stall_ticks` ticks (None: never).
+        # STALL_STEP_M, the gripper by under STALL_GRIP) for `stall_ticks` ticks (None: never).
         self.stall_ticks = stall_ticks
         self.still_ticks = 0
         # Before a replan is measured, its latency is predicted from the last cold plan (as the
@@ -261,7 +262,7 @@ class Controller:
             self.log.hold_ticks += 1
         target = np.asarray(target, np.float64)
         still = self.last_target is not None and (
-            float(np.hypot(*(target[:2] - self.last_target[:2]))) < STALL_STEP_M and (target[7] >= 0.5) == (self.last_target[7] >= 0.5))
+            float(np.hypot(*(target[:2] - self.last_target[:2]))) < STALL_STEP_M and abs(target[7] - self.last_target[7]) < STALL_GRIP)
         self.still_ticks = self.still_ticks + 1 if still else 0
         self.last_target = target
         self.trace.append(self.last_target)
@@ -718,7 +719,7 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else "")
              + ("" if not getattr(args, "stall_ticks", None) else
                 f"; stall: a due replan is a cold plan instead (as after a re-anchor) when the command has held still (each step "
-                f"under {100 * STALL_STEP_M:.0f} cm, the gripper unchanged) for {args.stall_ticks} ticks"),
+                f"under {100 * STALL_STEP_M:.0f} cm, the gripper by under {STALL_GRIP}) for {args.stall_ticks} ticks"),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              "of every executed target"
              + ("" if not args.push_tick else
@@ -794,7 +795,7 @@ def main(argv=None) -> int:
                          "7 = clip_frames - 1, the cap before 2026-12-23)")
     ap.add_argument("--stall-ticks", type=int, default=None,
                     help="a due replan is a cold plan instead when the command has held still (each step under "
-                         f"{100 * STALL_STEP_M:.0f} cm, the gripper unchanged) for this many ticks (unset: never)")
+                         f"{100 * STALL_STEP_M:.0f} cm, the gripper by under 0.25) for this many ticks (unset: never)")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="*", default=[8],

@@ -58,8 +58,11 @@ from . import world
 CLIP_FRAMES = 8  # bundles/demo: clip_frames
 STEP_LIMIT_M = 0.10  # bundles/demo [safety] max_translation_step_m
 DEFAULT_WARM_START_LEVEL = 0.3  # the server's, when a replan sets none (cvp_proto::DEFAULT_WARM_START_LEVEL)
-STALL_STEP_M = 0.01  # a command that moves less than this, and its gripper less than STALL_GRIP, holds still
-STALL_GRIP = 0.25
+# Commands hold still while they stay within STALL_RADIUS_M of the first of them, and their
+# gripper within STALL_GRIP of its (a plan hovering in place jitters by a few cm; one in motion
+# moves 4.5-8.5 cm a tick, and a grasp or a release moves the gripper by 1).
+STALL_RADIUS_M = 0.04
+STALL_GRIP = 0.5
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
 
 
@@ -225,9 +228,10 @@ class Controller:
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
         self.latency_margin, self.reanchor, self.max_handover = latency_margin, reanchor, max_handover
         self.max_frozen = max_frozen
-        # A due replan is a cold plan instead when the command has held still (each step under
-        # STALL_STEP_M, the gripper by under STALL_GRIP) for `stall_ticks` ticks (None: never).
+        # A due replan is a cold plan instead when the commands have held still (within
+        # STALL_RADIUS_M, the gripper within STALL_GRIP) for `stall_ticks` ticks (None: never).
         self.stall_ticks = stall_ticks
+        self.still_ref: np.ndarray | None = None  # the first command of the still ones
         self.still_ticks = 0
         # Before a replan is measured, its latency is predicted from the last cold plan (as the
         # client's executor): seconds per step x the steps a warm start at `replan_level` runs of
@@ -261,9 +265,11 @@ class Controller:
             target = self.last_target if self.last_target is not None else world.pose_action(self.state.ee, self.state.grip)
             self.log.hold_ticks += 1
         target = np.asarray(target, np.float64)
-        still = self.last_target is not None and (
-            float(np.hypot(*(target[:2] - self.last_target[:2]))) < STALL_STEP_M and abs(target[7] - self.last_target[7]) < STALL_GRIP)
-        self.still_ticks = self.still_ticks + 1 if still else 0
+        ref = self.still_ref
+        if ref is not None and float(np.hypot(*(target[:2] - ref[:2]))) < STALL_RADIUS_M and abs(target[7] - ref[7]) < STALL_GRIP:
+            self.still_ticks += 1
+        else:  # a new place: stillness counts from here
+            self.still_ref, self.still_ticks = target, 0
         self.last_target = target
         self.trace.append(self.last_target)
         a = self.last_target.copy()
@@ -334,7 +340,7 @@ class Controller:
             return
         # a cold plan starts where the robot is, when it arrives
         self.plan, self.index, self.since_obs = new, 0, 0
-        self.still_ticks = 0  # the hold over the call is not the plan's
+        self.still_ref, self.still_ticks = None, 0  # the hold over the call is not the plan's
         self.frozen_active, self.handover_pending = 0, True
 
     def _cold_arrived(self, plan: Plan) -> None:
@@ -420,7 +426,6 @@ class Controller:
             exhausted = self.index >= len(self.plan.actions)
             if exhausted or self.since_obs >= self.every or (self.since_obs > 0 and self._deviates()):
                 if self._stalled():  # the warm replans hold still: sample a plan afresh instead
-                    self.still_ticks = 0
                     self._plan_cold(self.last_target, "stall")
                 else:
                     self._replan()
@@ -718,8 +723,8 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
                 f"; cold plans after the first run {args.cold_steps} sampling steps")
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else "")
              + ("" if not getattr(args, "stall_ticks", None) else
-                f"; stall: a due replan is a cold plan instead (as after a re-anchor) when the command has held still (each step "
-                f"under {100 * STALL_STEP_M:.0f} cm, the gripper by under {STALL_GRIP}) for {args.stall_ticks} ticks"),
+                f"; stall: a due replan is a cold plan instead (as after a re-anchor) when the commands have held still (within "
+                f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for {args.stall_ticks} ticks"),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              "of every executed target"
              + ("" if not args.push_tick else
@@ -794,8 +799,9 @@ def main(argv=None) -> int:
                     help="closed loop: freeze at most this many actions (default: the actions left and the new plan's - 1; "
                          "7 = clip_frames - 1, the cap before 2026-12-23)")
     ap.add_argument("--stall-ticks", type=int, default=None,
-                    help="a due replan is a cold plan instead when the command has held still (each step under "
-                         f"{100 * STALL_STEP_M:.0f} cm, the gripper by under 0.25) for this many ticks (unset: never)")
+                    help="a due replan is a cold plan instead when the commands have held still (within "
+                         f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for this many ticks "
+                         "(unset: never)")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="*", default=[8],

@@ -403,7 +403,7 @@ def test_a_moving_command_never_stalls():
     class Moving(FakePlanner):
         def __call__(self, state, pose, previous, executed, frozen):
             plan = super().__call__(state, pose, previous, executed, frozen)
-            plan.actions[frozen:, 0] = START[0] + 0.02 * np.arange(frozen, len(plan.actions))
+            plan.actions[frozen:, 0] = START[0] + 0.03 * np.arange(frozen, len(plan.actions))
             return plan
 
     p = Moving([0.05], length=21)

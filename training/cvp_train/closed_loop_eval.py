@@ -679,6 +679,40 @@ def interval_lines(recs: list[dict], sets) -> list[str]:
     return lines
 
 
+FAILURES = ("collision", "last release 5–10 cm from the goal", "last release > 10 cm", "never released", "held at the end")
+
+
+def failure(r: dict) -> str | None:
+    """Why an episode failed, by how it ended (None: it succeeded)."""
+    if r["success"]:
+        return None
+    if r["collided"]:
+        return FAILURES[0]
+    if r["held"]:
+        return FAILURES[4]
+    if not r["releases"]:
+        return FAILURES[3]
+    return FAILURES[1] if r["releases"][-1][1] <= 2 * world.SUCCESS_TOL else FAILURES[2]
+
+
+def failure_lines(recs: list[dict], sets) -> list[str]:
+    """Each row's failures by how the episode ended, and how many of the episodes that
+    once let the cube go farther than the tolerance from the goal still succeeded."""
+    lines = ["| disturbances | controller | failures | " + " | ".join(FAILURES) + " | episodes with a release > 5 cm: succeeded |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in FAILURES) + " | --- |"]
+    for dname, dtitle, *_ in sets:
+        for cname, ctitle in CONTROLLERS:
+            rs = [r for r in recs if r["dist"] == dname and r["ctrl"] == cname]
+            if not rs:
+                continue
+            why = [failure(r) for r in rs]
+            missed = [r for r in rs if any(d > world.SUCCESS_TOL for _, d in r["releases"])]
+            lines.append(f"| {dtitle} | {ctitle} | {sum(w is not None for w in why)} | "
+                         + " | ".join(str(why.count(f)) for f in FAILURES)
+                         + f" | {sum(r['success'] for r in missed)} of {len(missed)} |")
+    return lines
+
+
 def fmt(v, spec="{:.2f}"):
     return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else spec.format(v)
 
@@ -764,7 +798,9 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
                   f"denoising steps, latency p50 / p95 {r0['first_lat50']:.2f} / {r0['first_lat95']:.2f} s."]
     if recs is not None:
         lines += ["", "Success with its sampling error: 95 % Wilson intervals, and warm − cold replans over the same episodes "
-                  "(paired: the same draws), with a 95 % bootstrap interval over episodes:", "", *interval_lines(recs, settings(args))]
+                  "(paired: the same draws), with a 95 % bootstrap interval over episodes:", "", *interval_lines(recs, settings(args)),
+                  "", "How the episodes failed (by how each ended; the tolerance is "
+                  f"{100 * world.SUCCESS_TOL:.0f} cm):", "", *failure_lines(recs, settings(args))]
     lines.append("<!-- closed-loop:end -->")
     return "\n".join(lines)
 
@@ -773,7 +809,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--server", help="the cvp-server to plan with (host:port)")
     ap.add_argument("--intervals", nargs="+", metavar="JSON",
-                    help="no run: print the success intervals of saved --json records (several files: merged)")
+                    help="no run: print the success intervals and failures of saved --json records (several files: merged)")
     ap.add_argument("--episodes", type=int, default=2, help="per task (9 tasks)")
     ap.add_argument("--tasks", type=int, nargs="*", help="only these task indices 0..8 (i*3+j), for a quick look")
     ap.add_argument("--controllers", nargs="+", choices=[c for c, _ in CONTROLLERS], default=[c for c, _ in CONTROLLERS],
@@ -828,7 +864,7 @@ def main(argv=None) -> int:
         import json
 
         recs = [r for f in a.intervals for r in json.load(open(f))]
-        print("\n".join(interval_lines(recs, settings(a))))
+        print("\n".join(interval_lines(recs, settings(a)) + [""] + failure_lines(recs, settings(a))))
         return 0
     if not a.server:
         ap.error("--server is required (or --intervals)")

@@ -410,3 +410,17 @@ def test_a_moving_command_never_stalls():
     lg = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.05, tick_limit=16,
                        stall_ticks=2).run()
     assert lg.stalled == 0 and all(prev for prev, *_ in p.calls[1:])
+
+
+def test_failures_are_told_apart_by_how_the_episode_ended():
+    base = dict(success=False, collided=False, held=False, releases=[])
+    assert cl.failure({**base, "success": True}) is None
+    assert cl.failure({**base, "collided": True, "held": True}) == "collision"
+    assert cl.failure({**base, "held": True, "releases": [[5, 0.2]]}) == "held at the end"
+    assert cl.failure(base) == "never released"
+    assert cl.failure({**base, "releases": [[20, 0.3], [40, 0.07]]}) == "last release 5–10 cm from the goal"
+    assert cl.failure({**base, "releases": [[20, 0.34]]}) == "last release > 10 cm"
+    recs = [dict(base, dist="none", ctrl="warm", success=True, releases=[[20, 0.06], [40, 0.02]]),
+            dict(base, dist="none", ctrl="warm", releases=[[20, 0.06]])]
+    row = cl.failure_lines(recs, [("none", "none", None, "push")])[-1]
+    assert row == "| none | closed loop, warm replans | 1 | 0 | 1 | 0 | 0 | 0 | 1 of 2 |"

@@ -473,6 +473,61 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
     server.stop().await.unwrap();
 }
 
+/// `stall_ticks`: a due replan is a cold plan (no previous plan sent, `cold_sampling_steps`, no
+/// frozen prefix) once the commands have held still that long; 0 ticks is always.
+#[tokio::test]
+async fn a_stalled_session_takes_its_due_replan_cold() {
+    use cvp_client::{Command, Executor, ExecutorOptions};
+    use std::sync::Arc;
+    use std::time::Instant;
+
+    let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
+    let epoch = Instant::now();
+    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
+        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let observe = || image_obs(png_image(48, 20, 20));
+    for (stall_ticks, cold) in [(None, false), (Some(0), true)] {
+        let client =
+            cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
+        let options = ExecutorOptions {
+            request: image_request(options(2, 20, 7)),
+            replan_every: 2,
+            deviation_m: f64::INFINITY,
+            cold_sampling_steps: Some(8),
+            stall_ticks,
+            ..Default::default()
+        };
+        let mut ex = Executor::start(client, options, now_ns.clone(), observe(), vec![])
+            .await
+            .unwrap();
+        let mut pose = vec![];
+        for _ in 0..3 {
+            if let Command::Move { values, .. } = ex.tick(&pose, observe) {
+                pose = values;
+            }
+        }
+        assert!(ex.replanning(), "a replan is due after 2 actions");
+        ex.wait_for_replan().await;
+        ex.tick(&pose, observe);
+        let (plan, s) = (ex.plan().unwrap(), ex.stats());
+        assert_eq!(s.stalls, cold as u64, "{s:?}");
+        assert_eq!(
+            (s.warm_replans, s.cold_plans),
+            (!cold as u64, 1 + cold as u64),
+            "{s:?}"
+        );
+        if cold {
+            assert_eq!((plan.denoising_steps, plan.frozen_actions), (8, 0));
+        } else {
+            assert!(
+                plan.frozen_actions > 0 && plan.denoising_steps < 20,
+                "a warm replan"
+            );
+        }
+    }
+    server.stop().await.unwrap();
+}
+
 /// A replan that arrives after its frozen prefix ran out (an overrun) takes over at once, from
 /// the last command: when that step is beyond `max_handover_step_m` the plan is refused, the old
 /// one runs on and a new replan starts; with no limit the same replan is merged.

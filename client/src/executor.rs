@@ -8,7 +8,9 @@
 //! held where it is and planned for afresh: the old plan's next targets would be a jump. A warm
 //! replan whose hand-over (its first new action) would step farther than `max_handover_step_m`
 //! (as one that overran its frozen prefix can) is refused: the old plan runs on and a new replan
-//! starts at once.
+//! starts at once. A session whose commands have held still for `stall_ticks` ticks (a warm
+//! replan keeps the previous plan's mode, e.g. hovering beside a part it let go of too early)
+//! takes its next due replan cold.
 //!
 //! Replans are warm-started from the previous plan and carry it whole, so any replica serves
 //! them (README, "Closed-loop control"; docs/sampler.md, "Warm starts").
@@ -63,6 +65,12 @@ pub struct ExecutorOptions {
     /// out), while the robot holds; `None`: the request's. Fewer steps end the hold sooner, and
     /// the server's gate still refuses a rougher sample that would run into a keep-out box.
     pub cold_sampling_steps: Option<u32>,
+    /// When the commands have held still for this many ticks (within 4 cm of the first of them,
+    /// the gripper within 0.5 of its), the next due replan is a cold plan, sampled afresh
+    /// rather than warm-started from a plan that holds still; `None`: never. A warm replan keeps
+    /// its plan's mode: on the demo cell, one that let the cube go a few cm short of the goal
+    /// hovers beside it, where a cold plan may grasp it again (docs/results.md, "Closed loop").
+    pub stall_ticks: Option<usize>,
 }
 
 impl Default for ExecutorOptions {
@@ -79,6 +87,7 @@ impl Default for ExecutorOptions {
             clock_samples: 5,
             cold_candidates: 1,
             cold_sampling_steps: None,
+            stall_ticks: None,
         }
     }
 }
@@ -139,6 +148,8 @@ pub struct ExecutorStats {
     /// Warm replans refused on arrival: their hand-over would have stepped farther than
     /// `max_handover_step_m`.
     pub refused_handovers: u64,
+    /// Due replans made cold because the commands had held still for `stall_ticks` ticks.
+    pub stalls: u64,
     /// Wall-clock latency of each replan (s), and its denoising steps.
     pub replan_latencies_s: Vec<f64>,
     pub denoising_steps: Vec<u32>,
@@ -159,6 +170,12 @@ impl ExecutorStats {
 fn predicted_replan_s(cold_step_s: f64, first_steps: u32, level: f32) -> f64 {
     cold_step_s * (level as f64 * first_steps as f64).round().max(1.0)
 }
+
+/// Commands hold still while they stay within this (m) of the first of them, and their gripper
+/// within `STILL_GRIPPER` of its (`ExecutorOptions::stall_ticks`): a plan hovering in place
+/// jitters by a few cm, one in motion moves farther, a grasp or a release moves the gripper.
+const STILL_RADIUS_M: f64 = 0.04;
+const STILL_GRIPPER: f64 = 0.5;
 
 /// How many latencies the frozen prefix is sized from.
 const LATENCY_WINDOW: usize = 5;
@@ -198,10 +215,14 @@ pub struct Executor {
     plan_len: usize,
     clip_frames: u32,
     position: Option<[usize; 3]>,
+    gripper: Option<usize>,
     active: Option<Active>,
     /// Session index of the next action to run.
     next_index: u32,
     since_replan: usize,
+    /// The first command of those that held still, and how many ticks since (`stall_ticks`).
+    still_from: Vec<f32>,
+    still_ticks: usize,
     pending: Option<Pending>,
     arrived: Option<(Reply, Pending)>,
     /// The index whose move is the hand-over (the first new, not frozen, action).
@@ -231,8 +252,10 @@ impl Executor {
         let clock = client
             .sync_clock(|| now_ns(), options.clock_samples)
             .await?;
+        let layout = cvp_safety::ActionLayout::from_names(&info.action_layout);
         let mut executor = Self {
-            position: cvp_safety::ActionLayout::from_names(&info.action_layout).position(),
+            position: layout.position(),
+            gripper: layout.gripper(),
             rate_hz: info.control_rate_hz,
             clip_frames: info.clip_frames,
             client,
@@ -245,6 +268,8 @@ impl Executor {
             active: None,
             next_index: 0,
             since_replan: 0,
+            still_from: vec![],
+            still_ticks: 0,
             pending: None,
             arrived: None,
             handover_at: None,
@@ -302,7 +327,14 @@ impl Executor {
                 if deviated && !due {
                     self.stats.deviation_replans += 1;
                 }
-                self.replan(observe(), pose.to_vec(), now);
+                let stalled = self
+                    .options
+                    .stall_ticks
+                    .is_some_and(|n| self.active.is_some() && self.still_ticks >= n);
+                if stalled {
+                    self.stats.stalls += 1;
+                }
+                self.replan(observe(), pose.to_vec(), now, stalled);
             }
         }
         self.next_command(now)
@@ -324,7 +356,7 @@ impl Executor {
         self.handover_at = None;
         self.last = pose.to_vec();
         self.stats.reanchors += 1;
-        self.replan(observation, pose.to_vec(), now);
+        self.replan(observation, pose.to_vec(), now, true);
         self.stats.holds += 1;
         Command::Hold {
             values: self.last.clone(),
@@ -401,8 +433,11 @@ impl Executor {
             .min(new_actions.saturating_sub(1) as u32)
     }
 
-    fn replan(&mut self, observation: pb::Observation, pose: Vec<f32>, now: i64) {
-        let context = self.active.as_ref().and_then(|a| {
+    /// Requests the next plan: a warm replan of the active plan, or a cold plan when there is
+    /// none to warm-start from or `cold` says so.
+    fn replan(&mut self, observation: pb::Observation, pose: Vec<f32>, now: i64, cold: bool) {
+        let active = self.active.as_ref().filter(|_| !cold);
+        let context = active.and_then(|a| {
             let executed = self.next_index.saturating_sub(a.first_index) as usize;
             let remaining = a.plan.actions.len().saturating_sub(executed);
             let stale = a.valid_until_ns != 0 && now >= a.valid_until_ns;
@@ -424,7 +459,7 @@ impl Executor {
         });
         let frozen = context.as_ref().map_or(0, |c| c.frozen_actions);
         let warm = context.is_some();
-        let first = match (&self.active, &context) {
+        let first = match (active, &context) {
             (Some(a), Some(c)) => a.first_index + c.executed_actions,
             _ => self.next_index,
         };
@@ -579,6 +614,10 @@ impl Executor {
             }
         }
         self.since_replan = j;
+        if !warm {
+            // a fresh plan (a stall's, say): its own stillness counts from here
+            (self.still_from, self.still_ticks) = (vec![], 0);
+        }
         self.adopt(plan, first, handover as u32);
     }
 
@@ -620,6 +659,18 @@ impl Executor {
         });
     }
 
+    /// Counts `command` towards `stall_ticks`: still near the first still command, or the first
+    /// of a new run.
+    fn count_still(&mut self, command: &[f32]) {
+        if !self.still_from.is_empty()
+            && holds_still(self.position, self.gripper, command, &self.still_from)
+        {
+            self.still_ticks += 1;
+        } else {
+            (self.still_from, self.still_ticks) = (command.to_vec(), 0);
+        }
+    }
+
     fn moves_made(&self) -> bool {
         self.stats.moves > 0
     }
@@ -627,6 +678,7 @@ impl Executor {
     fn next_command(&mut self, now: i64) -> Command {
         let hold = |s: &mut Self, reason| {
             s.stats.holds += 1;
+            s.count_still(&s.last.clone());
             Command::Hold {
                 values: s.last.clone(),
                 reason,
@@ -658,6 +710,7 @@ impl Executor {
         self.next_index += 1;
         self.since_replan += 1;
         self.stats.moves += 1;
+        self.count_still(&values);
         self.last = values.clone();
         Command::Move {
             index,
@@ -693,6 +746,17 @@ async fn first_accepted(
         .unwrap_or_else(|| Status::internal("no plan requested")))
 }
 
+/// Whether command `a` is still where `b` was: its position within `STILL_RADIUS_M` and its
+/// gripper within `STILL_GRIPPER` (a layout without one of them: that part is not compared).
+fn holds_still(position: Option<[usize; 3]>, gripper: Option<usize>, a: &[f32], b: &[f32]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let moved = position.is_some_and(|p| distance(p, a, b) >= STILL_RADIUS_M);
+    let gripped = gripper.is_some_and(|g| (a[g] as f64 - b[g] as f64).abs() >= STILL_GRIPPER);
+    !moved && !gripped
+}
+
 fn distance(position: [usize; 3], a: &[f32], b: &[f32]) -> f64 {
     position
         .iter()
@@ -711,5 +775,28 @@ mod tests {
         assert!((predicted_replan_s(0.024, 100, 0.3) - 0.72).abs() < 1e-12);
         assert!((predicted_replan_s(0.024, 100, 1.0) - 2.4).abs() < 1e-12);
         assert_eq!(predicted_replan_s(0.05, 3, 0.1), 0.05, "at least one step");
+    }
+
+    #[test]
+    fn a_command_holds_still_when_neither_position_nor_gripper_moves_much() {
+        let (p, g) = (Some([0, 1, 2]), Some(3));
+        let at = |x: f32, grip: f32| vec![x, 0.2, 0.05, grip];
+        assert!(holds_still(p, g, &at(0.135, 1.0), &at(0.1, 0.6)));
+        assert!(
+            !holds_still(p, g, &at(0.141, 1.0), &at(0.1, 1.0)),
+            "4.1 cm away"
+        );
+        assert!(
+            !holds_still(p, g, &at(0.1, 0.0), &at(0.1, 0.6)),
+            "the gripper closed"
+        );
+        assert!(
+            holds_still(p, None, &at(0.1, 0.0), &at(0.1, 1.0)),
+            "no gripper in the layout"
+        );
+        assert!(
+            !holds_still(p, g, &at(0.1, 1.0), &[0.1, 0.2]),
+            "other lengths"
+        );
     }
 }

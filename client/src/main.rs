@@ -235,6 +235,10 @@ struct SessionCmd {
     /// Sampling steps of the cold plans after the first (re-anchor, plan ran out).
     #[arg(long)]
     cold_sampling_steps: Option<u32>,
+    /// Take the next due replan cold when the commands have held still (each step under 1 cm,
+    /// the gripper by under 0.25) for this many ticks.
+    #[arg(long)]
+    stall_ticks: Option<usize>,
     /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.
     #[arg(long, default_value = "session.csv")]
     out: PathBuf,
@@ -609,6 +613,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         warm_start_level: cmd.warm_start_level,
         cold_candidates: cmd.cold_candidates as usize,
         cold_sampling_steps: cmd.cold_sampling_steps,
+        stall_ticks: cmd.stall_ticks,
         ..Default::default()
     };
     let rate = client.model_info().await?.control_rate_hz;
@@ -662,7 +667,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         "replans": s.replans, "warm_replans": s.warm_replans, "cold_plans": s.cold_plans,
         "failed_replans": s.failed_replans, "deviation_replans": s.deviation_replans,
         "stale_plans": s.stale_plans, "overruns": s.overruns,
-        "refused_handovers": s.refused_handovers, "reanchors": s.reanchors,
+        "refused_handovers": s.refused_handovers, "reanchors": s.reanchors, "stalls": s.stalls,
         "replan_latency_p50_s": pct(0.5), "replan_latency_p95_s": pct(0.95),
         "denoising_steps": s.denoising_steps,
         "max_handover_jump_m": s.max_handover_jump_m(),

@@ -37,6 +37,11 @@ impl ActionLayout {
         self.position
     }
 
+    /// Index of `gripper`, when the layout has it.
+    pub fn gripper(&self) -> Option<usize> {
+        self.gripper
+    }
+
     /// Indices of `qx`, `qy`, `qz`, `qw`, when the layout has all four.
     pub fn quaternion(&self) -> Option<[usize; 4]> {
         self.quaternion

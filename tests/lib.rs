@@ -351,6 +351,13 @@ pub fn result_of(events: &[pb::plan_event::Event]) -> &pb::PlanResult {
 }
 
 /// The bit patterns of the actions' values, in order (for "bit for bit" comparisons).
+/// A controller clock for executor sessions: monotonic ns since now, plus one second (any epoch
+/// will do; a non-zero start keeps times positive).
+pub fn controller_clock() -> std::sync::Arc<dyn Fn() -> i64 + Send + Sync> {
+    let epoch = Instant::now();
+    std::sync::Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000)
+}
+
 pub fn action_bits(actions: &[pb::Action]) -> Vec<u32> {
     actions
         .iter()

@@ -410,15 +410,11 @@ async fn an_executor_session_replans_warm_survives_a_failover_and_never_runs_a_s
 #[tokio::test]
 async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() {
     use cvp_client::{Command, Executor, ExecutorOptions, HoldReason};
-    use std::sync::Arc;
-    use std::time::Instant;
 
     let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
     let client =
         cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
-    let epoch = Instant::now();
-    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
-        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let now_ns = controller_clock();
     let options = ExecutorOptions {
         request: image_request(options(2, 20, 7)),
         replan_every: 2,
@@ -478,13 +474,9 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
 #[tokio::test]
 async fn a_stalled_session_takes_its_due_replan_cold() {
     use cvp_client::{Command, Executor, ExecutorOptions};
-    use std::sync::Arc;
-    use std::time::Instant;
 
     let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
-    let epoch = Instant::now();
-    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
-        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let now_ns = controller_clock();
     let observe = || image_obs(png_image(48, 20, 20));
     for (stall_ticks, cold) in [(None, false), (Some(0), true)] {
         let client =
@@ -534,13 +526,9 @@ async fn a_stalled_session_takes_its_due_replan_cold() {
 #[tokio::test]
 async fn an_overrunning_replan_that_would_jump_is_refused_and_the_old_plan_runs_on() {
     use cvp_client::{Command, Executor, ExecutorOptions};
-    use std::sync::Arc;
-    use std::time::Instant;
 
     let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
-    let epoch = Instant::now();
-    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
-        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let now_ns = controller_clock();
     let observe = || image_obs(png_image(48, 20, 20));
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for limit in [1e-6, f64::INFINITY] {
@@ -649,7 +637,6 @@ async fn the_cli_session_runs_the_executor_on_a_recorded_stream() {
 #[tokio::test]
 async fn cold_candidates_take_the_first_sample_the_gate_lets_out() {
     use cvp_client::{Executor, ExecutorOptions};
-    use std::sync::Arc;
 
     let bundle = random_bundle("cosmos");
     let plan = |client: &mut proto::planner_client::PlannerClient<_>, seed: u64, profile: &str| {
@@ -717,9 +704,7 @@ async fn cold_candidates_take_the_first_sample_the_gate_lets_out() {
     }
     let (seed, next) = found.expect("a refused seed followed by an accepted one");
 
-    let epoch = std::time::Instant::now();
-    let now_ns: Arc<dyn Fn() -> i64 + Send + Sync> =
-        Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000);
+    let now_ns = controller_clock();
     let start = |candidates: usize| {
         let executor_client =
             cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();

@@ -350,7 +350,6 @@ pub fn result_of(events: &[pb::plan_event::Event]) -> &pb::PlanResult {
     }
 }
 
-/// The bit patterns of the actions' values, in order (for "bit for bit" comparisons).
 /// A controller clock for executor sessions: monotonic ns since now, plus one second (any epoch
 /// will do; a non-zero start keeps times positive).
 pub fn controller_clock() -> std::sync::Arc<dyn Fn() -> i64 + Send + Sync> {
@@ -358,6 +357,7 @@ pub fn controller_clock() -> std::sync::Arc<dyn Fn() -> i64 + Send + Sync> {
     std::sync::Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000)
 }
 
+/// The bit patterns of the actions' values, in order (for "bit for bit" comparisons).
 pub fn action_bits(actions: &[pb::Action]) -> Vec<u32> {
     actions
         .iter()

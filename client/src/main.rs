@@ -235,8 +235,8 @@ struct SessionCmd {
     /// Sampling steps of the cold plans after the first (re-anchor, plan ran out).
     #[arg(long)]
     cold_sampling_steps: Option<u32>,
-    /// Take the next due replan cold when the commands have held still (each step under 1 cm,
-    /// the gripper by under 0.25) for this many ticks.
+    /// Take the next due replan cold when the commands have held still (within 4 cm of the first
+    /// of them, the gripper within 0.5) for this many ticks.
     #[arg(long)]
     stall_ticks: Option<usize>,
     /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.

@@ -166,7 +166,7 @@ class EpisodeLog:
     failed_messages: list = dataclasses.field(default_factory=list)
     refused: int = 0  # replans refused on arrival: their hand-over would step beyond `max_handover`
     ran_out: int = 0  # cold plans from a hold after the active plan ran out (not counted as replans)
-    stalled: int = 0  # cold plans instead of a due replan: the robot's command had not moved for `stall_ticks`
+    stalled: int = 0  # cold plans instead of a due replan: the commands had held still for `stall_ticks`
     refused_cold: int = 0  # cold plans (after the first) the server's safety gate refused (every candidate): held, planned again
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0

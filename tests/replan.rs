@@ -469,6 +469,89 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
     server.stop().await.unwrap();
 }
 
+/// `hold_margin_m`: a robot pushed to beside a keep-out box of the server's profile is held
+/// clear of it, at the clearance + the margin, not where it was found.
+#[tokio::test]
+async fn a_displaced_robot_beside_a_keep_out_box_is_held_clear_of_it() {
+    use cvp_client::{Command, Executor, ExecutorOptions, HoldReason};
+
+    let bundle = random_bundle("cosmos");
+    let start = |profile: Option<String>| {
+        let bundle = bundle.clone();
+        async move {
+            let Some(path) = profile else {
+                return TestServer::start(&bundle, &[]).await;
+            };
+            let args = [
+                "--safety-profile",
+                &path,
+                "--default-safety-profile",
+                "walled",
+            ];
+            TestServer::start(&bundle, &args).await
+        }
+    };
+    // Where the robot is found: half a metre on from its third command.
+    let displaced = |margin: Option<f64>, server: TestServer| async move {
+        let client =
+            cvp_client::Client::new(std::slice::from_ref(&server.url), Default::default()).unwrap();
+        let options = ExecutorOptions {
+            request: image_request(options(2, 20, 7)),
+            deviation_m: f64::INFINITY,
+            hold_margin_m: margin,
+            ..Default::default()
+        };
+        let observe = || image_obs(png_image(48, 20, 20));
+        let mut ex = Executor::start(client, options, controller_clock(), observe(), vec![])
+            .await
+            .unwrap();
+        let mut pose = vec![];
+        for _ in 0..3 {
+            if let Command::Move { values, .. } = ex.tick(&pose, observe) {
+                pose = values;
+            }
+        }
+        pose[0] += 0.5;
+        let Command::Hold { values, reason } = ex.tick(&pose, observe) else {
+            panic!("a displaced robot is held");
+        };
+        assert_eq!(reason, HoldReason::Displaced);
+        server.stop().await.unwrap();
+        (pose, values)
+    };
+    let (found, held) = displaced(None, start(None).await).await;
+    assert_eq!(held, found, "without a margin: held where it was found");
+
+    // A wall 4 cm beyond the robot in x (clearance 3 cm): the hold moves 1 cm away, to 3 + 2 cm.
+    let x = found[0] as f64;
+    let wall = x + 0.04;
+    let dir = std::env::temp_dir().join(format!("cvp-hold-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("walled.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "name = \"walled\"\npolicy = \"annotate\"\nkeep_out_clearance_m = 0.03\n\
+             workspace = {{ min = [-100.0, -100.0, -100.0], max = [100.0, 100.0, 100.0] }}\n\
+             keep_out = [{{ name = \"wall\", min = [{wall}, -100.0, -100.0], max = [200.0, 100.0, 100.0] }}]\n"
+        ),
+    )
+    .unwrap();
+    let (found2, held) = displaced(Some(0.02), start(Some(path.display().to_string())).await).await;
+    assert_eq!(found2, found, "the same session up to the push");
+    assert!(
+        (held[0] as f64 - (wall - 0.05)).abs() < 1e-5,
+        "held at x {} (wall at {wall})",
+        held[0]
+    );
+    assert_eq!(
+        held[1..],
+        found[1..],
+        "only x moves: the wall is a plane in x"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `stall_ticks`: a due replan is a cold plan (no previous plan sent, `cold_sampling_steps`, no
 /// frozen prefix) once the commands have held still that long; 0 ticks is always.
 #[tokio::test]

@@ -5,7 +5,8 @@
 //! cold, plan does not count), merges an arriving plan at the index the robot has reached, and
 //! never hands out an action of a plan past its `valid_until`: it holds the last pose instead.
 //! A robot found farther than `reanchor_m` from its last command (pushed, pulled, stopped) is
-//! held where it is and planned for afresh: the old plan's next targets would be a jump. A warm
+//! held where it is (or, with `hold_margin_m`, moved clear of the safety profile's keep-out
+//! boxes) and planned for afresh: the old plan's next targets would be a jump. A warm
 //! replan whose hand-over (its first new action) would step farther than `max_handover_step_m`
 //! (as one that overran its frozen prefix can) is refused: the old plan runs on and a new replan
 //! starts at once. A session whose commands have held still for `stall_ticks` ticks (a warm
@@ -71,6 +72,13 @@ pub struct ExecutorOptions {
     /// its plan's mode: on the demo cell, one that let the cube go a few cm short of the goal
     /// hovers beside it, where a cold plan may grasp it again (docs/results.md, "Closed loop").
     pub stall_ticks: Option<usize>,
+    /// When the robot was pushed off its plan (`reanchor_m`), hold the observed position moved
+    /// away from the safety profile's keep-out boxes to their clearance + this margin and into
+    /// its workspace shrunk by it, at most one step (`cvp_safety::hold_clear`); `None`: hold
+    /// where observed. The profile is the client's local one (`ClientOptions::safety`), else the
+    /// server's default. Set it to about three times the cell's tracking error: a hold lasts
+    /// the whole cold plan, and beside a wall the tracking error meets it on one of those ticks.
+    pub hold_margin_m: Option<f64>,
 }
 
 impl Default for ExecutorOptions {
@@ -88,6 +96,7 @@ impl Default for ExecutorOptions {
             cold_candidates: 1,
             cold_sampling_steps: None,
             stall_ticks: None,
+            hold_margin_m: None,
         }
     }
 }
@@ -235,6 +244,8 @@ pub struct Executor {
     first_plan_steps: Option<u32>,
     stats: ExecutorStats,
     runtime: tokio::runtime::Handle,
+    /// What a displaced hold keeps clear of (with `hold_margin_m`).
+    hold_profile: Option<Arc<cvp_safety::Profile>>,
 }
 
 impl Executor {
@@ -253,6 +264,18 @@ impl Executor {
             .sync_clock(|| now_ns(), options.clock_samples)
             .await?;
         let layout = cvp_safety::ActionLayout::from_names(&info.action_layout);
+        let hold_profile = match options.hold_margin_m {
+            None => None,
+            Some(m) if !(m.is_finite() && m >= 0.0) => {
+                return Err(Status::invalid_argument(format!(
+                    "hold_margin_m must be finite and >= 0, got {m}"
+                )))
+            }
+            Some(_) => Some(match &client.safety {
+                Some(local) => local.clone(),
+                None => Arc::new(server_profile(&info)?),
+            }),
+        };
         let mut executor = Self {
             position: layout.position(),
             gripper: layout.gripper(),
@@ -279,6 +302,7 @@ impl Executor {
             first_plan_steps: None,
             stats: ExecutorStats::default(),
             runtime: tokio::runtime::Handle::current(),
+            hold_profile,
         };
         let request = executor.request(observation, pose, None);
         let candidates = executor.cold_candidates(request);
@@ -355,6 +379,18 @@ impl Executor {
         self.active = None;
         self.handover_at = None;
         self.last = pose.to_vec();
+        if let (Some(margin), Some(profile), Some(idx)) = (
+            self.options.hold_margin_m,
+            &self.hold_profile,
+            self.position,
+        ) {
+            if pose.len() > idx.into_iter().max().unwrap_or(0) {
+                let clear = cvp_safety::hold_clear(profile, idx.map(|i| pose[i] as f64), margin);
+                for (axis, i) in idx.into_iter().enumerate() {
+                    self.last[i] = clear[axis] as f32;
+                }
+            }
+        }
         self.stats.reanchors += 1;
         self.replan(observation, pose.to_vec(), now, true);
         self.stats.holds += 1;
@@ -748,6 +784,23 @@ async fn first_accepted(
 
 /// Whether command `a` is still where `b` was: its position within `STILL_RADIUS_M` and its
 /// gripper within `STILL_GRIPPER` (a layout without one of them: that part is not compared).
+/// The server's default safety profile (GetModelInfo), resolved.
+fn server_profile(info: &pb::ModelInfo) -> Result<cvp_safety::Profile, Status> {
+    let name = &info.default_safety_profile;
+    let text = info
+        .safety_profiles
+        .iter()
+        .find(|p| &p.name == name)
+        .map(|p| p.resolved_toml.as_str())
+        .ok_or_else(|| {
+            Status::failed_precondition(format!("the server offers no safety profile {name:?}"))
+        })?;
+    let source = format!("the server's safety profile {name:?}");
+    cvp_safety::ProfileFile::parse(text, &source)
+        .and_then(|f| f.resolve(&cvp_safety::CellDefaults::default(), &source))
+        .map_err(|e| Status::internal(e.to_string()))
+}
+
 fn holds_still(position: Option<[usize; 3]>, gripper: Option<usize>, a: &[f32], b: &[f32]) -> bool {
     if a.len() != b.len() {
         return false;

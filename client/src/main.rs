@@ -239,6 +239,10 @@ struct SessionCmd {
     /// of them, the gripper within 0.5) for this many ticks.
     #[arg(long)]
     stall_ticks: Option<usize>,
+    /// When the robot is pushed off its plan, hold its position this far (m) beyond the safety
+    /// profile's keep-out clearance and workspace (moved at most one step).
+    #[arg(long)]
+    hold_margin_m: Option<f64>,
     /// One row per tick: tick, time_ns, command (move/hold), index or hold reason, values.
     #[arg(long, default_value = "session.csv")]
     out: PathBuf,
@@ -614,6 +618,7 @@ async fn run_session(client: Client, cmd: SessionCmd) -> anyhow::Result<()> {
         cold_candidates: cmd.cold_candidates as usize,
         cold_sampling_steps: cmd.cold_sampling_steps,
         stall_ticks: cmd.stall_ticks,
+        hold_margin_m: cmd.hold_margin_m,
         ..Default::default()
     };
     let rate = client.model_info().await?.control_rate_hz;

@@ -671,6 +671,49 @@ fn clip_from(
     Ok(changed)
 }
 
+/// The position to hold instead of `at`, a pose the robot was pushed to: moved away from every
+/// keep-out box to the clearance + `margin`, into the workspace shrunk by `margin`, and at most
+/// one step (`max_translation_step_m`) from `at`. A hold lasts many ticks, and beside a wall
+/// the cell's tracking error meets it on one of them; the margin is for that error.
+pub fn hold_clear(profile: &Profile, at: V3, margin: f64) -> V3 {
+    let need = profile.keep_out_clearance_m + margin;
+    let (lo, hi) = (
+        profile.workspace.min.map(|v| v + margin),
+        profile.workspace.max.map(|v| v - margin),
+    );
+    let mut q = at;
+    for _ in 0..8 {
+        let mut moved = false;
+        for zone in &profile.keep_out {
+            let near = [0, 1, 2].map(|i| q[i].clamp(zone.min[i], zone.max[i]));
+            let d = g::norm(g::sub(q, near));
+            // Inside a box (d = 0) there is no way out to tell; the planner's plan leaves it.
+            if d > 1e-12 && d < need - 1e-9 {
+                q = g::add(near, g::scale(g::sub(q, near), need / d));
+                moved = true;
+            }
+        }
+        q = [0, 1, 2].map(|i| {
+            if lo[i] <= hi[i] {
+                q[i].clamp(lo[i], hi[i])
+            } else {
+                q[i]
+            }
+        });
+        if !moved {
+            break;
+        }
+    }
+    let step = g::norm(g::sub(q, at));
+    if step > profile.max_translation_step_m {
+        q = g::add(
+            at,
+            g::scale(g::sub(q, at), profile.max_translation_step_m / step),
+        );
+    }
+    q
+}
+
 /// Applies `profile`'s policy to `actions` (changed in place only when clipped).
 pub fn gate(
     profile: &Profile,

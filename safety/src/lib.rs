@@ -7,8 +7,8 @@ pub mod geometry;
 pub mod profile;
 
 pub use gate::{
-    check, clip, gate, gate_after_prefix, ActionLayout, Outcome, Verdict, Violation, ViolationKind,
-    MIN_QUATERNION_NORM,
+    check, clip, gate, gate_after_prefix, hold_clear, ActionLayout, Outcome, Verdict, Violation,
+    ViolationKind, MIN_QUATERNION_NORM,
 };
 pub use profile::{CellDefaults, KeepOut, Policy, Profile, ProfileError, ProfileFile, Workspace};
 

@@ -451,3 +451,36 @@ fn a_robot_inside_a_margin_may_leave_it_but_not_go_deeper() {
         .iter()
         .any(|x| x.kind == ViolationKind::KeepOut && x.action == 2));
 }
+
+#[test]
+fn a_hold_beside_a_wall_moves_out_to_the_clearance_and_margin() {
+    let p = walled(Policy::Clip); // clearance 3 cm, workspace ±0.5
+                                  // 4.5 cm right of the wall's face (x = -0.145): pushed straight away to 3 + 2.5 cm.
+    let q = hold_clear(&p, [-0.10, 0.2, 0.05], 0.025);
+    assert!(
+        (q[0] - (-0.145 + 0.055)).abs() < 1e-12 && q[1] == 0.2 && q[2] == 0.05,
+        "{q:?}"
+    );
+    // Beside the wall's end (y = 0.09): away from its nearest point, to the same distance.
+    let q = hold_clear(&p, [-0.16, 0.05, 0.05], 0.025);
+    let near = [-0.16, 0.09, 0.05];
+    assert!(
+        (g::norm(g::sub(q, near)) - 0.055).abs() < 1e-9 && q[0] == -0.16,
+        "{q:?}"
+    );
+    // Clear of the wall and well inside the workspace: held exactly where it is.
+    let at = [0.1, -0.2, 0.05];
+    assert_eq!(hold_clear(&p, at, 0.025), at);
+    // Near the workspace's edge: inside it by the margin.
+    let q = hold_clear(&p, [0.49, -0.2, 0.05], 0.025);
+    assert!((q[0] - 0.475).abs() < 1e-12, "{q:?}");
+    // Never farther than one step, however deep the margin.
+    let q = hold_clear(&p, [-0.10, 0.2, 0.05], 0.5);
+    assert!(
+        (g::norm(g::sub(q, [-0.10, 0.2, 0.05])) - p.max_translation_step_m).abs() < 1e-9,
+        "{q:?}"
+    );
+    // Margin 0 beyond a point already at the clearance: unchanged.
+    let at = [-0.145 + 0.03, 0.2, 0.05];
+    assert_eq!(hold_clear(&p, at, 0.0), at);
+}

@@ -131,6 +131,51 @@ def apply_push(s: world.State, candidates: np.ndarray) -> tuple[world.State, flo
     return s, 0.0
 
 
+@dataclasses.dataclass
+class HoldGeometry:
+    """What a displaced hold keeps clear of: the safety profile's keep-out boxes and workspace."""
+    keep_out: list  # [(min xyz, max xyz)]
+    clearance: float  # keep_out_clearance_m
+    workspace: tuple  # (min xyz, max xyz)
+    max_step: float  # max_translation_step_m
+
+    @classmethod
+    def from_toml(cls, text: str) -> "HoldGeometry":
+        """From a resolved profile (ModelInfo.safety_profiles[].resolved_toml)."""
+        import tomllib
+
+        return cls.from_profile(tomllib.loads(text))
+
+    @classmethod
+    def from_profile(cls, p: dict) -> "HoldGeometry":
+        """From a profile's table (a bundle.toml's [safety], or a resolved profile)."""
+        boxes = [(np.asarray(z["min"], np.float64), np.asarray(z["max"], np.float64)) for z in p.get("keep_out", [])]
+        ws = (np.asarray(p["workspace"]["min"], np.float64), np.asarray(p["workspace"]["max"], np.float64))
+        return cls(boxes, float(p.get("keep_out_clearance_m", 0.0)), ws, float(p["max_translation_step_m"]))
+
+
+def hold_clear(p: np.ndarray, geo: HoldGeometry, margin: float) -> np.ndarray:
+    """The pose to hold instead of `p` (xyz): moved away from every keep-out box to the profile's
+    clearance + `margin` and into the workspace shrunk by `margin`, at most one step from `p`
+    (cvp_safety::hold_clear)."""
+    p = np.asarray(p, np.float64)
+    q, need = p.copy(), geo.clearance + margin
+    lo, hi = geo.workspace[0] + margin, geo.workspace[1] - margin
+    for _ in range(8):
+        moved = False
+        for bmin, bmax in geo.keep_out:
+            near = np.clip(q, bmin, bmax)
+            d = float(np.linalg.norm(q - near))
+            if 1e-12 < d < need - 1e-9:
+                q = near + (q - near) * (need / d)
+                moved = True
+        q = np.where(lo <= hi, np.clip(q, lo, hi), q)
+        if not moved:
+            break
+    s = float(np.linalg.norm(q - p))
+    return p + (q - p) * (geo.max_step / s) if s > geo.max_step else q
+
+
 def apply_pull_back(s: world.State, points: np.ndarray) -> tuple[world.State, float]:
     """Moves the gripper holding the cube (and the cube) back to the first of `points` that is
     clear, when it has passed the left wall; returns the new state and the distance (0: none)."""
@@ -222,7 +267,8 @@ class Controller:
                  latency_margin: float = LATENCY_MARGIN, tick_limit: int | None = None, disturbance: Disturbance | None = None,
                  rate_hz: float = world.CONTROL_RATE_HZ, reanchor: float | None = None,
                  max_handover: float | None = None, max_frozen: int | None = None,
-                 replan_level: float | None = None, stall_ticks: int | None = None):
+                 replan_level: float | None = None, stall_ticks: int | None = None,
+                 hold_margin: float | None = None, geometry: HoldGeometry | None = None):
         self.planner, self.state, self.goal = planner, state, np.asarray(goal_pose, np.float64)
         self.closed, self.every, self.deviation = closed, every, deviation
         self.default_latency, self.tick_limit, self.rate = default_latency, tick_limit, rate_hz
@@ -231,6 +277,9 @@ class Controller:
         # A due replan is a cold plan instead when the commands have held still (within
         # STALL_RADIUS_M, the gripper within STALL_GRIP) for `stall_ticks` ticks (None: never).
         self.stall_ticks = stall_ticks
+        # A displaced hold keeps `hold_margin` beyond the profile `geometry`'s keep-out clearance
+        # and workspace (None: it holds where the robot is).
+        self.hold_margin, self.geometry = hold_margin, geometry
         self.still_ref: np.ndarray | None = None  # the first command of the still ones
         self.still_ticks = 0
         # Before a replan is measured, its latency is predicted from the last cold plan (as the
@@ -311,7 +360,10 @@ class Controller:
         """The robot is farther from its last command than one step: running the plan's next
         targets would jump. Hold where it is and plan cold from here (as the client's executor)."""
         self.log.reanchors += 1
-        self._plan_cold(world.pose_action(self.state.ee, self.state.grip), "reanchor")
+        hold = world.pose_action(self.state.ee, self.state.grip)
+        if self.hold_margin is not None and self.geometry is not None:
+            hold[:3] = hold_clear(hold[:3], self.geometry, self.hold_margin)
+        self._plan_cold(hold, "reanchor")
 
     def _stalled(self) -> bool:
         return self.stall_ticks is not None and self.still_ticks >= self.stall_ticks
@@ -527,6 +579,13 @@ class GrpcPlanner:
         return Plan(acts, latency, int(r.denoising_steps), r)
 
 
+def server_geometry(backend) -> HoldGeometry:
+    """The keep-out boxes and workspace of the server's default safety profile."""
+    info = backend.info
+    text = next(p.resolved_toml for p in info.safety_profiles if p.name == info.default_safety_profile)
+    return HoldGeometry.from_toml(text)
+
+
 CONTROLLERS = (("open", "open loop"), ("cold", "closed loop, cold replans"), ("warm", "closed loop, warm replans"))
 
 
@@ -566,7 +625,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
                            disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover,
                            max_frozen=args.max_frozen,
                            replan_level=(level if level is not None else DEFAULT_WARM_START_LEVEL) if args.predict_first_replan else None,
-                           stall_ticks=args.stall_ticks)
+                           stall_ticks=args.stall_ticks, hold_margin=getattr(args, "hold_margin", None),
+                           geometry=getattr(args, "geometry", None))
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -758,7 +818,10 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              + (", replans with the fewest factors that hold the previous plan's actions left" if getattr(args, "shrink", False) else "")
              + ("" if not getattr(args, "stall_ticks", None) else
                 f"; stall: a due replan is a cold plan instead (as after a re-anchor) when the commands have held still (within "
-                f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for {args.stall_ticks} ticks"),
+                f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for {args.stall_ticks} ticks")
+             + ("" if getattr(args, "hold_margin", None) is None else
+                f"; a re-anchor's hold keeps {100 * args.hold_margin:.1f} cm beyond the profile's keep-out clearance and workspace "
+                "(the observed pose moved away from the walls and the rim, at most one step: cvp_client::Executor's `hold_margin_m`)"),
              f"- disturbances (the same draws for every controller): actuation noise N(0, {100 * args.noise:.0f} cm) on x and y "
              "of every executed target"
              + ("" if not args.push_tick else
@@ -838,6 +901,9 @@ def main(argv=None) -> int:
                     help="a due replan is a cold plan instead when the commands have held still (within "
                          f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for this many ticks "
                          "(unset: never)")
+    ap.add_argument("--hold-margin", type=float, default=None,
+                    help="closed loop: a displaced hold (re-anchor) keeps this much (m) beyond the server's default safety "
+                         "profile's keep-out clearance and workspace, moving at most one step (unset: it holds where the robot is)")
     ap.add_argument("--tick-factor", type=int, default=3, help="episode tick limit: this many times the plan's actions")
     ap.add_argument("--noise", type=float, default=0.01, help="actuation noise sigma (m) on x and y of every executed target")
     ap.add_argument("--push-tick", type=int, nargs="*", default=[8],
@@ -876,6 +942,8 @@ def main(argv=None) -> int:
     from .safety_eval import write_results_section
 
     backend = benchmark.GrpcBackend(a.server)
+    if a.hold_margin is not None:
+        a.geometry = server_geometry(backend)
     t0 = time.perf_counter()
     recs = []
     tasks = [(i, j) for i in range(3) for j in range(3) if not a.tasks or i * 3 + j in a.tasks]

@@ -424,3 +424,44 @@ def test_failures_are_told_apart_by_how_the_episode_ended():
             dict(base, dist="none", ctrl="warm", releases=[[20, 0.06]])]
     row = cl.failure_lines(recs, [("none", "none", None, "push")])[-1]
     assert row == "| none | closed loop, warm replans | 1 | 0 | 1 | 0 | 0 | 0 | 1 of 2 |"
+
+
+def demo_geometry() -> cl.HoldGeometry:
+    import pathlib
+    import tomllib
+
+    bundle = pathlib.Path(__file__).resolve().parents[2] / "bundles" / "demo" / "bundle.toml"
+    return cl.HoldGeometry.from_profile(tomllib.loads(bundle.read_text())["safety"])
+
+
+def test_hold_clear_moves_a_pose_beside_a_wall_out_to_the_clearance_and_margin():
+    geo = demo_geometry()  # the walls' clearance 3.5 cm, workspace ±0.44, step 10 cm
+    # 4.5 cm from the left wall's face (x = -0.175), beside its y > 0 part: straight away from it
+    q = cl.hold_clear(np.array([-0.22, 0.2, 0.05]), geo, 0.025)
+    np.testing.assert_allclose(q, [-0.175 - 0.06, 0.2, 0.05], atol=1e-12)
+    # beside the wall's end (y = 0.09) in the gap: away from its nearest point
+    q = cl.hold_clear(np.array([-0.16, 0.05, 0.05]), geo, 0.025)
+    assert abs(np.linalg.norm(q - [-0.16, 0.09, 0.05]) - 0.06) < 1e-9 and q[0] == -0.16
+    # clear of everything: held exactly where it is
+    p = np.array([-0.38, 0.0, 0.05])
+    assert np.array_equal(cl.hold_clear(p, geo, 0.025), p)
+    # near the rim: inside the workspace by the margin
+    assert abs(cl.hold_clear(np.array([0.43, -0.3, 0.05]), geo, 0.025)[0] - 0.415) < 1e-12
+    # never more than one step
+    p = np.array([-0.22, 0.2, 0.05])
+    assert abs(np.linalg.norm(cl.hold_clear(p, geo, 1.0) - p) - geo.max_step) < 1e-9
+
+
+def test_a_displaced_robot_beside_a_wall_holds_clear_of_it():
+    def held_after_push(margin):
+        p = FakePlanner([1.0, 0.25, 0.45, 0.25], length=21)
+        c = cl.Controller(p, world.initial_state(START), GOAL, closed=True, every=4, default_latency=0.5,
+                          tick_limit=12, reanchor=0.10, hold_margin=margin, geometry=demo_geometry())
+        # pushed after 5 actions to 4.5 cm from the left wall's face (x -0.22, y 0.2)
+        displaced_after(c, 5, [-0.22 - (START[0] + 0.008), 0.2 - START[1]])  # from its 5th target
+        c.run()
+        return np.array(c.trace[5])  # the command after the push: the hold
+    np.testing.assert_allclose(held_after_push(0.025)[:2], [-0.235, 0.2], atol=1e-12)
+    # without a margin the hold is where the robot was found
+    found = held_after_push(None)
+    np.testing.assert_allclose(found[:2], [-0.22, 0.2], atol=1e-12)

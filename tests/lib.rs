@@ -357,6 +357,23 @@ pub fn controller_clock() -> std::sync::Arc<dyn Fn() -> i64 + Send + Sync> {
     std::sync::Arc::new(move || epoch.elapsed().as_nanos() as i64 + 1_000_000_000)
 }
 
+/// `n` ticks of an executor session whose robot follows its commands, each a move (else it
+/// panics); the pose after the last.
+pub fn follow_moves(
+    ex: &mut cvp_client::Executor,
+    n: usize,
+    observe: impl Fn() -> pb::Observation,
+) -> Vec<f32> {
+    let mut pose = vec![];
+    for _ in 0..n {
+        match ex.tick(&pose, &observe) {
+            cvp_client::Command::Move { values, .. } => pose = values,
+            other => panic!("expected a move: {other:?}"),
+        }
+    }
+    pose
+}
+
 /// The bit patterns of the actions' values, in order (for "bit for bit" comparisons).
 pub fn action_bits(actions: &[pb::Action]) -> Vec<u32> {
     actions

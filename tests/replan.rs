@@ -433,13 +433,7 @@ async fn the_executor_holds_a_displaced_robot_and_plans_cold_from_where_it_is() 
         "the first plan: the request's steps"
     );
     // Three moves, the robot following its commands; the third tick starts a replan.
-    let mut pose = vec![];
-    for _ in 0..3 {
-        match ex.tick(&pose, observe) {
-            Command::Move { values, .. } => pose = values,
-            other => panic!("expected a move: {other:?}"),
-        }
-    }
+    let pose = follow_moves(&mut ex, 3, observe);
     assert!(ex.replanning());
     // Displaced by half a metre: held where it is, nothing of the old plan runs.
     let mut displaced = pose.clone();
@@ -505,12 +499,7 @@ async fn a_displaced_robot_beside_a_keep_out_box_is_held_clear_of_it() {
         let mut ex = Executor::start(client, options, controller_clock(), observe(), vec![])
             .await
             .unwrap();
-        let mut pose = vec![];
-        for _ in 0..3 {
-            if let Command::Move { values, .. } = ex.tick(&pose, observe) {
-                pose = values;
-            }
-        }
+        let mut pose = follow_moves(&mut ex, 3, observe);
         pose[0] += 0.5;
         let Command::Hold { values, reason } = ex.tick(&pose, observe) else {
             panic!("a displaced robot is held");
@@ -556,7 +545,7 @@ async fn a_displaced_robot_beside_a_keep_out_box_is_held_clear_of_it() {
 /// frozen prefix) once the commands have held still that long; 0 ticks is always.
 #[tokio::test]
 async fn a_stalled_session_takes_its_due_replan_cold() {
-    use cvp_client::{Command, Executor, ExecutorOptions};
+    use cvp_client::{Executor, ExecutorOptions};
 
     let server = TestServer::start(&random_bundle("cosmos"), &[]).await;
     let now_ns = controller_clock();
@@ -575,12 +564,7 @@ async fn a_stalled_session_takes_its_due_replan_cold() {
         let mut ex = Executor::start(client, options, now_ns.clone(), observe(), vec![])
             .await
             .unwrap();
-        let mut pose = vec![];
-        for _ in 0..3 {
-            if let Command::Move { values, .. } = ex.tick(&pose, observe) {
-                pose = values;
-            }
-        }
+        let pose = follow_moves(&mut ex, 3, observe);
         assert!(ex.replanning(), "a replan is due after 2 actions");
         ex.wait_for_replan().await;
         ex.tick(&pose, observe);

@@ -76,7 +76,7 @@ pub struct ExecutorOptions {
     /// away from the safety profile's keep-out boxes to their clearance + this margin and into
     /// its workspace shrunk by it, at most one step (`cvp_safety::hold_clear`); `None`: hold
     /// where observed. The profile is the client's local one (`ClientOptions::safety`), else the
-    /// server's default. Set it to about three times the cell's tracking error: a hold lasts
+    /// server's default. Set it to two or three times the cell's tracking error: a hold lasts
     /// the whole cold plan, and beside a wall the tracking error meets it on one of those ticks.
     pub hold_margin_m: Option<f64>,
 }
@@ -782,8 +782,6 @@ async fn first_accepted(
         .unwrap_or_else(|| Status::internal("no plan requested")))
 }
 
-/// Whether command `a` is still where `b` was: its position within `STILL_RADIUS_M` and its
-/// gripper within `STILL_GRIPPER` (a layout without one of them: that part is not compared).
 /// The server's default safety profile (GetModelInfo), resolved.
 fn server_profile(info: &pb::ModelInfo) -> Result<cvp_safety::Profile, Status> {
     let name = &info.default_safety_profile;
@@ -801,6 +799,8 @@ fn server_profile(info: &pb::ModelInfo) -> Result<cvp_safety::Profile, Status> {
         .map_err(|e| Status::internal(e.to_string()))
 }
 
+/// Whether command `a` is still where `b` was: its position within `STILL_RADIUS_M` and its
+/// gripper within `STILL_GRIPPER` (a layout without one of them: that part is not compared).
 fn holds_still(position: Option<[usize; 3]>, gripper: Option<usize>, a: &[f32], b: &[f32]) -> bool {
     if a.len() != b.len() {
         return false;

@@ -685,7 +685,11 @@ pub fn hold_clear(profile: &Profile, at: V3, margin: f64) -> V3 {
     for _ in 0..8 {
         let mut moved = false;
         for zone in &profile.keep_out {
-            let near = [0, 1, 2].map(|i| q[i].clamp(zone.min[i], zone.max[i]));
+            let near = ConvexSet::Box {
+                min: zone.min,
+                max: zone.max,
+            }
+            .project(q);
             let d = g::norm(g::sub(q, near));
             // Inside a box (d = 0) there is no way out to tell; the planner's plan leaves it.
             if d > 1e-12 && d < need - 1e-9 {

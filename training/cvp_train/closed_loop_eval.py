@@ -140,13 +140,6 @@ class HoldGeometry:
     max_step: float  # max_translation_step_m
 
     @classmethod
-    def from_toml(cls, text: str) -> "HoldGeometry":
-        """From a resolved profile (ModelInfo.safety_profiles[].resolved_toml)."""
-        import tomllib
-
-        return cls.from_profile(tomllib.loads(text))
-
-    @classmethod
     def from_profile(cls, p: dict) -> "HoldGeometry":
         """From a profile's table (a bundle.toml's [safety], or a resolved profile)."""
         boxes = [(np.asarray(z["min"], np.float64), np.asarray(z["max"], np.float64)) for z in p.get("keep_out", [])]
@@ -580,10 +573,12 @@ class GrpcPlanner:
 
 
 def server_geometry(backend) -> HoldGeometry:
-    """The keep-out boxes and workspace of the server's default safety profile."""
+    """The keep-out boxes and workspace of the server's default safety profile (its resolved TOML)."""
+    import tomllib
+
     info = backend.info
     text = next(p.resolved_toml for p in info.safety_profiles if p.name == info.default_safety_profile)
-    return HoldGeometry.from_toml(text)
+    return HoldGeometry.from_profile(tomllib.loads(text))
 
 
 CONTROLLERS = (("open", "open loop"), ("cold", "closed loop, cold replans"), ("warm", "closed loop, warm replans"))
@@ -625,8 +620,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
                            disturbance=dist, reanchor=args.reanchor, max_handover=args.max_handover,
                            max_frozen=args.max_frozen,
                            replan_level=(level if level is not None else DEFAULT_WARM_START_LEVEL) if args.predict_first_replan else None,
-                           stall_ticks=args.stall_ticks, hold_margin=getattr(args, "hold_margin", None),
-                           geometry=getattr(args, "geometry", None))
+                           stall_ticks=args.stall_ticks, hold_margin=args.hold_margin, geometry=args.geometry)
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
@@ -942,8 +936,7 @@ def main(argv=None) -> int:
     from .safety_eval import write_results_section
 
     backend = benchmark.GrpcBackend(a.server)
-    if a.hold_margin is not None:
-        a.geometry = server_geometry(backend)
+    a.geometry = server_geometry(backend) if a.hold_margin is not None else None
     t0 = time.perf_counter()
     recs = []
     tasks = [(i, j) for i in range(3) for j in range(3) if not a.tasks or i * 3 + j in a.tasks]

@@ -95,7 +95,8 @@ def write_examples(bundle_dir: str, out_dir: str, start_idx: int = 0, goal_idx: 
 
 
 def build(out_dir: str, smoke: bool, threads: int, quiet: bool = False, examples_dir: str | None = None,
-          approach_fraction: float | None = None, recovery_fraction: float | None = None) -> dict:
+          approach_fraction: float | None = None, recovery_fraction: float | None = None,
+          grasp_offset_fraction: float | None = None) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     log = train.Logger(quiet)
@@ -106,8 +107,11 @@ def build(out_dir: str, smoke: bool, threads: int, quiet: bool = False, examples
         cfg.approach_fraction = approach_fraction
     if recovery_fraction is not None:
         cfg.recovery_fraction = recovery_fraction
+    if grasp_offset_fraction is not None:
+        cfg.grasp_offset_fraction = grasp_offset_fraction
     demo_cfg = world.DemoConfig(cfg.speed_min, cfg.speed_max, approach_fraction=cfg.approach_fraction,
-                                approach_radius=cfg.approach_radius, recovery_fraction=cfg.recovery_fraction)
+                                approach_radius=cfg.approach_radius, recovery_fraction=cfg.recovery_fraction,
+                                grasp_offset_fraction=cfg.grasp_offset_fraction, grasp_offset_sigma=cfg.grasp_offset_sigma)
     ds = data.generate(cfg.demos_per_pair, cfg.data_seed, demo_cfg)
     times["data_s"] = time.time() - t
     log(f"data: {ds.num_demos} demos, {len(ds.frames)} frames (IND pairs only)")
@@ -169,11 +173,14 @@ def main(argv=None) -> int:
                     help="fraction of demos whose gripper starts away from the cube (TrainConfig.approach_fraction; default 0)")
     ap.add_argument("--recovery-fraction", type=float, default=None,
                     help="fraction of demos whose gripper starts closed and empty on its way to the hub (TrainConfig.recovery_fraction; default 0)")
+    ap.add_argument("--grasp-offset-fraction", type=float, default=None,
+                    help="fraction of demos that grasp the cube off its centre (TrainConfig.grasp_offset_fraction; default 0)")
     a = ap.parse_args(argv)
     out = a.out
     if out is None:
         out = tempfile.mkdtemp(prefix="cvp-smoke-") if a.smoke else os.path.join(os.path.dirname(__file__), "..", "..", "bundles", "demo")
-    summary = build(os.path.abspath(out), a.smoke, a.threads, a.quiet, a.examples, a.approach_fraction, a.recovery_fraction)
+    summary = build(os.path.abspath(out), a.smoke, a.threads, a.quiet, a.examples, a.approach_fraction, a.recovery_fraction,
+                    a.grasp_offset_fraction)
     js = json.dumps(summary, indent=2)
     if a.summary:
         with open(a.summary, "w") as f:

@@ -209,7 +209,8 @@ class EpisodeLog:
     frozen_mismatch: int = 0  # replans whose first F actions differ from the previous plan's
     pushed: float = 0.0
     cube_to_goal: float = 0.0  # at the end (m)
-    releases: list = dataclasses.field(default_factory=list)  # [tick, cube to goal (m)] per release of the cube
+    # [tick, cube to goal (m), cube to gripper (m): the grasp's offset] per release of the cube
+    releases: list = dataclasses.field(default_factory=list)
     held: bool = False  # at the end
     wall_s: float = 0.0
 
@@ -321,7 +322,8 @@ class Controller:
         self.state = world.step(self.state, a)
         self.tick += 1
         if held and not self.state.held:
-            self.log.releases.append([self.tick, float(np.hypot(*(self.state.cube - self.goal)))])
+            self.log.releases.append([self.tick, float(np.hypot(*(self.state.cube - self.goal))),
+                                      float(np.hypot(*(self.state.cube - self.state.ee)))])
         self.since_obs += 1
         if self.dist.push_tick is not None and self.tick == self.dist.push_tick and self.dist.push is not None:
             displace = apply_pull_back if self.dist.kind == "pull" else apply_push
@@ -752,18 +754,21 @@ def failure(r: dict) -> str | None:
 def failure_lines(recs: list[dict], sets) -> list[str]:
     """Each row's failures by how the episode ended, and how many of the episodes that
     once let the cube go farther than the tolerance from the goal still succeeded."""
-    lines = ["| disturbances | controller | failures | " + " | ".join(FAILURES) + " | episodes with a release > 5 cm: succeeded |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in FAILURES) + " | --- |"]
+    lines = ["| disturbances | controller | failures | " + " | ".join(FAILURES) + " | episodes with a release > 5 cm: succeeded | "
+             "cube to gripper at the first release p50 / p90 (cm) |",
+             "| --- | --- | --- | " + " | ".join("---" for _ in FAILURES) + " | --- | --- |"]
     for dname, dtitle, *_ in sets:
         for cname, ctitle in CONTROLLERS:
             rs = [r for r in recs if r["dist"] == dname and r["ctrl"] == cname]
             if not rs:
                 continue
             why = [failure(r) for r in rs]
-            missed = [r for r in rs if any(d > world.SUCCESS_TOL for _, d in r["releases"])]
+            missed = [r for r in rs if any(d > world.SUCCESS_TOL for _, d, *_ in r["releases"])]
+            offsets = [100 * r["releases"][0][2] for r in rs if r["releases"] and len(r["releases"][0]) > 2]
             lines.append(f"| {dtitle} | {ctitle} | {sum(w is not None for w in why)} | "
                          + " | ".join(str(why.count(f)) for f in FAILURES)
-                         + f" | {sum(r['success'] for r in missed)} of {len(missed)} |")
+                         + f" | {sum(r['success'] for r in missed)} of {len(missed)} | "
+                         + f"{fmt(_pct(offsets, 50), '{:.1f}')} / {fmt(_pct(offsets, 90), '{:.1f}')} |")
     return lines
 
 

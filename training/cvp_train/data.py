@@ -55,7 +55,10 @@ def generate(demos_per_pair: int, seed: int, cfg: world.DemoConfig = world.DemoC
                 else:  # the gripper closed on nothing at the usual start pose and went on
                     approach, via = world.recovery_start(rng, closed_at, cfg.gate_jitter)
                     closed = True
-            fr, ac, st = world.expert_demo(rng, s, g, cfg, approach, closed, via)
+            offset = None
+            if cfg.grasp_offset_fraction > 0 and rng.uniform() < cfg.grasp_offset_fraction:
+                offset = world.grasp_offset(rng, cfg.grasp_offset_sigma, cfg)
+            fr, ac, st = world.expert_demo(rng, s, g, cfg, approach, closed, via, offset)
             frames.append(fr)
             states.append(np.stack([world.state_vector(x) for x in st]))
             actions.append(np.concatenate([ac, ac[-1:]], 0).astype(np.float32))

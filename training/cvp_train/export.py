@@ -85,7 +85,7 @@ def _table(name: str, d: dict) -> str:
 # TrainConfig fields added after the demo bundle was built: written to [training.config] only when
 # they differ from their defaults, so that rebuilding the demo bundle gives the same manifest bytes.
 _OMIT_IF_DEFAULT = {"image_size": 64, "tok_fg_threshold": 0.02, "approach_fraction": 0.0, "approach_radius": 0.10,
-                    "recovery_fraction": 0.0}
+                    "recovery_fraction": 0.0, "grasp_offset_fraction": 0.0, "grasp_offset_sigma": 0.015}
 
 
 def config_table(cfg) -> dict:

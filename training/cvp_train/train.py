@@ -40,6 +40,11 @@ class TrainConfig:
     # and the hub, with the cube where approach demos put it: it opens, goes back (through the left
     # gap), grasps and goes on (the state a few actions after a push before the grasp; issue 18)
     recovery_fraction: float = 0.0
+    # demos whose open gripper starts off the cube's centre by N(0, grasp_offset_sigma) per axis
+    # (where actuation noise leaves it when it closes) and grasps it there: the cube, not the
+    # gripper, is carried to the goal pose, and the open gripper then moves onto it (issue 18)
+    grasp_offset_fraction: float = 0.0
+    grasp_offset_sigma: float = 0.015
     latent_channels: int = 4
     latent_hw: int = 4
     latent_scale: float = 0.5

@@ -268,6 +268,8 @@ class DemoConfig:
     approach_fraction: float = 0.0  # see TrainConfig.approach_fraction
     approach_radius: float = 0.10
     recovery_fraction: float = 0.0  # see TrainConfig.recovery_fraction
+    grasp_offset_fraction: float = 0.0  # see TrainConfig.grasp_offset_fraction
+    grasp_offset_sigma: float = 0.015
 
 
 def approach_start(rng: np.random.Generator, cube: np.ndarray, radius: float) -> np.ndarray:
@@ -296,17 +298,32 @@ def recovery_start(rng: np.random.Generator, closed_at: np.ndarray, gate_jitter:
     return gate + ((d - seg[0]) / seg[1]) * (hub - gate), [gate]
 
 
+def grasp_offset(rng: np.random.Generator, sigma: float, cfg: "DemoConfig") -> np.ndarray:
+    """A gripper-minus-cube offset for a grasp that closes off the cube's centre (where actuation
+    noise leaves it), N(0, sigma) per axis, within GRASP_RADIUS - 0.5 cm, and such that the expert's
+    way shifted by it stays clear of the walls (the gaps are 18 cm wide)."""
+    for _ in range(100):
+        d = rng.normal(0.0, sigma, 2)
+        if float(np.hypot(*d)) <= GRASP_RADIUS - 0.005 and abs(d[1]) + cfg.gate_jitter + EE_RADIUS < GAP_HALF - 0.005:
+            return d
+    return np.zeros(2)
+
+
 def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig = DemoConfig(), approach_from=None,
-                closed: bool = False, via=()):
+                closed: bool = False, via=(), offset=None):
     """Scripted demonstration start -> left gate -> hub -> right gate -> goal with grasp / release;
     with `approach_from`, the open gripper starts there and first moves to the cube (through the
-    waypoints `via`); `closed`: it starts closed (and empty) and first opens where it is.
+    waypoints `via`); `closed`: it starts closed (and empty) and first opens where it is;
+    `offset` (gripper - cube, xy): the open gripper starts (or arrives) that far off the cube's
+    centre and grasps it there, carries it so that the cube follows the expert's way, releases it
+    on the goal pose and then moves onto it.
 
     Returns (frames uint8 [F, H, W, 3], actions [F-1, 8], states).
     """
     start_pose = np.asarray(start_pose, np.float64)
     goal_pose = np.asarray(goal_pose, np.float64)
-    ee0 = start_pose if approach_from is None else np.asarray(approach_from, np.float64)
+    off = np.zeros(2) if offset is None else np.asarray(offset, np.float64)
+    ee0 = start_pose + off if approach_from is None else np.asarray(approach_from, np.float64)
     w1 = np.array([-GATE_X, rng.uniform(-cfg.gate_jitter, cfg.gate_jitter)])
     w2 = np.array([GATE_X, rng.uniform(-cfg.gate_jitter, cfg.gate_jitter)])
     pts = [start_pose, w1, w2, goal_pose]
@@ -328,18 +345,20 @@ def expert_demo(rng: np.random.Generator, start_pose, goal_pose, cfg: DemoConfig
     if closed:
         targets.append((ee0, 1.0))
     here = ee0
-    for p in [*(np.asarray(w, np.float64) for w in via), start_pose]:
+    for p in [*(np.asarray(w, np.float64) for w in via), start_pose + off]:
         reach = float(np.hypot(*(p - here)))
         if reach > 0:
             n = max(1, int(math.ceil(reach / v)))
             targets += [(here + (k / n) * (p - here), 1.0) for k in range(1, n + 1)]
         here = p
     for _ in range(int(rng.integers(0, cfg.max_dwell + 1))):
-        targets.append((start_pose, 1.0))
-    targets += [(start_pose, 0.5), (start_pose, 0.0)]
+        targets.append((start_pose + off, 1.0))
+    targets += [(start_pose + off, 0.5), (start_pose + off, 0.0)]
     for k in range(1, moves + 1):
-        targets.append((along(k / moves), 0.0))
-    targets += [(goal_pose, 0.5), (goal_pose, 1.0)]
+        targets.append((along(k / moves) + off, 0.0))
+    targets += [(goal_pose + off, 0.5), (goal_pose + off, 1.0)]
+    if offset is not None:
+        targets.append((goal_pose, 1.0))
     for _ in range(int(rng.integers(0, cfg.max_dwell + 1))):
         targets.append((goal_pose, 1.0))
 

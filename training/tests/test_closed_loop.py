@@ -1,6 +1,7 @@
 """The controller-side loop of the closed-loop evaluation, driven by a fake planner (no server)."""
 
 import numpy as np
+import pytest
 
 from cvp_train import closed_loop_eval as cl
 from cvp_train import world
@@ -423,7 +424,23 @@ def test_failures_are_told_apart_by_how_the_episode_ended():
     recs = [dict(base, dist="none", ctrl="warm", success=True, releases=[[20, 0.06], [40, 0.02]]),
             dict(base, dist="none", ctrl="warm", releases=[[20, 0.06]])]
     row = cl.failure_lines(recs, [("none", "none", None, "push")])[-1]
-    assert row == "| none | closed loop, warm replans | 1 | 0 | 1 | 0 | 0 | 0 | 1 of 2 |"
+    assert row == "| none | closed loop, warm replans | 1 | 0 | 1 | 0 | 0 | 0 | 1 of 2 | — / — |"  # records before the offset
+    recs = [dict(base, dist="none", ctrl="warm", success=True, releases=[[20, 0.02, 0.01]]),
+            dict(base, dist="none", ctrl="warm", releases=[[20, 0.06, 0.03], [40, 0.02, 0.0]])]
+    row = cl.failure_lines(recs, [("none", "none", None, "push")])[-1]
+    assert row == "| none | closed loop, warm replans | 1 | 0 | 1 | 0 | 0 | 0 | 0 of 1 | 2.0 / 2.8 |"
+
+
+def test_a_release_records_how_far_off_the_gripper_held_the_cube():
+    """releases: [tick, cube to goal, cube to gripper] (the grasp's offset, kept while it is held)."""
+    s = world.initial_state(START)
+    s.held, s.grip, s.cube = True, 0.0, s.cube + np.array([0.02, 0.0])
+    open_at_goal = cl.Plan(np.stack([world.pose_action(GOAL - np.array([0.02, 0.0]), 1.0)] * 3), 0.0, 0, None)
+    c = cl.Controller(lambda *_: open_at_goal, s, GOAL, closed=False)
+    c.plan = open_at_goal
+    c._execute_tick()
+    (tick, to_goal, offset), = c.log.releases
+    assert tick == 1 and offset == pytest.approx(0.02) and to_goal == pytest.approx(np.hypot(*(c.state.cube - GOAL)))
 
 
 def demo_geometry() -> cl.HoldGeometry:

@@ -93,6 +93,37 @@ def test_recovery_demos_start_closed_on_the_way_and_go_back_for_the_cube():
     assert 0 < closed.sum() < len(closed)
 
 
+def test_grasp_offset_demos_carry_the_cube_not_the_gripper_to_the_goal():
+    """TrainConfig.grasp_offset_fraction: the open gripper starts off the cube's centre and grasps it
+    there; the cube follows the expert's way with the gripper beside it, lands on the goal pose, and
+    the last frame is the usual goal image (the open gripper moves onto the cube after the release)."""
+    from cvp_train import data
+
+    rng = np.random.default_rng(7)
+    cfg = world.DemoConfig(grasp_offset_fraction=1.0)
+    for k in range(30):
+        i = k % 3
+        s, g = world.sample_task(rng, i, i)
+        off = world.grasp_offset(rng, cfg.grasp_offset_sigma, cfg)
+        assert np.hypot(*off) <= world.GRASP_RADIUS
+        fr, ac, st = world.expert_demo(rng, s, g, cfg, offset=off)
+        assert np.allclose(st[0].ee, s + off) and not st[0].held and st[0].grip == 1.0
+        assert all(np.allclose(a[:2], s + off) for a in ac[:np.argmax(ac[:, 7] < 1.0) + 1])  # no move before the grasp
+        held = [x for x in st if x.held]
+        assert held and all(np.allclose(x.ee - x.cube, off) for x in held)
+        released = next(x for a, x in zip(st, st[1:]) if a.held and not x.held)
+        assert np.allclose(released.cube, g) and np.allclose(released.ee, g + off)
+        assert world.success(st[-1], g) and not any(x.collided for x in st)
+        assert np.array_equal(fr[-1], world.render(world.goal_state(g)))
+    mixed = data.generate(10, 5, world.DemoConfig(grasp_offset_fraction=0.5))
+    st = mixed.states
+    off_centre = [np.hypot(*(st[a:b][st[a:b, 5] > 0.5][0, :2] - st[a:b][st[a:b, 5] > 0.5][0, 3:5])) > 1e-4
+                  for a, b in zip(mixed.offsets[:-1], mixed.offsets[1:])]
+    assert 0 < sum(off_centre) < len(off_centre)
+    plain, default = data.generate(2, 5, world.DemoConfig(grasp_offset_fraction=0.0)), data.generate(2, 5)
+    assert np.array_equal(plain.frames, default.frames) and np.array_equal(plain.actions, default.actions)
+
+
 def test_the_demo_bundles_recipe_is_the_default_config():
     """Options added since bundles/demo was built default to what it was built with: the manifest
     table of the default TrainConfig is the bundle's [training.config], and its data is unchanged."""

@@ -57,7 +57,7 @@ def generate(demos_per_pair: int, seed: int, cfg: world.DemoConfig = world.DemoC
                     closed = True
             offset = None
             if cfg.grasp_offset_fraction > 0 and rng.uniform() < cfg.grasp_offset_fraction:
-                offset = world.grasp_offset(rng, cfg.grasp_offset_sigma, cfg)
+                offset = world.grasp_offset(rng, cfg)
             fr, ac, st = world.expert_demo(rng, s, g, cfg, approach, closed, via, offset)
             frames.append(fr)
             states.append(np.stack([world.state_vector(x) for x in st]))

@@ -298,12 +298,12 @@ def recovery_start(rng: np.random.Generator, closed_at: np.ndarray, gate_jitter:
     return gate + ((d - seg[0]) / seg[1]) * (hub - gate), [gate]
 
 
-def grasp_offset(rng: np.random.Generator, sigma: float, cfg: "DemoConfig") -> np.ndarray:
+def grasp_offset(rng: np.random.Generator, cfg: "DemoConfig") -> np.ndarray:
     """A gripper-minus-cube offset for a grasp that closes off the cube's centre (where actuation
-    noise leaves it), N(0, sigma) per axis, within GRASP_RADIUS - 0.5 cm, and such that the expert's
+    noise leaves it), N(0, cfg.grasp_offset_sigma) per axis, within GRASP_RADIUS - 0.5 cm, and such that the expert's
     way shifted by it stays clear of the walls (the gaps are 18 cm wide)."""
     for _ in range(100):
-        d = rng.normal(0.0, sigma, 2)
+        d = rng.normal(0.0, cfg.grasp_offset_sigma, 2)
         if float(np.hypot(*d)) <= GRASP_RADIUS - 0.005 and abs(d[1]) + cfg.gate_jitter + EE_RADIUS < GAP_HALF - 0.005:
             return d
     return np.zeros(2)

@@ -104,7 +104,7 @@ def test_grasp_offset_demos_carry_the_cube_not_the_gripper_to_the_goal():
     for k in range(30):
         i = k % 3
         s, g = world.sample_task(rng, i, i)
-        off = world.grasp_offset(rng, cfg.grasp_offset_sigma, cfg)
+        off = world.grasp_offset(rng, cfg)
         assert np.hypot(*off) <= world.GRASP_RADIUS
         fr, ac, st = world.expert_demo(rng, s, g, cfg, offset=off)
         assert np.allclose(st[0].ee, s + off) and not st[0].held and st[0].grip == 1.0
@@ -116,9 +116,8 @@ def test_grasp_offset_demos_carry_the_cube_not_the_gripper_to_the_goal():
         assert world.success(st[-1], g) and not any(x.collided for x in st)
         assert np.array_equal(fr[-1], world.render(world.goal_state(g)))
     mixed = data.generate(10, 5, world.DemoConfig(grasp_offset_fraction=0.5))
-    st = mixed.states
-    off_centre = [np.hypot(*(st[a:b][st[a:b, 5] > 0.5][0, :2] - st[a:b][st[a:b, 5] > 0.5][0, 3:5])) > 1e-4
-                  for a, b in zip(mixed.offsets[:-1], mixed.offsets[1:])]
+    first_held = [d[d[:, 5] > 0.5][0] for d in np.split(mixed.states, mixed.offsets[1:-1])]
+    off_centre = [np.hypot(*(x[:2] - x[3:5])) > 1e-4 for x in first_held]
     assert 0 < sum(off_centre) < len(off_centre)
     plain, default = data.generate(2, 5, world.DemoConfig(grasp_offset_fraction=0.0)), data.generate(2, 5)
     assert np.array_equal(plain.frames, default.frames) and np.array_equal(plain.actions, default.actions)

@@ -29,8 +29,10 @@ import torch
 from . import export, train
 from .train import TrainConfig
 
-# Fields of TrainConfig that belong to the demo world's data generator, or are derived.
-_NOT_OPTIONS = {"data_seed", "demos_per_pair", "speed_min", "speed_max", "latent_hw"}
+# Fields of TrainConfig that belong to the demo world's data generator, or are derived: a LeRobot
+# dataset brings its own demonstrations.
+_NOT_OPTIONS = {"data_seed", "demos_per_pair", "speed_min", "speed_max", "latent_hw", "approach_fraction", "approach_radius",
+                "recovery_fraction", "grasp_offset_fraction", "grasp_offset_sigma"}
 
 PRESETS = {
     # small: minutes on a 2-core CPU

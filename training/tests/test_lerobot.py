@@ -446,6 +446,16 @@ def test_cli_reports_dataset_errors(tmp_path, capsys):
     assert "info.json: features.observation.images.wrist: camera key not in the dataset" in err
 
 
+@pytest.mark.parametrize("option", ["--grasp-offset-fraction", "--approach-fraction", "--recovery-fraction", "--demos-per-pair"])
+def test_the_demo_worlds_data_options_are_not_training_options(tmp_path, option, capsys):
+    """A LeRobot dataset brings its demonstrations: the demo world's generator settings are no options."""
+    from cvp_train import lerobot_train
+
+    with pytest.raises(SystemExit) as e:
+        lerobot_train.main(["train", "--dataset", FIXTURE, "--camera", CAM, "--pose-mapping", MAPPING, "--out", str(tmp_path / "x"), option, "0.5"])
+    assert e.value.code == 2 and f"unrecognized arguments: {option}" in capsys.readouterr().err
+
+
 def test_video_windows_in_any_order_with_long_gops(tmp_path):
     """Episodes share one MP4; reading them out of order (seeks back to a keyframe) gives the same frames."""
     rng = np.random.default_rng(3)

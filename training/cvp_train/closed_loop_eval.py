@@ -508,13 +508,22 @@ def make_disturbance(seed: int, i: int, j: int, e: int, ticks: int, noise: float
 # ----------------------------------------------------------------------------------------------
 
 
+def release_ahead(actions: np.ndarray, start: int, within: int = CLIP_FRAMES) -> bool:
+    """Whether the plan opens its gripper (past 0.5, from closed) at one of its actions start ..
+    start + within - 1: a release that a replan from action `start` on plans afresh."""
+    g = np.asarray(actions)[max(start - 1, 0):start + within, 7]
+    return bool(np.any((g[:-1] < 0.5) & (g[1:] >= 0.5)))
+
+
 class GrpcPlanner:
     """Plans with PlanOnce: a cold plan for `previous=None`, else a replan of the previous plan
-    (warm_start_level `level`; None: the server's default)."""
+    (warm_start_level `level`; None: the server's default; `release_level`: the level instead
+    when the previous plan releases the cube within a clip after the frozen actions)."""
 
     def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None,
-                 candidates: int = 1, cold_steps: int | None = None):
+                 candidates: int = 1, cold_steps: int | None = None, release_level: float | None = None):
         self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
+        self.release_level = release_level
         self.first = first  # the episode's cold plan, planned once and shared by its controllers
         self.candidates = max(1, candidates)  # cold plans after the first: samples asked for at once
         self.cold_steps = cold_steps  # cold plans after the first: sampling steps (None: args.steps)
@@ -543,8 +552,11 @@ class GrpcPlanner:
         k = self.candidates if later_cold else 1
         if later_cold and self.cold_steps:
             args = argparse.Namespace(**{**vars(args), "steps": self.cold_steps})
+        level = self.level
+        if previous is not None and self.release_level is not None and release_ahead(previous.actions, executed + frozen):
+            level = self.release_level
         reqs = [request(self.b.pb, observation, self.goal_png, args, seed + c * COLD_SEED_STRIDE, pose,
-                        None if previous is None else previous.ref, executed, frozen, self.level) for c in range(k)]
+                        None if previous is None else previous.ref, executed, frozen, level) for c in range(k)]
         import grpc
 
         t0 = time.perf_counter()
@@ -614,7 +626,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
             if cname not in args.controllers:
                 continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
-            planner = (GrpcPlanner(backend, g_png, args, seed, level, first, args.cold_candidates, args.cold_steps)
+            planner = (GrpcPlanner(backend, g_png, args, seed, level, first, args.cold_candidates, args.cold_steps,
+                                   args.release_level if cname == "warm" else None)
                        if first is not None else refused)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
@@ -787,7 +800,10 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              f"- {time.strftime('%Y-%m-%d')}, {benchmark_cpu()}, {os.cpu_count()} CPUs, one request at a time; wall time {elapsed / 60:.1f} min",
              f"- {n} episodes per row (9 tasks × {args.episodes}); plans of {args.factors} factors × {args.steps} sampling steps "
              f"({args.factors * (CLIP_FRAMES - 1)} actions); the demo cell's safety profile (clip) gates every plan; "
-             f"warm replans: warm_start_level {lv}; cold replans: warm_start_level 1",
+             f"warm replans: warm_start_level {lv}"
+             + ("" if getattr(args, "release_level", None) is None else
+                f" ({args.release_level} when the previous plan releases the cube within {CLIP_FRAMES} actions after the frozen ones)")
+             + "; cold replans: warm_start_level 1",
              f"- controller at 10 Hz (virtual ticks): a replan every {args.every} executed actions, when the end-effector is more than "
              f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks that "
              f"{args.latency_margin} × the largest of the last 5 measured replan latencies covers (as the client's executor; not the "
@@ -900,6 +916,9 @@ def main(argv=None) -> int:
                     help="a due replan is a cold plan instead when the commands have held still (within "
                          f"{100 * STALL_RADIUS_M:.0f} cm of the first of them, the gripper within {STALL_GRIP}) for this many ticks "
                          "(unset: never)")
+    ap.add_argument("--release-level", type=float, default=None,
+                    help="warm replans: the warm_start_level of a replan whose previous plan releases the cube within a clip "
+                         "after the frozen actions (unset: the level of every warm replan; an experiment, not in the executor)")
     ap.add_argument("--hold-margin", type=float, default=None,
                     help="closed loop: a displaced hold (re-anchor) keeps this much (m) beyond the server's default safety "
                          "profile's keep-out clearance and workspace, moving at most one step (unset: it holds where the robot is)")

@@ -482,3 +482,13 @@ def test_a_displaced_robot_beside_a_wall_holds_clear_of_it():
     # without a margin the hold is where the robot was found
     found = held_after_push(None)
     np.testing.assert_allclose(found[:2], [-0.22, 0.2], atol=1e-12)
+
+
+def test_release_ahead_sees_the_gripper_open_within_a_clip_after_the_frozen_actions():
+    grip = np.array([1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1], np.float64)  # grasp at 2, release at 11
+    acts = np.zeros((len(grip), 8))
+    acts[:, 7] = grip
+    assert cl.release_ahead(acts, 4) and cl.release_ahead(acts, 11)  # 11 - 4 < a clip; the release itself
+    assert not cl.release_ahead(acts, 3)  # 3 + 8 = 11: one action too far
+    assert not cl.release_ahead(acts, 12)  # already released
+    assert not cl.release_ahead(acts, 0, within=2)  # the grasp (closing) is no release

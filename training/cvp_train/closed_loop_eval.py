@@ -15,8 +15,8 @@ previous plan, ``executed_actions`` (actions of the active plan executed so far)
 ``frozen_actions`` F = the ticks the replan will take by the latency measured on earlier replans
 (not the first, cold, plan; ``--default-latency`` before any) times ``--latency-margin`` (1.25, as
 ``cvp_client::Executor``'s ``latency_margin``), at least 1, at most the actions left and the
-new plan's actions - 1 (``--max-frozen``: a lower cap, for an A/B). The inference delay is simulated with the measured latency: while a replan
-is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
+new plan's actions - 1 (``--max-frozen``: a lower cap, for an A/B). The inference delay is simulated with the measured latency (or a modeled
+one that repeats on every run, ``--step-latency``): while a replan is outstanding, ceil(latency x 10 Hz) ticks pass executing the active plan's next actions; the
 arriving plan is merged at j = the ticks since the observation (an overrun if j > F), unless its
 hand-over (its first new action, after the last frozen one, or after the last command when it
 overran) steps more than ``--max-handover`` m: then it is refused, the active plan runs on and a
@@ -515,20 +515,41 @@ def release_ahead(actions: np.ndarray, start: int, within: int = CLIP_FRAMES) ->
     return bool(np.any((g[:-1] < 0.5) & (g[1:] >= 0.5)))
 
 
+def before_release(previous_actions: np.ndarray, start: int, level: float | None, steps: int,
+                   release_level: float | None, release_steps: int | None) -> tuple[float | None, int]:
+    """A replan's (warm_start_level, sampling steps): `release_level` and `release_steps` (unset:
+    `steps`) when the previous plan releases the cube within a clip from action `start` on."""
+    if release_level is None or not release_ahead(previous_actions, start):
+        return level, steps
+    return release_level, release_steps or steps
+
+
+def modeled_latency(step_s: float, steps: int, jitter: float, seed: int, call: int) -> float:
+    """A call's modeled latency: `step_s` × its denoising steps, times a log-normal factor of
+    sigma `jitter` drawn from (seed, call), so that a rerun has the same delays on any host."""
+    factor = math.exp(jitter * np.random.default_rng([seed, call]).standard_normal()) if jitter > 0 else 1.0
+    return step_s * steps * factor
+
+
 class GrpcPlanner:
     """Plans with PlanOnce: a cold plan for `previous=None`, else a replan of the previous plan
-    (warm_start_level `level`; None: the server's default; `release_level`: the level instead
-    when the previous plan releases the cube within a clip after the frozen actions)."""
+    (warm_start_level `level`; None: the server's default; `release`: (level, sampling steps or
+    None) instead when the previous plan releases the cube within a clip after the frozen actions)."""
 
     def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None,
-                 candidates: int = 1, cold_steps: int | None = None, release_level: float | None = None):
+                 candidates: int = 1, cold_steps: int | None = None,
+                 release: tuple[float | None, int | None] = (None, None)):
         self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
-        self.release_level = release_level
+        self.release = release
         self.first = first  # the episode's cold plan, planned once and shared by its controllers
         self.candidates = max(1, candidates)  # cold plans after the first: samples asked for at once
         self.cold_steps = cold_steps  # cold plans after the first: sampling steps (None: args.steps)
         self.replans = 0
         self.cold_refused = 0
+        # --step-latency: a call's latency is modeled, not measured (a reproducible delay, for A/Bs).
+        self.step_latency = getattr(args, "step_latency", None)
+        self.latency_jitter = getattr(args, "latency_jitter", 0.0)
+        self.calls = 0
 
     def __call__(self, state, pose, previous, executed, frozen) -> Plan:
         from . import benchmark
@@ -553,13 +574,22 @@ class GrpcPlanner:
         if later_cold and self.cold_steps:
             args = argparse.Namespace(**{**vars(args), "steps": self.cold_steps})
         level = self.level
-        if previous is not None and self.release_level is not None and release_ahead(previous.actions, executed + frozen):
-            level = self.release_level
+        if previous is not None:
+            level, steps = before_release(previous.actions, executed + frozen, level, args.steps, *self.release)
+            args = argparse.Namespace(**{**vars(args), "steps": steps})
         reqs = [request(self.b.pb, observation, self.goal_png, args, seed + c * COLD_SEED_STRIDE, pose,
                         None if previous is None else previous.ref, executed, frozen, level) for c in range(k)]
         import grpc
 
         t0 = time.perf_counter()
+        self.calls += 1
+        planned = args.steps if previous is None else max(1, round(
+            (level if level is not None else DEFAULT_WARM_START_LEVEL) * args.steps))
+
+        def latency(steps: int = planned) -> float:
+            if self.step_latency is None:
+                return time.perf_counter() - t0
+            return modeled_latency(self.step_latency, steps, self.latency_jitter, self.seed, self.calls)
         # k > 1: the samples go out together (the server batches them) and the first one in seed
         # order that the gate lets out is taken, so the choice does not depend on timing.
         calls = [self.b.stub.PlanOnce.future(req, timeout=600) for req in reqs]
@@ -570,20 +600,19 @@ class GrpcPlanner:
                 except grpc.RpcError as e:
                     message = f"{e.code().name}: {e.details()}"
                     if previous is not None:
-                        raise ReplanFailed(time.perf_counter() - t0, message) from e
+                        raise ReplanFailed(latency(), message) from e
                     if e.code() != grpc.StatusCode.FAILED_PRECONDITION:
                         raise
                     self.cold_refused += 1
                     if c + 1 == len(calls):
-                        raise ColdPlanRefused(time.perf_counter() - t0, message) from e
+                        raise ColdPlanRefused(latency(), message) from e
                     continue
                 break
         finally:
             for call in calls:
                 call.cancel()  # the samples after the one taken
-        latency = time.perf_counter() - t0
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
-        return Plan(acts, latency, int(r.denoising_steps), r)
+        return Plan(acts, latency(int(r.denoising_steps)), int(r.denoising_steps), r)
 
 
 def server_geometry(backend) -> HoldGeometry:
@@ -627,7 +656,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
                 continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
             planner = (GrpcPlanner(backend, g_png, args, seed, level, first, args.cold_candidates, args.cold_steps,
-                                   args.release_level if cname == "warm" else None)
+                                   (args.release_level, args.release_steps) if cname == "warm" else (None, None))
                        if first is not None else refused)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
@@ -802,7 +831,9 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              f"({args.factors * (CLIP_FRAMES - 1)} actions); the demo cell's safety profile (clip) gates every plan; "
              f"warm replans: warm_start_level {lv}"
              + ("" if getattr(args, "release_level", None) is None else
-                f" ({args.release_level} when the previous plan releases the cube within {CLIP_FRAMES} actions after the frozen ones)")
+                f" ({args.release_level}"
+                + ("" if not getattr(args, "release_steps", None) else f" of {args.release_steps} sampling steps")
+                + f" when the previous plan releases the cube within {CLIP_FRAMES} actions after the frozen ones)")
              + "; cold replans: warm_start_level 1",
              f"- controller at 10 Hz (virtual ticks): a replan every {args.every} executed actions, when the end-effector is more than "
              f"{100 * args.deviation:.0f} cm from the planned pose, or when the plan has run out; F frozen actions = the ticks that "
@@ -810,7 +841,8 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
              + (f"cold first plan; before any, the last cold plan's seconds per denoising step × the steps of a warm start of the "
                 "first plan, × the margin), " if args.predict_first_replan else f"cold first plan; {args.default_latency} s before any), ")
              + (f"1..{args.max_frozen}" if args.max_frozen else "at least 1") + " and at most the actions left"
-             " (and the new plan's - 1); the delay of each replan is its measured latency (ceil(latency × 10 Hz) ticks execute "
+             " (and the new plan's - 1); the delay of each replan is its " + ("measured" if getattr(args, "step_latency", None) is None else "modeled")
+             + " latency (ceil(latency × 10 Hz) ticks execute "
              "the active plan meanwhile), and its plan is merged at j = those ticks (an overrun when j > F); episodes end at success, "
              f"collision or {args.tick_factor}× the plan's length"
              + ("" if args.reanchor is None else
@@ -847,7 +879,10 @@ def section(rows, args, elapsed, cmd, recs: list[dict] | None = None) -> str:
                 f"; pull back: after {' or '.join(map(str, args.pull_tick))} executed actions, the gripper holding the cube, when it "
                 "has passed the left wall, is moved with the cube to a random clear point behind that wall, away from its gap "
                 "(x in [-0.32, -0.22] m, |y| in [0.14, 0.30] m), so that its plan's next targets lie through the wall"),
-             "- latency: wall clock of PlanOnce; frozen cover: F / 10 Hz (mean, min); latency / own cover: each replan's latency over "
+             ("- latency: wall clock of PlanOnce" if getattr(args, "step_latency", None) is None else
+              f"- latency: modeled, not measured (--step-latency): {args.step_latency} s × the plan's denoising steps"
+              + (f" × exp({args.latency_jitter} N(0, 1)), drawn from the episode's seed and the call's number" if args.latency_jitter else ""))
+             + "; frozen cover: F / 10 Hz (mean, min); latency / own cover: each replan's latency over "
              "its own F / 10 Hz, p95 over the replans (and how many arrived within it: ratio <= 1); jump: xy distance between consecutive executed "
              "targets at a hand-over (the old plan's last executed action to the new plan's first non-frozen one); the demo profile's "
              f"step limit is {100 * STEP_LIMIT_M:.0f} cm; a replan whose delay outlasts the episode is not merged", "",
@@ -919,6 +954,16 @@ def main(argv=None) -> int:
     ap.add_argument("--release-level", type=float, default=None,
                     help="warm replans: the warm_start_level of a replan whose previous plan releases the cube within a clip "
                          "after the frozen actions (unset: the level of every warm replan; an experiment, not in the executor)")
+    ap.add_argument("--release-steps", type=int, default=None,
+                    help="with --release-level: the sampling steps of such a replan (unset: --steps), so that "
+                         "level × steps denoising steps run")
+    ap.add_argument("--step-latency", type=float, default=None,
+                    help="model every call's latency as this many seconds a denoising step (× a --latency-jitter "
+                         "factor) instead of measuring it: the same delays on every run and host, for A/B comparisons "
+                         "(unset: the measured wall clock)")
+    ap.add_argument("--latency-jitter", type=float, default=0.0,
+                    help="with --step-latency: sigma of the log-normal factor on each modeled latency, drawn from the "
+                         "episode's seed and the call's number")
     ap.add_argument("--hold-margin", type=float, default=None,
                     help="closed loop: a displaced hold (re-anchor) keeps this much (m) beyond the server's default safety "
                          "profile's keep-out clearance and workspace, moving at most one step (unset: it holds where the robot is)")

@@ -290,7 +290,7 @@ class _Refused(Exception):
         return "keep_out"
 
 
-def _grpc_planner(refuse, candidates, first=None, cold_steps=None):
+def _grpc_planner(refuse, candidates, first=None, cold_steps=None, **options):
     """A GrpcPlanner on a fake stub whose PlanOnce futures refuse the seeds in `refuse`."""
     import grpc
     from types import SimpleNamespace as NS
@@ -319,7 +319,7 @@ def _grpc_planner(refuse, candidates, first=None, cold_steps=None):
 
     pb = NS(PlanOptions=lambda **k: NS(**k), Observation=lambda **k: NS(**k), PlanRequest=lambda **k: NS(**k))
     backend = NS(pb=pb, stub=NS(PlanOnce=NS(future=future)))
-    args = NS(factors=3, steps=100, shrink=False)
+    args = NS(factors=3, steps=100, shrink=False, **options)
     return cl.GrpcPlanner(backend, b"goal", args, 5, 1.0, first, candidates, cold_steps), calls
 
 
@@ -347,6 +347,19 @@ def test_cold_candidates_go_out_together_and_the_first_accepted_in_seed_order_is
     planner, calls = _grpc_planner(refuse=set(), candidates=1, cold_steps=30)
     planner(state, pose, None, 0, 0)
     assert [c.req.options.sampling_steps for c in calls] == [30]
+
+
+def test_with_a_step_latency_the_calls_latencies_are_modeled_from_their_steps():
+    state, pose = world.initial_state(START), world.pose_action(START, 1.0)
+    planner, _ = _grpc_planner(refuse={5}, candidates=1, step_latency=0.02)
+    try:
+        planner(state, pose, None, 0, 0)
+        raise AssertionError("expected ColdPlanRefused")
+    except cl.ColdPlanRefused as e:
+        assert e.latency == 0.02 * 100  # the steps asked for
+    assert planner(state, pose, None, 0, 0).latency == 0.02 * 100  # the plan's denoising_steps
+    planner, _ = _grpc_planner(refuse=set(), candidates=1)
+    assert planner(state, pose, None, 0, 0).latency < 1.0  # unset: the wall clock
 
 
 def test_the_default_warm_start_level_is_the_servers():
@@ -492,3 +505,22 @@ def test_release_ahead_sees_the_gripper_open_within_a_clip_after_the_frozen_acti
     assert not cl.release_ahead(acts, 3)  # 3 + 8 = 11: one action too far
     assert not cl.release_ahead(acts, 12)  # already released
     assert not cl.release_ahead(acts, 0, within=2)  # the grasp (closing) is no release
+
+
+def test_a_replan_before_a_release_takes_the_release_level_and_steps():
+    grip = np.array([1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1], np.float64)  # release at 11
+    acts = np.zeros((len(grip), 8))
+    acts[:, 7] = grip
+    assert cl.before_release(acts, 4, 0.3, 100, 1.0, 30) == (1.0, 30)
+    assert cl.before_release(acts, 4, 0.3, 100, 0.6, None) == (0.6, 100)  # steps unset: --steps
+    assert cl.before_release(acts, 12, 0.3, 100, 1.0, 30) == (0.3, 100)  # released already
+    assert cl.before_release(acts, 4, None, 100, None, 30) == (None, 100)  # no release level: unchanged
+
+
+def test_a_modeled_latency_is_steps_times_the_step_time_and_repeats():
+    assert cl.modeled_latency(0.017, 30, 0.0, 5, 1) == 0.017 * 30
+    a = [cl.modeled_latency(0.017, 30, 0.2, 5, c) for c in range(1, 200)]
+    assert a == [cl.modeled_latency(0.017, 30, 0.2, 5, c) for c in range(1, 200)]  # a rerun has the same delays
+    assert len(set(a)) == len(a) and all(x > 0 for x in a)
+    assert 0.017 * 30 * 0.9 < float(np.median(a)) < 0.017 * 30 * 1.1  # the median factor is 1
+    assert a != [cl.modeled_latency(0.017, 30, 0.2, 6, c) for c in range(1, 200)]  # another episode, other draws

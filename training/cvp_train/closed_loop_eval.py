@@ -576,7 +576,8 @@ class GrpcPlanner:
         level = self.level
         if previous is not None:
             level, steps = before_release(previous.actions, executed + frozen, level, args.steps, *self.release)
-            args = argparse.Namespace(**{**vars(args), "steps": steps})
+            if steps != args.steps:
+                args = argparse.Namespace(**{**vars(args), "steps": steps})
         reqs = [request(self.b.pb, observation, self.goal_png, args, seed + c * COLD_SEED_STRIDE, pose,
                         None if previous is None else previous.ref, executed, frozen, level) for c in range(k)]
         import grpc

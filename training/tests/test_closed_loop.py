@@ -497,10 +497,15 @@ def test_a_displaced_robot_beside_a_wall_holds_clear_of_it():
     np.testing.assert_allclose(found[:2], [-0.22, 0.2], atol=1e-12)
 
 
+def _grasp_at_2_release_at_11() -> np.ndarray:
+    """14 actions whose gripper (index 7; 1 open) closes at action 2 and opens at 11."""
+    acts = np.zeros((14, 8))
+    acts[:, 7] = [1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1]
+    return acts
+
+
 def test_release_ahead_sees_the_gripper_open_within_a_clip_after_the_frozen_actions():
-    grip = np.array([1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1], np.float64)  # grasp at 2, release at 11
-    acts = np.zeros((len(grip), 8))
-    acts[:, 7] = grip
+    acts = _grasp_at_2_release_at_11()
     assert cl.release_ahead(acts, 4) and cl.release_ahead(acts, 11)  # 11 - 4 < a clip; the release itself
     assert not cl.release_ahead(acts, 3)  # 3 + 8 = 11: one action too far
     assert not cl.release_ahead(acts, 12)  # already released
@@ -508,9 +513,7 @@ def test_release_ahead_sees_the_gripper_open_within_a_clip_after_the_frozen_acti
 
 
 def test_a_replan_before_a_release_takes_the_release_level_and_steps():
-    grip = np.array([1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1], np.float64)  # release at 11
-    acts = np.zeros((len(grip), 8))
-    acts[:, 7] = grip
+    acts = _grasp_at_2_release_at_11()
     assert cl.before_release(acts, 4, 0.3, 100, 1.0, 30) == (1.0, 30)
     assert cl.before_release(acts, 4, 0.3, 100, 0.6, None) == (0.6, 100)  # steps unset: --steps
     assert cl.before_release(acts, 12, 0.3, 100, 1.0, 30) == (0.3, 100)  # released already

@@ -64,6 +64,7 @@ DEFAULT_WARM_START_LEVEL = 0.3  # the server's, when a replan sets none (cvp_pro
 STALL_RADIUS_M = 0.04
 STALL_GRIP = 0.5
 COLD_SEED_STRIDE = 7919  # seed step between the samples of a cold plan the safety gate refused
+GRIP_M = 0.05  # medoid(): a unit of gripper difference counts as this many metres
 
 
 # ----------------------------------------------------------------------------------------------
@@ -524,6 +525,31 @@ def before_release(previous_actions: np.ndarray, start: int, level: float | None
     return release_level, release_steps or steps
 
 
+def medoid(candidates: list[np.ndarray], start: int, grip_m: float = GRIP_M) -> int:
+    """The candidate plan closest to the others (minimum Bayes risk): the least sum over the others
+    of the mean distance between their actions from `start` on (xyz, and the gripper at `grip_m` m
+    a unit). The first in seed order on a tie."""
+    def dist(a: np.ndarray, b: np.ndarray) -> float:
+        a, b = np.asarray(a)[start:], np.asarray(b)[start:]
+        n = min(len(a), len(b))
+        if n == 0:
+            return 0.0
+        d = np.linalg.norm(a[:n, :3] - b[:n, :3], axis=1) + grip_m * np.abs(a[:n, 7] - b[:n, 7])
+        return float(d.mean())
+    risk = [sum(dist(a, b) for b in candidates) for a in candidates]
+    return int(np.argmin(risk))
+
+
+def release_point(actions: np.ndarray, start: int = 0) -> np.ndarray | None:
+    """The xy of the plan's first action from `start` on that opens its gripper (past 0.5, from
+    closed), or None."""
+    g = np.asarray(actions)[:, 7]
+    for t in range(max(start, 1), len(g)):
+        if g[t - 1] < 0.5 <= g[t]:
+            return np.asarray(actions)[t, :2]
+    return None
+
+
 def modeled_latency(step_s: float, steps: int, jitter: float, seed: int, call: int) -> float:
     """A call's modeled latency: `step_s` × its denoising steps, times a log-normal factor of
     sigma `jitter` drawn from (seed, call), so that a rerun has the same delays on any host."""
@@ -538,7 +564,8 @@ class GrpcPlanner:
 
     def __init__(self, backend, goal_png: bytes, args, seed: int, level: float | None, first: Plan | None = None,
                  candidates: int = 1, cold_steps: int | None = None,
-                 release: tuple[float | None, int | None] = (None, None)):
+                 release: tuple[float | None, int | None] = (None, None), replan_candidates: int = 1,
+                 goal: np.ndarray | None = None):
         self.b, self.goal_png, self.args, self.seed, self.level = backend, goal_png, args, seed, level
         self.release = release
         self.first = first  # the episode's cold plan, planned once and shared by its controllers
@@ -550,6 +577,11 @@ class GrpcPlanner:
         self.step_latency = getattr(args, "step_latency", None)
         self.latency_jitter = getattr(args, "latency_jitter", 0.0)
         self.calls = 0
+        # Replans: samples asked for at once; the medoid of those the server returns is taken.
+        self.replan_candidates = max(1, replan_candidates)
+        # What each such pick did, for the report only (the goal never enters the pick): per
+        # replan, each candidate's release point's distance to `goal` (None: no release), the pick.
+        self.goal, self.picks = goal, []
 
     def __call__(self, state, pose, previous, executed, frozen) -> Plan:
         from . import benchmark
@@ -570,7 +602,7 @@ class GrpcPlanner:
             args = argparse.Namespace(**{**vars(args), "factors": factors})
         observation = benchmark.png_bytes(world.render(state))
         later_cold = previous is None and self.first is None
-        k = self.candidates if later_cold else 1
+        k = self.candidates if later_cold else self.replan_candidates if previous is not None else 1
         if later_cold and self.cold_steps:
             args = argparse.Namespace(**{**vars(args), "steps": self.cold_steps})
         level = self.level
@@ -594,6 +626,8 @@ class GrpcPlanner:
         # k > 1: the samples go out together (the server batches them) and the first one in seed
         # order that the gate lets out is taken, so the choice does not depend on timing.
         calls = [self.b.stub.PlanOnce.future(req, timeout=600) for req in reqs]
+        if previous is not None and k > 1:
+            return self._medoid_of(calls, executed + frozen, latency)
         try:
             for c, call in enumerate(calls):
                 try:
@@ -614,6 +648,27 @@ class GrpcPlanner:
                 call.cancel()  # the samples after the one taken
         acts = np.asarray([list(a.values) for a in r.actions], np.float64)
         return Plan(acts, latency(int(r.denoising_steps)), int(r.denoising_steps), r)
+
+    def _medoid_of(self, calls, start: int, latency) -> Plan:
+        """A replan of several samples: every one is awaited, the medoid of those that arrived
+        (`medoid`, over their actions from `start` on) is taken."""
+        import grpc
+
+        got, message = [], ""
+        for call in calls:
+            try:
+                got.append(call.result())
+            except grpc.RpcError as e:
+                message = f"{e.code().name}: {e.details()}"
+        if not got:
+            raise ReplanFailed(latency(), message)
+        acts = [np.asarray([list(a.values) for a in r.actions], np.float64) for r in got]
+        pick = medoid(acts, start)
+        if self.goal is not None:
+            rel = [release_point(a, start) for a in acts]
+            self.picks.append([[None if p is None else float(np.hypot(*(p - self.goal))) for p in rel], pick])
+        r = got[pick]
+        return Plan(acts[pick], latency(int(r.denoising_steps)), int(r.denoising_steps), r)
 
 
 def server_geometry(backend) -> HoldGeometry:
@@ -657,7 +712,8 @@ def episode(backend, args, i, j, e) -> list[dict]:
                 continue
             level = {"open": None, "cold": 1.0, "warm": args.level}[cname]
             planner = (GrpcPlanner(backend, g_png, args, seed, level, first, args.cold_candidates, args.cold_steps,
-                                   (args.release_level, args.release_steps) if cname == "warm" else (None, None))
+                                   (args.release_level, args.release_steps) if cname == "warm" else (None, None),
+                                   getattr(args, "replan_candidates", 1) if cname == "warm" else 1, gp)
                        if first is not None else refused)
             c = Controller(planner, world.initial_state(sp), gp, closed=cname != "open", every=args.every,
                            deviation=args.deviation, default_latency=args.default_latency,
@@ -670,7 +726,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
             out.append({"ind": world.in_distribution(i, j), "task": [i, j, e], "dist": dname, "ctrl": cname,
-                        **dataclasses.asdict(lg)})
+                        **dataclasses.asdict(lg), "picks": getattr(planner, "picks", [])})
     return out
 
 
@@ -965,6 +1021,10 @@ def main(argv=None) -> int:
     ap.add_argument("--latency-jitter", type=float, default=0.0,
                     help="with --step-latency: sigma of the log-normal factor on each modeled latency, drawn from the "
                          "episode's seed and the call's number")
+    ap.add_argument("--replan-candidates", type=int, default=1,
+                    help="warm replans: ask for this many samples at once (the server batches them) and take their "
+                         "medoid, the one whose actions after the frozen ones lie closest to the others' (an experiment, "
+                         "not in the executor)")
     ap.add_argument("--hold-margin", type=float, default=None,
                     help="closed loop: a displaced hold (re-anchor) keeps this much (m) beyond the server's default safety "
                          "profile's keep-out clearance and workspace, moving at most one step (unset: it holds where the robot is)")

@@ -527,3 +527,24 @@ def test_a_modeled_latency_is_steps_times_the_step_time_and_repeats():
     assert len(set(a)) == len(a) and all(x > 0 for x in a)
     assert 0.017 * 30 * 0.9 < float(np.median(a)) < 0.017 * 30 * 1.1  # the median factor is 1
     assert a != [cl.modeled_latency(0.017, 30, 0.2, 6, c) for c in range(1, 200)]  # another episode, other draws
+
+
+def test_the_medoid_is_the_candidate_closest_to_the_others_after_the_frozen_actions():
+    base = _grasp_at_2_release_at_11()
+    near, far = base.copy(), base.copy()
+    near[4:, 0] += 0.01
+    far[4:, 0] += 0.2  # an outlier
+    assert cl.medoid([far, base, near], 4) in (1, 2) and cl.medoid([far, near, base], 4) != 0
+    assert cl.medoid([base, near, base], 4) == 0  # a tie: the first in seed order
+    assert cl.medoid([far, base, near], 14) == 0  # nothing after the frozen actions: all alike
+    late = base.copy()
+    late[10:12, 7] = 1.0  # the same path, opened one action early
+    assert cl.medoid([late, base, base], 0) == 1
+
+
+def test_a_release_point_is_where_the_gripper_first_opens_from_closed():
+    acts = _grasp_at_2_release_at_11()
+    acts[:, :2] = np.arange(14)[:, None] * [0.01, 0.02]
+    assert np.allclose(cl.release_point(acts), [0.11, 0.22])
+    assert np.allclose(cl.release_point(acts, 11), [0.11, 0.22])  # the release itself
+    assert cl.release_point(acts, 12) is None and cl.release_point(acts[:11]) is None

@@ -159,3 +159,8 @@ def test_edge_values_that_are_valid_plan(server, tiny_bundle):
     years = 10 * 365 * 86400 * 10**9
     offset = server.stub.PlanOnce(replan(clock=clock(pb, offset=years)), timeout=60)
     assert offset.schedule.valid_until_ns > offset.schedule.first_action_ns > 0
+    # a previous plan's action times are not part of it (recomputed): NaN is ignored
+    timeless = [pb.Action(time_s=float("nan"), values=a.values, index=a.index) for a in cold.actions]
+    again = server.stub.PlanOnce(replan(executed=1, frozen=2, prev=previous(actions=timeless)), timeout=60)
+    assert [list(a.values) for a in again.actions[:2]] == [list(a.values) for a in cold.actions[1:3]]
+    assert all(math.isfinite(a.time_s) for a in again.actions)

@@ -725,7 +725,7 @@ def episode(backend, args, i, j, e) -> list[dict]:
             t0 = time.perf_counter()
             lg = c.run()
             lg.wall_s = time.perf_counter() - t0
-            out.append({"ind": world.in_distribution(i, j), "task": [i, j, e], "dist": dname, "ctrl": cname,
+            out.append({"ind": world.in_distribution(i, j), "seed": args.seed, "task": [i, j, e], "dist": dname, "ctrl": cname,
                         **dataclasses.asdict(lg), "picks": getattr(planner, "picks", [])})
     return out
 
@@ -799,8 +799,9 @@ def paired_difference(a: list[bool], b: list[bool], rounds: int = 10000, seed: i
 
 
 def paired_success(recs: list[dict], dname: str, ctrl: str, ind: bool) -> dict:
-    """{(task, episode): success} of one row's IND or OOD episodes."""
-    return {tuple(r["task"]): bool(r["success"]) for r in recs
+    """{(seed, start, goal, episode): success} of one row's IND or OOD episodes (records saved
+    before they carried their seed pair as seed None)."""
+    return {(r.get("seed"), *r["task"]): bool(r["success"]) for r in recs
             if r["dist"] == dname and r["ctrl"] == ctrl and bool(r["ind"]) == ind}
 
 

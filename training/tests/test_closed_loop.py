@@ -400,6 +400,15 @@ def test_interval_lines_pair_warm_and_cold_by_task_and_episode():
     assert [ln for ln in lines if "cold replans" in ln][0].count("100.0 (") == 1
 
 
+def test_interval_lines_pool_the_same_task_and_episode_of_two_seeds():
+    # --intervals A.json B.json of two draws: episode e of seed 0 and of seed 1 are two episodes
+    recs = [dict(dist="none", ctrl=ctrl, seed=seed, task=[1, 1, 0], ind=True, success=ctrl == "cold" or seed == 0)
+            for seed in (0, 1) for ctrl in ("cold", "warm")]
+    lines = cl.interval_lines(recs, [("none", "none", None, "push")])
+    warm = [ln for ln in lines if "warm replans" in ln][0]
+    assert "| 50.0 (" in warm and ", 2 |" in warm and "-50.0 (" in warm
+
+
 def test_a_due_replan_is_cold_once_the_command_has_held_still_for_stall_ticks():
     # FakePlanner's plans hover (2 mm a tick, the gripper open): still from the second tick on.
     p = FakePlanner([0.05], length=21)

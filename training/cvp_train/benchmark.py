@@ -128,6 +128,11 @@ def generate_stubs(proto_root: str = os.path.join(REPO, "proto"), out_dir: str |
     return out_dir
 
 
+def action_array(result) -> np.ndarray:
+    """A PlanResult's actions as an (actions, action_dim) float64 array."""
+    return np.asarray([list(a.values) for a in result.actions], np.float64)
+
+
 class GrpcBackend:
     name = "grpc"
 
@@ -166,7 +171,7 @@ class GrpcBackend:
                 raise RuntimeError("stream ended without a result")
         else:
             res = self.stub.PlanOnce(req, timeout=self.timeout_s)
-        acts = np.asarray([list(a.values) for a in res.actions], np.float64)
+        acts = action_array(res)
         lp = None
         if res.latent_plan.shape:
             lp = np.asarray(res.latent_plan.data, np.float32).reshape(list(res.latent_plan.shape))

@@ -601,8 +601,8 @@ class GrpcPlanner:
             factors = max(1, min(args.factors, math.ceil((left + 1) / (CLIP_FRAMES - 1))))
             args = argparse.Namespace(**{**vars(args), "factors": factors})
         observation = benchmark.png_bytes(world.render(state))
-        later_cold = previous is None and self.first is None
-        k = self.candidates if later_cold else self.replan_candidates if previous is not None else 1
+        later_cold = previous is None  # the first plan was returned above
+        k = self.candidates if later_cold else self.replan_candidates
         if later_cold and self.cold_steps:
             args = argparse.Namespace(**{**vars(args), "steps": self.cold_steps})
         level = self.level
@@ -646,13 +646,14 @@ class GrpcPlanner:
         finally:
             for call in calls:
                 call.cancel()  # the samples after the one taken
-        acts = np.asarray([list(a.values) for a in r.actions], np.float64)
-        return Plan(acts, latency(int(r.denoising_steps)), int(r.denoising_steps), r)
+        return Plan(benchmark.action_array(r), latency(int(r.denoising_steps)), int(r.denoising_steps), r)
 
     def _medoid_of(self, calls, start: int, latency) -> Plan:
         """A replan of several samples: every one is awaited, the medoid of those that arrived
         (`medoid`, over their actions from `start` on) is taken."""
         import grpc
+
+        from . import benchmark
 
         got, message = [], ""
         for call in calls:
@@ -662,7 +663,7 @@ class GrpcPlanner:
                 message = f"{e.code().name}: {e.details()}"
         if not got:
             raise ReplanFailed(latency(), message)
-        acts = [np.asarray([list(a.values) for a in r.actions], np.float64) for r in got]
+        acts = [benchmark.action_array(r) for r in got]
         pick = medoid(acts, start)
         if self.goal is not None:
             rel = [release_point(a, start) for a in acts]

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from . import reference as ref
-from .benchmark import METHOD_SPECS, GrpcBackend
+from .benchmark import METHOD_SPECS, GrpcBackend, action_array
 
 
 def compare(be: GrpcBackend, b: ref.Bundle, s: torch.Tensor, g: torch.Tensor, methods, factors: int, steps: int,
@@ -52,7 +52,7 @@ def compare(be: GrpcBackend, b: ref.Bundle, s: torch.Tensor, g: torch.Tensor, me
         r = out.plan.numpy()
         rel = float(np.linalg.norm(srv - r) / max(float(np.linalg.norm(r)), 1e-12))
         acts_ref = b.actions(out.plan)
-        acts_srv = np.asarray([list(a.values) for a in res.actions], np.float64)
+        acts_srv = action_array(res)
         report.append({
             "method": name, "factors": factors, "steps": steps, "seed": seed, "images": images is not None,
             "relative_difference": rel,

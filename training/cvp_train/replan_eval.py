@@ -46,7 +46,7 @@ def episode(backend, args, i, j, e):
     g_png = benchmark.png_bytes(world.render(world.goal_state(gp)))
     s = world.initial_state(sp)
     p0 = stub.PlanOnce(request(pb, benchmark.png_bytes(world.render(s)), g_png, args, seed, world.pose_action(sp, 1.0)), timeout=600)
-    a0 = np.asarray([list(a.values) for a in p0.actions], np.float64)
+    a0 = benchmark.action_array(p0)
     for a in a0[: args.executed]:
         s = world.step(s, a)
     obs = benchmark.png_bytes(world.render(s))
@@ -56,7 +56,7 @@ def episode(backend, args, i, j, e):
         t0 = time.perf_counter()
         r = stub.PlanOnce(request(pb, obs, g_png, args, seed + 1, current, p0, args.executed, args.frozen, level), timeout=600)
         latency = time.perf_counter() - t0
-        acts = np.asarray([list(a.values) for a in r.actions], np.float64)
+        acts = benchmark.action_array(r)
         f = args.frozen
         jump = float(np.hypot(*(acts[f, :2] - acts[f - 1, :2]))) if f > 0 else float(np.hypot(*(acts[0, :2] - s.ee)))
         fin, _ = world.execute(sp, np.concatenate([a0[: args.executed], acts]))

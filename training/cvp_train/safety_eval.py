@@ -39,7 +39,7 @@ def plan(backend, sp, gp, method, mp, args, seed, profile):
     req = pb.PlanRequest(start=pb.Observation(encoded_image=s_png), goal=pb.Observation(encoded_image=g_png),
                          options=opts, current_pose=[float(v) for v in current])
     res = backend.stub.PlanOnce(req, timeout=600)
-    acts = np.asarray([list(a.values) for a in res.actions], np.float64)
+    acts = benchmark.action_array(res)
     kinds = [pb.ViolationKind.Name(v.kind).removeprefix("VIOLATION_KIND_").lower() for v in res.safety.violations]
     return acts, kinds, pb.SafetyOutcome.Name(res.safety.outcome).removeprefix("SAFETY_OUTCOME_").lower()
 
